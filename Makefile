@@ -1,0 +1,26 @@
+# `make run` and `make test` set everything up on first call (system packages,
+# .venv, torch, bvcf) and skip that on later calls.
+VENV ?= .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.bvcf-setup-done
+RUN_DIR ?= runs/first_run
+
+.PHONY: run test bench setup clean
+
+$(STAMP): pyproject.toml scripts/setup.sh
+	VENV=$(VENV) bash scripts/setup.sh
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+run: $(STAMP)
+	$(PY) -m bvcf.first_run --run-dir $(RUN_DIR)
+
+test: $(STAMP)
+	$(PY) -m pytest -q tests
+
+bench: $(STAMP)
+	$(PY) -m bvcf.bench
+
+clean:
+	rm -rf $(VENV) runs

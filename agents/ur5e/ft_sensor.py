@@ -1,0 +1,198 @@
+"""Wrist force/torque sensor model at the UR5e tool flange.
+
+The wrench is the one the tool side (gripper, camera, anything held or
+touched) exerts on the flange, expressed in the flange frame (z along the
+tool axis): ``[fx, fy, fz, tx, ty, tz]`` in N and N m, torque about the
+flange origin. It comes from PhysX's incoming joint force of the flange link,
+which carries every force on the links beyond the flange (gravity, inertia,
+contacts), so it works the same on the CPU and on ``physx_cuda``, batched over
+environments.
+
+Gravity compensation subtracts the static load of the tool-side links
+themselves (their masses at their current centres of mass), as a real sensor
+is tared with its tool mounted: with nothing held and no contact the
+compensated reading is about zero, and a held object reads as its weight.
+Links whose gravity the simulator has switched off (ManiSkill does that for
+the arm when it balances passive forces) contribute no gravity load and are
+not compensated either.
+
+Like a real sensor sampled fast and decimated, the reading at the control
+rate is the mean of the wrench over the simulation sub-steps since the last
+reading (the task calls :meth:`WristFTSensor.accumulate` after each sub-step),
+so the PD controller's within-step jerks average out.
+
+On top of the ideal wrench the model adds a constant bias, zero-mean Gaussian
+noise and a first-order low-pass filter, all configurable.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Optional, Sequence
+
+import torch
+
+from mani_skill.utils.structs import Articulation, Link
+
+from .constants import FLANGE_LINK
+
+
+@dataclass
+class FTSensorConfig:
+    """Noise model of the wrist F/T sensor."""
+
+    force_noise_std: float = 0.0
+    """N, standard deviation of the white noise on each force axis"""
+    torque_noise_std: float = 0.0
+    """N m, standard deviation of the white noise on each torque axis"""
+    bias: Sequence[float] = field(default_factory=lambda: (0.0,) * 6)
+    """constant offset added to [fx, fy, fz, tx, ty, tz]"""
+    lowpass_cutoff_hz: Optional[float] = None
+    """cut-off of a first-order low-pass filter at the sensor rate; None for no filter"""
+    gravity_compensation: bool = True
+
+    def __post_init__(self):
+        for name in ("force_noise_std", "torque_noise_std"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"FTSensorConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if len(self.bias) != 6:
+            raise ValueError(f"FTSensorConfig.bias needs 6 values [fx, fy, fz, tx, ty, tz], got {len(self.bias)}")
+        if self.lowpass_cutoff_hz is not None and self.lowpass_cutoff_hz <= 0:
+            raise ValueError(f"FTSensorConfig.lowpass_cutoff_hz must be > 0 or None, got {self.lowpass_cutoff_hz}")
+
+
+def _subtree(robot: Articulation, root: Link) -> list[Link]:
+    """The link ``root`` and every link below it."""
+    below = [root]
+    for link in robot.get_links():
+        parent = link.joint.parent_link
+        while parent is not None:
+            if parent.name == root.name:
+                below.append(link)
+                break
+            parent = parent.joint.parent_link
+    return below
+
+
+def _rotate(quat_wxyz: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
+    """R(q) v for batched unit quaternions (w, x, y, z)."""
+    w, xyz = quat_wxyz[..., :1], quat_wxyz[..., 1:]
+    xyz, w = xyz.expand_as(vec), w.expand(*vec.shape[:-1], 1)
+    t = 2.0 * torch.cross(xyz, vec, dim=-1)
+    return vec + w * t + torch.cross(xyz, t, dim=-1)
+
+
+def _rotate_inverse(quat_wxyz: torch.Tensor, vec: torch.Tensor) -> torch.Tensor:
+    """R(q)^T v for batched unit quaternions (w, x, y, z)."""
+    conjugate = torch.cat([quat_wxyz[..., :1], -quat_wxyz[..., 1:]], dim=-1)
+    return _rotate(conjugate, vec)
+
+
+class WristFTSensor:
+    """Batched 6-D wrench at the flange of a robot articulation.
+
+    Args:
+        robot: the articulation (CPU or GPU simulation).
+        gravity: the scene's gravity vector, m/s^2.
+        sample_rate_hz: how often :meth:`read` is called (the control rate),
+            used by the low-pass filter.
+        config: the noise model.
+        flange_link: name of the sensor link; its frame is the sensor frame.
+    """
+
+    def __init__(self, robot: Articulation, gravity: Sequence[float], sample_rate_hz: float,
+                 config: Optional[FTSensorConfig] = None, flange_link: str = FLANGE_LINK):
+        self.robot = robot
+        self.config = config or FTSensorConfig()
+        self.flange = robot.links_map[flange_link]
+        self.device = robot.device
+        self._tool_links = _subtree(robot, self.flange)
+        joint_in_child = self.flange.joint._objs[0].get_pose_in_child()
+        self._joint_q = torch.tensor(joint_in_child.q, dtype=torch.float32, device=self.device)
+        self._joint_p = torch.tensor(joint_in_child.p, dtype=torch.float32, device=self.device)
+        loaded = [link for link in self._tool_links if not bool(torch.as_tensor(link.disable_gravity).flatten()[0])]
+        self._loaded_links = loaded
+        self._loaded_masses = torch.tensor([float(link.mass.flatten()[0]) for link in loaded], device=self.device)
+        self.gravity = torch.as_tensor(gravity, dtype=torch.float32, device=self.device)
+        self.sample_rate_hz = sample_rate_hz
+        self._filtered: Optional[torch.Tensor] = None
+        self._sum: Optional[torch.Tensor] = None
+        self._count = 0
+        self._bias = torch.as_tensor(self.config.bias, dtype=torch.float32, device=self.device)
+        self._noise_std = torch.tensor([self.config.force_noise_std] * 3 + [self.config.torque_noise_std] * 3,
+                                       device=self.device)
+
+    @property
+    def tool_mass(self) -> float:
+        """Total mass (kg) of the links beyond the flange, including the flange link."""
+        return float(sum(float(link.mass.flatten()[0]) for link in self._tool_links))
+
+    def _flange_index(self) -> int:
+        return int(torch.as_tensor(self.flange.index).flatten()[0])
+
+    def tool_gravity_wrench(self) -> torch.Tensor:
+        """(N, 6) static wrench the tool-side links' own weight puts on the flange, in the flange frame."""
+        pose = self.flange.pose
+        n = pose.raw_pose.shape[0]
+        wrench = torch.zeros(n, 6, device=self.device)
+        for link, mass in zip(self._loaded_links, self._loaded_masses):
+            com_world = (link.pose * link.cmass_local_pose).p
+            lever = _rotate_inverse(pose.q, com_world - pose.p)
+            force = _rotate_inverse(pose.q, (mass * self.gravity).expand(n, 3))
+            wrench[:, :3] += force
+            wrench[:, 3:] += torch.cross(lever, force, dim=-1)
+        return wrench
+
+    def ideal_wrench(self) -> torch.Tensor:
+        """(N, 6) noise-free wrench on the flange in the flange frame, gravity-compensated if configured."""
+        incoming = self.robot.get_link_incoming_joint_forces()[:, self._flange_index()].to(self.device).float()
+        # PhysX gives the spatial force the parent (the wrist) exerts on the
+        # flange link, in the joint's child frame; turn it into the flange
+        # link's frame. The tool exerts the opposite on the sensor.
+        force = _rotate(self._joint_q, incoming[:, :3])
+        torque = _rotate(self._joint_q, incoming[:, 3:]) + torch.cross(self._joint_p.expand_as(force), force, dim=-1)
+        wrench = -torch.cat([force, torque], dim=-1)
+        if self.config.gravity_compensation:
+            wrench = wrench - self.tool_gravity_wrench()
+        return wrench
+
+    def accumulate(self) -> None:
+        """Add the current ideal wrench to the running mean of this control step."""
+        wrench = self.ideal_wrench()
+        self._sum = wrench if self._sum is None else self._sum + wrench
+        self._count += 1
+
+    def _control_step_mean(self) -> torch.Tensor:
+        if self._count == 0:
+            return self.ideal_wrench()
+        mean = self._sum / self._count
+        self._sum, self._count = None, 0
+        return mean
+
+    def reset(self, env_idx: Optional[torch.Tensor] = None) -> None:
+        """Forget the low-pass filter state of the given environments (all if None)."""
+        if self._filtered is None:
+            return
+        if env_idx is None:
+            self._filtered = None
+        else:
+            self._filtered[env_idx] = float("nan")
+
+    def read(self, generator: Optional[torch.Generator] = None) -> torch.Tensor:
+        """(N, 6) sensor reading: ideal wrench + bias + noise, then low-pass filtered."""
+        wrench = self._control_step_mean() + self._bias
+        if bool((self._noise_std > 0).any()):
+            noise = torch.randn(wrench.shape, generator=generator, device=generator.device if generator else self.device)
+            wrench = wrench + noise.to(self.device) * self._noise_std
+        cutoff = self.config.lowpass_cutoff_hz
+        if cutoff is None:
+            return wrench
+        alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff / self.sample_rate_hz)
+        if self._filtered is None or self._filtered.shape != wrench.shape:
+            self._filtered = wrench.clone()
+        else:
+            fresh = torch.isnan(self._filtered[:, 0])
+            self._filtered[fresh] = wrench[fresh]
+            self._filtered = self._filtered + alpha * (wrench - self._filtered)
+        return self._filtered.clone()

@@ -1,0 +1,5 @@
+"""UR5e ManiSkill tasks; importing registers their env ids."""
+
+from .base import UR5eTableEnv, UR5eTableSandboxEnv
+
+__all__ = ["UR5eTableEnv", "UR5eTableSandboxEnv"]

@@ -1,0 +1,123 @@
+"""The table scene every UR5e task shares: table, floor, lights, cameras, F/T observation.
+
+Frames: the table top is the plane z = 0, its centre the world origin; the
+UR5e base stands on the table at ``ROBOT_BASE_XYZ`` looking along +x.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Optional, Union
+
+import numpy as np
+import sapien
+import torch
+
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
+from mani_skill.utils.registration import register_env
+from mani_skill.utils.structs.pose import Pose
+
+from bvcf.agents.ur5e import FTSensorConfig, UR5e
+
+ROBOT_BASE_XYZ = (-0.55, 0.0, 0.0)
+TABLE_SIZE = (1.6, 1.2, 0.05)  # m, top at z = 0
+TABLE_HEIGHT = 0.75
+SCENE_CAMERA_UID = "scene_camera"
+SCENE_CAMERA_EYE = (0.3, 0.55, 0.55)
+SCENE_CAMERA_TARGET = (-0.35, 0.0, 0.12)
+SCENE_CAMERA_FOVY = np.deg2rad(58.0)
+
+
+class UR5eTableEnv(BaseEnv):
+    """Base of our tasks: a UR5e on a table with a wrist and a scene RGB-D camera.
+
+    Keyword args beyond ManiSkill's:
+        camera_width, camera_height: resolution of both cameras (default 128 x 128).
+        ft_sensor: :class:`FTSensorConfig` of the wrist force/torque sensor.
+
+    Extra observations: ``tcp_pose`` (7, position + wxyz quaternion, world
+    frame) and ``ft_wrench`` (6, flange frame, see :mod:`bvcf.agents.ur5e.ft_sensor`).
+    """
+
+    SUPPORTED_ROBOTS = ["ur5e"]
+    SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]
+    agent: UR5e
+
+    def __init__(self, *args, robot_uids: Union[str, type] = "ur5e", camera_width: int = 128,
+                 camera_height: int = 128, ft_sensor: Optional[FTSensorConfig] = None, **kwargs):
+        if robot_uids not in self.SUPPORTED_ROBOTS and robot_uids is not UR5e:
+            raise ValueError(f"unknown robot uid {robot_uids!r} for {type(self).__name__}; "
+                             f"valid: {', '.join(self.SUPPORTED_ROBOTS)}")
+        for name, value in (("camera_width", camera_width), ("camera_height", camera_height)):
+            if not isinstance(value, int) or not 8 <= value <= 4096:
+                raise ValueError(f"{name} must be an integer in [8, 4096], got {value!r}")
+        self.camera_width, self.camera_height = camera_width, camera_height
+        self.ft_sensor_config = ft_sensor or FTSensorConfig()
+        super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    # scene ------------------------------------------------------------------
+    @property
+    def _default_sensor_configs(self):
+        pose = sapien_utils.look_at(SCENE_CAMERA_EYE, SCENE_CAMERA_TARGET)
+        return [CameraConfig(SCENE_CAMERA_UID, pose, self.camera_width, self.camera_height,
+                             SCENE_CAMERA_FOVY, 0.01, 4.0)]
+
+    @property
+    def _default_human_render_camera_configs(self):
+        pose = sapien_utils.look_at([0.9, 0.9, 0.8], [-0.2, 0.0, 0.1])
+        return CameraConfig("render_camera", pose, 512, 512, 1.0, 0.01, 10.0)
+
+    def _load_agent(self, options: dict, initial_agent_poses=None, build_separate: bool = False):
+        UR5e.wrist_camera_width, UR5e.wrist_camera_height = self.camera_width, self.camera_height
+        super()._load_agent(options, sapien.Pose(p=list(ROBOT_BASE_XYZ)), build_separate)
+        self.agent.configure_ft_sensor(self.ft_sensor_config)
+
+    def _load_scene(self, options: dict):
+        self.table = self._build_static_box("table", TABLE_SIZE, (0, 0, -TABLE_SIZE[2] / 2), (0.62, 0.55, 0.46))
+        self.floor = self._build_static_box("floor", (6.0, 6.0, 0.02), (0, 0, -TABLE_HEIGHT - 0.01), (0.32, 0.33, 0.36))
+
+    def _build_static_box(self, name, size, center, rgb):
+        builder = self.scene.create_actor_builder()
+        half = [s / 2 for s in size]
+        builder.add_box_collision(half_size=half)
+        builder.add_box_visual(half_size=half, material=sapien.render.RenderMaterial(base_color=[*rgb, 1.0]))
+        builder.initial_pose = sapien.Pose(p=list(center))
+        return builder.build_static(name=name)
+
+    def _load_lighting(self, options: dict):
+        self.scene.set_ambient_light([0.35, 0.35, 0.35])
+        self.scene.add_directional_light([0.3, 0.5, -1.0], [0.9, 0.9, 0.9], shadow=self.enable_shadow)
+
+    # episode ------------------------------------------------------------------
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        qpos = torch.as_tensor(self.agent.keyframes["ready"].qpos, dtype=torch.float32, device=self.device)
+        self.agent.reset(qpos.expand(len(env_idx), -1))
+        self.agent.robot.set_pose(Pose.create_from_pq(torch.tensor(ROBOT_BASE_XYZ, device=self.device)))
+        self.agent.ft_sensor.reset(env_idx)
+
+    def _after_simulation_step(self):
+        self.agent.ft_sensor.accumulate()
+
+    def evaluate(self) -> dict[str, Any]:
+        return {}
+
+    def _get_obs_extra(self, info: dict):
+        return dict(tcp_pose=self.agent.tcp_pose.raw_pose, ft_wrench=self.agent.ft_sensor.read())
+
+    def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        return torch.zeros(self.num_envs, device=self.device)
+
+    def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        return self.compute_dense_reward(obs, action, info)
+
+
+@register_env("UR5eTable-v1", max_episode_steps=200)
+class UR5eTableSandboxEnv(UR5eTableEnv):
+    """**Task Description:** none; a UR5e on an empty table, for trying the robot,
+    its controllers and sensors, and as the scene of custom tasks.
+
+    **Randomizations:** none; the robot starts in its ``ready`` keyframe.
+
+    **Success Conditions:** none (no success signal, zero reward).
+    """
