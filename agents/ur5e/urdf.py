@@ -13,14 +13,17 @@ mass, not inertia tensors).
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import os
+import shutil
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import trimesh
 from scipy.spatial.transform import Rotation
 
 from . import constants as C
@@ -105,9 +108,27 @@ def _cylinder_inertia(mass: float, radius: float, length: float) -> tuple[float,
     return side, side, mass * radius**2 / 2
 
 
+MESH_SECTIONS = 16  # facets around a cylinder: cheap to rasterise in software, still round
+
+
+def _primitive_mesh(shape: Shape) -> trimesh.Trimesh:
+    if shape.kind == "cylinder":
+        mesh = trimesh.creation.cylinder(radius=shape.size[0], height=shape.size[1], sections=MESH_SECTIONS)
+    else:
+        mesh = trimesh.creation.box(extents=shape.size)
+    transform = np.eye(4)
+    transform[:3, :3] = Rotation.from_euler("xyz", shape.rpy).as_matrix()
+    transform[:3, 3] = shape.xyz
+    return mesh.apply_transform(transform)
+
+
 class _Builder:
+    """URDF writer. Visuals of one link and one colour are merged into one
+    low-poly mesh (one draw call each); collisions stay exact primitives."""
+
     def __init__(self, name: str):
         self.robot = ET.Element("robot", name=name)
+        self.meshes: dict[str, trimesh.Trimesh] = {}
 
     def link(self, name: str, mass: float, com, inertia_diag, shapes: list[Shape], collide: bool = True):
         link = ET.SubElement(self.robot, "link", name=name)
@@ -116,18 +137,22 @@ class _Builder:
         ET.SubElement(inertial, "mass", value=f"{mass:.10g}")
         ixx, iyy, izz = inertia_diag
         ET.SubElement(inertial, "inertia", ixx=f"{ixx:.6g}", iyy=f"{iyy:.6g}", izz=f"{izz:.6g}", ixy="0", ixz="0", iyz="0")
-        for tag in ("visual", "collision") if collide else ("visual",):
-            for shape in shapes:
-                element = ET.SubElement(link, tag)
-                ET.SubElement(element, "origin", xyz=_fmt(shape.xyz), rpy=_fmt(shape.rpy))
-                geometry = ET.SubElement(element, "geometry")
-                if shape.kind == "cylinder":
-                    ET.SubElement(geometry, "cylinder", radius=f"{shape.size[0]:.6g}", length=f"{shape.size[1]:.6g}")
-                else:
-                    ET.SubElement(geometry, "box", size=_fmt(shape.size))
-                if tag == "visual":
-                    material = ET.SubElement(element, "material", name=f"{name}_{len(link)}")
-                    ET.SubElement(material, "color", rgba=_fmt(shape.rgba))
+        for colour in dict.fromkeys(s.rgba for s in shapes):
+            mesh_name = f"{name}_{len(self.meshes)}.obj"
+            self.meshes[mesh_name] = trimesh.util.concatenate([_primitive_mesh(s) for s in shapes if s.rgba == colour])
+            visual = ET.SubElement(link, "visual")
+            ET.SubElement(visual, "origin", xyz="0 0 0", rpy="0 0 0")
+            ET.SubElement(ET.SubElement(visual, "geometry"), "mesh", filename=f"{MESH_FOLDER}/{mesh_name}")
+            material = ET.SubElement(visual, "material", name=f"{name}_{len(self.meshes)}")
+            ET.SubElement(material, "color", rgba=_fmt(colour))
+        for shape in shapes if collide else ():
+            element = ET.SubElement(link, "collision")
+            ET.SubElement(element, "origin", xyz=_fmt(shape.xyz), rpy=_fmt(shape.rpy))
+            geometry = ET.SubElement(element, "geometry")
+            if shape.kind == "cylinder":
+                ET.SubElement(geometry, "cylinder", radius=f"{shape.size[0]:.6g}", length=f"{shape.size[1]:.6g}")
+            else:
+                ET.SubElement(geometry, "box", size=_fmt(shape.size))
         return link
 
     def joint(self, name: str, kind: str, parent: str, child: str, xyz=(0, 0, 0), rpy=(0, 0, 0),
@@ -151,6 +176,10 @@ class _Builder:
 
 def build_urdf() -> str:
     """The URDF text of the UR5e with the gripper, TCP, wrist camera mount and flange F/T frame."""
+    return _build().tostring()
+
+
+def _build() -> _Builder:
     b = _Builder("ur5e")
     shapes = _arm_shapes()
     b.link(C.ARM_LINK_NAMES[0], C.BASE_MASS, (0, 0, 0.045), _cylinder_inertia(C.BASE_MASS, 0.075, 0.09), shapes[0])
@@ -171,7 +200,7 @@ def build_urdf() -> str:
         )
         previous_fixed = fixed
     _add_gripper(b, flange_origin=previous_fixed)
-    return b.tostring()
+    return b
 
 
 def _add_gripper(b: _Builder, flange_origin: np.ndarray) -> None:
@@ -207,15 +236,26 @@ def _add_gripper(b: _Builder, flange_origin: np.ndarray) -> None:
     b.joint("camera_joint", "fixed", C.FLANGE_LINK, C.CAMERA_LINK, xyz=CAMERA_MOUNT_XYZ, rpy=_camera_mount_rpy())
 
 
+MESH_FOLDER = "meshes"
+
+
+@functools.lru_cache(maxsize=None)
 def urdf_path() -> str:
-    """Path of the built URDF, written once per content into the user's cache folder."""
-    text = build_urdf()
-    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
-    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "bvcf"
-    path = cache / f"ur5e-{digest}.urdf"
+    """Path of the built URDF and its meshes, written once per content into the user's cache folder."""
+    builder = _build()
+    text = builder.tostring()
+    digest = hashlib.sha256(text.encode() + MESH_SECTIONS.to_bytes(2, "little")).hexdigest()[:16]
+    folder = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "bvcf" / f"ur5e-{digest}"
+    path = folder / "ur5e.urdf"
     if not path.exists():
-        cache.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(text)
-        os.replace(tmp, path)  # atomic: parallel envs may build at once
+        # Built in a temporary folder and renamed: parallel envs may build at once.
+        tmp = folder.with_name(f"{folder.name}.{os.getpid()}.tmp")
+        (tmp / MESH_FOLDER).mkdir(parents=True, exist_ok=True)
+        for name, mesh in builder.meshes.items():
+            mesh.export(tmp / MESH_FOLDER / name)
+        (tmp / "ur5e.urdf").write_text(text)
+        try:
+            os.rename(tmp, folder)
+        except OSError:  # another process won the race
+            shutil.rmtree(tmp, ignore_errors=True)
     return str(path)
