@@ -1,5 +1,6 @@
 """UR5e ManiSkill tasks; importing registers their env ids."""
 
 from .base import UR5eTableEnv, UR5eTableSandboxEnv
+from .grasp import UR5eGraspEnv
 
-__all__ = ["UR5eTableEnv", "UR5eTableSandboxEnv"]
+__all__ = ["UR5eTableEnv", "UR5eTableSandboxEnv", "UR5eGraspEnv"]

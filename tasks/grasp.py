@@ -1,0 +1,212 @@
+"""UR5eGrasp-v1: pick up one object of several shapes and sizes and hold it still in the air."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import sapien
+import torch
+import trimesh
+
+from mani_skill.utils.registration import register_env
+from mani_skill.utils.structs import Actor
+from mani_skill.utils.structs.pose import Pose
+
+from .base import UR5eTableEnv
+
+OBJECT_DENSITY = 600.0  # kg/m^3, light wood
+WORKSPACE_CENTER = (-0.1, 0.0)  # x, y of the region objects appear in
+WORKSPACE_HALF = (0.08, 0.12)
+
+
+@dataclass(frozen=True)
+class GraspObject:
+    """One graspable shape. ``half_height`` is the resting height of its centre;
+    ``grasp_width`` the width the jaws close across along the object's y axis."""
+
+    name: str
+    kind: str  # box | cylinder | sphere | mesh
+    size: tuple[float, ...]
+    half_height: float
+    grasp_width: float
+    rgb: tuple[float, float, float]
+
+
+def _hex_prism() -> trimesh.Trimesh:
+    return trimesh.creation.cylinder(radius=0.024, height=0.06, sections=6)
+
+
+def _lying_capsule() -> trimesh.Trimesh:
+    capsule = trimesh.creation.capsule(height=0.07, radius=0.018, count=[8, 8])
+    return capsule.apply_transform(trimesh.transformations.rotation_matrix(math.pi / 2, [0, 1, 0]))
+
+
+MESH_SHAPES = {"hex_prism": _hex_prism, "capsule": _lying_capsule}
+
+OBJECTS: tuple[GraspObject, ...] = (
+    GraspObject("cube_small", "box", (0.018, 0.018, 0.018), 0.018, 0.036, (0.85, 0.25, 0.2)),
+    GraspObject("cube_large", "box", (0.028, 0.028, 0.028), 0.028, 0.056, (0.2, 0.55, 0.85)),
+    GraspObject("bar", "box", (0.05, 0.016, 0.022), 0.022, 0.032, (0.95, 0.7, 0.15)),
+    GraspObject("cylinder", "cylinder", (0.022, 0.04), 0.04, 0.044, (0.3, 0.75, 0.35)),
+    GraspObject("sphere", "sphere", (0.024,), 0.024, 0.048, (0.75, 0.35, 0.8)),
+    GraspObject("hex_prism", "mesh", (), 0.03, 0.0416, (0.9, 0.5, 0.3)),
+    GraspObject("capsule", "mesh", (), 0.018, 0.036, (0.35, 0.8, 0.8)),
+)
+
+
+def _mesh_file(name: str) -> str:
+    mesh = MESH_SHAPES[name]()
+    data = mesh.export(file_type="obj")
+    digest = hashlib.sha256(data.encode() if isinstance(data, str) else data).hexdigest()[:12]
+    folder = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "bvcf" / "objects"
+    path = folder / f"{name}-{digest}.obj"
+    if not path.exists():
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(data if isinstance(data, str) else data.decode())
+        os.replace(tmp, path)
+    return str(path)
+
+
+def build_grasp_object(scene, spec: GraspObject, name: str, scene_idxs=None) -> Actor:
+    builder = scene.create_actor_builder()
+    material = sapien.render.RenderMaterial(base_color=[*spec.rgb, 1.0])
+    if spec.kind == "box":
+        builder.add_box_collision(half_size=spec.size, density=OBJECT_DENSITY)
+        builder.add_box_visual(half_size=spec.size, material=material)
+    elif spec.kind == "cylinder":
+        upright = sapien.Pose(q=[math.cos(math.pi / 4), 0, -math.sin(math.pi / 4), 0])  # SAPIEN cylinders lie along x
+        builder.add_cylinder_collision(pose=upright, radius=spec.size[0], half_length=spec.size[1], density=OBJECT_DENSITY)
+        builder.add_cylinder_visual(pose=upright, radius=spec.size[0], half_length=spec.size[1], material=material)
+    elif spec.kind == "sphere":
+        builder.add_sphere_collision(radius=spec.size[0], density=OBJECT_DENSITY)
+        builder.add_sphere_visual(radius=spec.size[0], material=material)
+    else:
+        path = _mesh_file(spec.name)
+        builder.add_convex_collision_from_file(path, density=OBJECT_DENSITY)
+        builder.add_visual_from_file(path, material=material)
+    builder.initial_pose = sapien.Pose(p=[0, 0, spec.half_height])
+    if scene_idxs is not None:
+        builder.set_scene_idxs(scene_idxs)
+    return builder.build(name=name)
+
+
+LIFT_HEIGHT = 0.05  # m above the resting height
+HOLD_TIME = 0.5  # s the lifted object must stay still
+STILL_LINEAR_SPEED = 0.02  # m/s
+STILL_ANGULAR_SPEED = 0.5  # rad/s
+
+
+@register_env("UR5eGrasp-v1", max_episode_steps=120)
+class UR5eGraspEnv(UR5eTableEnv):
+    """**Task Description:** grasp the object on the table with the UR5e's
+    parallel gripper, lift it and hold it still.
+
+    **Randomizations:**
+    - the object's shape: one of ``OBJECTS`` (boxes of three sizes, an upright
+      cylinder, a sphere, a hexagonal prism and a lying capsule made with
+      trimesh), drawn per environment at each reconfiguration (every episode
+      when ``num_envs == 1``, as ManiSkill's PickSingleYCB-v1 does);
+    - its position: uniform in ``WORKSPACE_CENTER +- WORKSPACE_HALF`` (x, y);
+    - its yaw: uniform in [-pi, pi).
+
+    **Success Conditions:** the object is at least ``LIFT_HEIGHT`` (5 cm)
+    above its resting height, grasped by both pads, and still (linear speed
+    < 2 cm/s, angular speed < 0.5 rad/s, both from its pose change over each
+    control step) for ``HOLD_TIME`` (0.5 s) in a row.
+
+    **Metrics in info:** ``success``; ``lifted``; ``is_grasped``;
+    ``completion_time`` (s from reset to the first success, ``nan`` before);
+    ``peak_contact_force`` (N, the largest net contact force on a finger so far).
+    """
+
+    def __init__(self, *args, reconfiguration_freq=None, num_envs: int = 1, **kwargs):
+        if reconfiguration_freq is None:
+            reconfiguration_freq = 1 if num_envs == 1 else 0
+        super().__init__(*args, reconfiguration_freq=reconfiguration_freq, num_envs=num_envs, **kwargs)
+
+    def _load_scene(self, options: dict):
+        super()._load_scene(options)
+        choice = self._batched_episode_rng.choice(len(OBJECTS), replace=True)
+        self.object_specs = [OBJECTS[int(i)] for i in np.atleast_1d(choice)]
+        parts = []
+        for i, spec in enumerate(self.object_specs):
+            parts.append(build_grasp_object(self.scene, spec, f"{spec.name}-{i}", scene_idxs=[i]))
+            self.remove_from_state_dict_registry(parts[-1])
+        self.obj = Actor.merge(parts, name="grasp_object")
+        self.add_to_state_dict_registry(self.obj)
+        self.object_half_heights = torch.tensor([s.half_height for s in self.object_specs], device=self.device)
+        self.object_grasp_widths = torch.tensor([s.grasp_width for s in self.object_specs], device=self.device)
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        super()._initialize_episode(env_idx, options)
+        with torch.device(self.device):
+            b = len(env_idx)
+            rng = self._batched_episode_rng[env_idx]
+            xy = torch.as_tensor(rng.uniform(-1.0, 1.0, size=(2,)), dtype=torch.float32).reshape(b, 2)
+            xy = xy * torch.tensor(WORKSPACE_HALF) + torch.tensor(WORKSPACE_CENTER)
+            yaw = torch.as_tensor(rng.uniform(-math.pi, math.pi), dtype=torch.float32).reshape(b)
+            xyz = torch.cat([xy, self.object_half_heights[env_idx, None]], dim=1)
+            q = torch.stack([torch.cos(yaw / 2), torch.zeros(b), torch.zeros(b), torch.sin(yaw / 2)], dim=1)
+            self.obj.set_pose(Pose.create_from_pq(p=xyz, q=q))
+            if not hasattr(self, "_still_steps"):
+                self._still_steps = torch.zeros(self.num_envs, dtype=torch.int32)
+                self._peak_force = torch.zeros(self.num_envs)
+                self._completion_time = torch.full((self.num_envs,), float("nan"))
+                self._last_obj_p = torch.zeros(self.num_envs, 3)
+                self._last_obj_q = torch.zeros(self.num_envs, 4)
+            self._last_obj_p[env_idx] = xyz
+            self._last_obj_q[env_idx] = q
+            self._still_steps[env_idx] = 0
+            self._peak_force[env_idx] = 0.0
+            self._completion_time[env_idx] = float("nan")
+
+    @property
+    def hold_steps(self) -> int:
+        return int(math.ceil(HOLD_TIME * self.control_freq))
+
+    def evaluate(self) -> dict[str, Any]:
+        lifted = self.obj.pose.p[:, 2] >= self.object_half_heights + LIFT_HEIGHT
+        grasped = self.agent.is_grasping(self.obj)
+        # Speeds from the pose change over the control step: PhysX's reported
+        # velocity of a body squeezed between the pads carries solver bias.
+        pose = self.obj.pose
+        linear = torch.linalg.norm(pose.p - self._last_obj_p, dim=1) / self.control_timestep
+        turn = 2 * torch.acos(torch.abs((pose.q * self._last_obj_q).sum(1)).clamp(max=1.0))
+        angular = turn / self.control_timestep
+        self._last_obj_p, self._last_obj_q = pose.p.clone(), pose.q.clone()
+        still = (linear < STILL_LINEAR_SPEED) & (angular < STILL_ANGULAR_SPEED)
+        holding = lifted & grasped & still
+        self._still_steps = torch.where(holding, self._still_steps + 1, torch.zeros_like(self._still_steps))
+        success = self._still_steps >= self.hold_steps
+        finger_force = torch.stack([torch.linalg.norm(f.get_net_contact_forces(), dim=1) for f in self.agent.fingers], 1)
+        self._peak_force = torch.maximum(self._peak_force, finger_force.max(1).values)
+        elapsed = self.elapsed_steps.float() * self.control_timestep
+        self._completion_time = torch.where(success & torch.isnan(self._completion_time), elapsed, self._completion_time)
+        return dict(success=success, lifted=lifted, is_grasped=grasped, completion_time=self._completion_time.clone(),
+                    peak_contact_force=self._peak_force.clone())
+
+    def _get_obs_extra(self, info: dict):
+        obs = super()._get_obs_extra(info)
+        if "state" in self.obs_mode:
+            obs.update(obj_pose=self.obj.pose.raw_pose, tcp_to_obj_pos=self.obj.pose.p - self.agent.tcp_pose.p)
+        return obs
+
+    def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        distance = torch.linalg.norm(self.obj.pose.p - self.agent.tcp_pose.p, dim=1)
+        reward = 1 - torch.tanh(5 * distance)
+        reward = reward + info["is_grasped"].float()
+        height = (self.obj.pose.p[:, 2] - self.object_half_heights).clamp(0, LIFT_HEIGHT) / LIFT_HEIGHT
+        reward = reward + info["is_grasped"].float() * height
+        reward = reward + info["lifted"].float() * info["is_grasped"].float() * (self._still_steps.float() / self.hold_steps)
+        reward[info["success"]] = 5.0
+        return reward
+
+    def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        return self.compute_dense_reward(obs, action, info) / 5.0
