@@ -20,6 +20,8 @@ from mani_skill.utils.structs.pose import Pose
 
 from bvcf.agents.ur5e import FTSensorConfig, UR5e
 
+from .disturbances import FIELD_NAMES, ActionDelay, DisturbanceConfig, perturb_depth, perturb_rgb, resolve_disturbance
+
 ROBOT_BASE_XYZ = (-0.55, 0.0, 0.0)
 TABLE_SIZE = (1.6, 1.2, 0.05)  # m, top at z = 0
 TABLE_HEIGHT = 0.75
@@ -34,7 +36,11 @@ class UR5eTableEnv(BaseEnv):
 
     Keyword args beyond ManiSkill's:
         camera_width, camera_height: resolution of both cameras (default 128 x 128).
-        ft_sensor: :class:`FTSensorConfig` of the wrist force/torque sensor.
+        disturbance: a preset of :mod:`bvcf.tasks.disturbances` (``none``,
+            ``moderate``, ``strong``) or a :class:`DisturbanceConfig`; any of its
+            fields may be passed too and overrides the preset.
+        ft_sensor: :class:`FTSensorConfig` of the wrist force/torque sensor;
+            by default its noise comes from the disturbance config.
 
     Extra observations: ``tcp_pose`` (7, position + wxyz quaternion, world
     frame) and ``ft_wrench`` (6, flange frame, see :mod:`bvcf.agents.ur5e.ft_sensor`).
@@ -44,8 +50,11 @@ class UR5eTableEnv(BaseEnv):
     SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]
     agent: UR5e
 
+    default_disturbance = "none"
+
     def __init__(self, *args, robot_uids: Union[str, type] = "ur5e", camera_width: int = 128,
-                 camera_height: int = 128, ft_sensor: Optional[FTSensorConfig] = None, **kwargs):
+                 camera_height: int = 128, disturbance: Union[str, DisturbanceConfig, None] = None,
+                 ft_sensor: Optional[FTSensorConfig] = None, **kwargs):
         if robot_uids not in self.SUPPORTED_ROBOTS and robot_uids is not UR5e:
             raise ValueError(f"unknown robot uid {robot_uids!r} for {type(self).__name__}; "
                              f"valid: {', '.join(self.SUPPORTED_ROBOTS)}")
@@ -53,7 +62,12 @@ class UR5eTableEnv(BaseEnv):
             if not isinstance(value, int) or not 8 <= value <= 4096:
                 raise ValueError(f"{name} must be an integer in [8, 4096], got {value!r}")
         self.camera_width, self.camera_height = camera_width, camera_height
-        self.ft_sensor_config = ft_sensor or FTSensorConfig()
+        overrides = {k: kwargs.pop(k) for k in list(kwargs) if k in FIELD_NAMES}
+        self.disturbance = resolve_disturbance(disturbance or self.default_disturbance, **overrides)
+        self.ft_sensor_config = ft_sensor or FTSensorConfig(force_noise_std=self.disturbance.ft_force_noise_std,
+                                                            torque_noise_std=self.disturbance.ft_torque_noise_std)
+        self.action_delay = ActionDelay(self.disturbance.action_delay_steps)
+        self.disturbance_generator = torch.Generator()
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
     # scene ------------------------------------------------------------------
@@ -95,6 +109,32 @@ class UR5eTableEnv(BaseEnv):
         self.agent.reset(qpos.expand(len(env_idx), -1))
         self.agent.robot.set_pose(Pose.create_from_pq(torch.tensor(ROBOT_BASE_XYZ, device=self.device)))
         self.agent.ft_sensor.reset(env_idx)
+        self.disturbance_generator.manual_seed(int(self._episode_seed[int(env_idx[0])]) if self._episode_seed is not None else 0)
+        self.action_delay.reset(env_idx, self.hold_action())
+
+    def hold_action(self) -> torch.Tensor:
+        """(N, A) action that keeps the arm where it is with the gripper open."""
+        hold = torch.zeros(self.num_envs, self.agent.action_space.shape[-1], device=self.device)
+        if self.agent.control_mode == "pd_joint_pos":
+            hold[:, :6] = self.agent.robot.get_qpos()[:, :6]
+        hold[:, -1] = 1.0
+        return hold
+
+    def _step_action(self, action):
+        if isinstance(action, (torch.Tensor, np.ndarray)) and self.action_delay.steps > 0:
+            action = torch.as_tensor(action, dtype=torch.float32, device=self.device).reshape(self.num_envs, -1)
+            action = self.action_delay(action, self.hold_action())
+        return super()._step_action(action)
+
+    def _get_obs_sensor_data(self, apply_texture_transforms: bool = True) -> dict:
+        data = super()._get_obs_sensor_data(apply_texture_transforms)
+        d, gen = self.disturbance, self.disturbance_generator
+        for camera in data.values():
+            if "rgb" in camera:
+                camera["rgb"] = perturb_rgb(camera["rgb"], d.rgb_noise_std, gen)
+            if "depth" in camera:
+                camera["depth"] = perturb_depth(camera["depth"], d.depth_noise_coeff, d.depth_dropout_prob, gen)
+        return data
 
     def _after_simulation_step(self):
         self.agent.ft_sensor.accumulate()
