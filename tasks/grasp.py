@@ -6,7 +6,6 @@ import hashlib
 import math
 import os
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -17,6 +16,8 @@ import trimesh
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs import Actor
 from mani_skill.utils.structs.pose import Pose
+
+from bvcf.agents.ur5e.urdf import cache_folder
 
 from .base import UR5eTableEnv
 
@@ -64,7 +65,7 @@ def _mesh_file(name: str) -> str:
     mesh = MESH_SHAPES[name]()
     data = mesh.export(file_type="obj")
     digest = hashlib.sha256(data.encode() if isinstance(data, str) else data).hexdigest()[:12]
-    folder = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "bvcf" / "objects"
+    folder = cache_folder() / "objects"
     path = folder / f"{name}-{digest}.obj"
     if not path.exists():
         folder.mkdir(parents=True, exist_ok=True)

@@ -239,13 +239,18 @@ def _add_gripper(b: _Builder, flange_origin: np.ndarray) -> None:
 MESH_FOLDER = "meshes"
 
 
+def cache_folder() -> Path:
+    """Where built assets (URDF, meshes) are written: ``$XDG_CACHE_HOME/bvcf``."""
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "bvcf"
+
+
 @functools.lru_cache(maxsize=None)
 def urdf_path() -> str:
     """Path of the built URDF and its meshes, written once per content into the user's cache folder."""
     builder = _build()
     text = builder.tostring()
     digest = hashlib.sha256(text.encode() + MESH_SECTIONS.to_bytes(2, "little")).hexdigest()[:16]
-    folder = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "bvcf" / f"ur5e-{digest}"
+    folder = cache_folder() / f"ur5e-{digest}"
     path = folder / "ur5e.urdf"
     if not path.exists():
         # Built in a temporary folder and renamed: parallel envs may build at once.
