@@ -83,8 +83,9 @@ class UR5eTableEnv(BaseEnv):
         return CameraConfig("render_camera", pose, 512, 512, 1.0, 0.01, 10.0)
 
     def _load_agent(self, options: dict, initial_agent_poses=None, build_separate: bool = False):
-        UR5e.wrist_camera_width, UR5e.wrist_camera_height = self.camera_width, self.camera_height
         super()._load_agent(options, sapien.Pose(p=list(ROBOT_BASE_XYZ)), build_separate)
+        # read by the agent's sensor configs, which ManiSkill parses after loading the agent
+        self.agent.wrist_camera_width, self.agent.wrist_camera_height = self.camera_width, self.camera_height
         self.agent.configure_ft_sensor(self.ft_sensor_config)
 
     def _load_scene(self, options: dict):

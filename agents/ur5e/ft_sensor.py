@@ -108,6 +108,7 @@ class WristFTSensor:
         self.flange = robot.links_map[flange_link]
         self.device = robot.device
         self._tool_links = _subtree(robot, self.flange)
+        self._flange_index = int(torch.as_tensor(self.flange.index).flatten()[0])
         joint_in_child = self.flange.joint._objs[0].get_pose_in_child()
         self._joint_q = torch.tensor(joint_in_child.q, dtype=torch.float32, device=self.device)
         self._joint_p = torch.tensor(joint_in_child.p, dtype=torch.float32, device=self.device)
@@ -128,9 +129,6 @@ class WristFTSensor:
         """Total mass (kg) of the links beyond the flange, including the flange link."""
         return float(sum(float(link.mass.flatten()[0]) for link in self._tool_links))
 
-    def _flange_index(self) -> int:
-        return int(torch.as_tensor(self.flange.index).flatten()[0])
-
     def tool_gravity_wrench(self) -> torch.Tensor:
         """(N, 6) static wrench the tool-side links' own weight puts on the flange, in the flange frame."""
         pose = self.flange.pose
@@ -146,7 +144,7 @@ class WristFTSensor:
 
     def ideal_wrench(self) -> torch.Tensor:
         """(N, 6) noise-free wrench on the flange in the flange frame, gravity-compensated if configured."""
-        incoming = self.robot.get_link_incoming_joint_forces()[:, self._flange_index()].to(self.device).float()
+        incoming = self.robot.get_link_incoming_joint_forces()[:, self._flange_index].to(self.device).float()
         # PhysX gives the spatial force the parent (the wrist) exerts on the
         # flange link, in the joint's child frame; turn it into the flange
         # link's frame. The tool exerts the opposite on the sensor.
