@@ -20,7 +20,7 @@ from mani_skill.utils.structs.pose import Pose
 
 from bvcf.agents.ur5e import FTSensorConfig, UR5e
 
-from .disturbances import FIELD_NAMES, ActionDelay, DisturbanceConfig, perturb_depth, perturb_rgb, resolve_disturbance
+from .disturbances import FIELD_NAMES, ActionDelay, DisturbanceConfig, DisturbanceDriver, resolve_disturbance
 
 ROBOT_BASE_XYZ = (-0.55, 0.0, 0.0)
 TABLE_SIZE = (1.6, 1.2, 0.05)  # m, top at z = 0
@@ -51,6 +51,10 @@ class UR5eTableEnv(BaseEnv):
     agent: UR5e
 
     default_disturbance = "none"
+    occlusion_line_of_sight = (SCENE_CAMERA_EYE, (-0.1, 0.0, 0.03))
+    """(eye, target) the occluder crosses: the scene camera's view of the workspace centre"""
+    disturbed_object = None
+    """the Actor that object pushes act on; tasks with an object set it"""
 
     def __init__(self, *args, robot_uids: Union[str, type] = "ur5e", camera_width: int = 128,
                  camera_height: int = 128, disturbance: Union[str, DisturbanceConfig, None] = None,
@@ -67,7 +71,7 @@ class UR5eTableEnv(BaseEnv):
         self.ft_sensor_config = ft_sensor or FTSensorConfig(force_noise_std=self.disturbance.ft_force_noise_std,
                                                             torque_noise_std=self.disturbance.ft_torque_noise_std)
         self.action_delay = ActionDelay(self.disturbance.action_delay_steps)
-        self.disturbance_generator = torch.Generator()
+        self.disturbances = DisturbanceDriver(self.disturbance, kwargs.get("num_envs", 1))
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
     # scene ------------------------------------------------------------------
@@ -91,6 +95,7 @@ class UR5eTableEnv(BaseEnv):
     def _load_scene(self, options: dict):
         self.table = self._build_static_box("table", TABLE_SIZE, (0, 0, -TABLE_SIZE[2] / 2), (0.62, 0.55, 0.46))
         self.floor = self._build_static_box("floor", (6.0, 6.0, 0.02), (0, 0, -TABLE_HEIGHT - 0.01), (0.32, 0.33, 0.36))
+        self.disturbances.build_occluder(self.scene)
 
     def _build_static_box(self, name, size, center, rgb):
         builder = self.scene.create_actor_builder()
@@ -103,6 +108,11 @@ class UR5eTableEnv(BaseEnv):
     def _load_lighting(self, options: dict):
         self.scene.set_ambient_light([0.35, 0.35, 0.35])
         self.scene.add_directional_light([0.3, 0.5, -1.0], [0.9, 0.9, 0.9], shadow=self.enable_shadow)
+        self.disturbances.attach_lights(self.scene)
+
+    def _after_reconfigure(self, options: dict):
+        super()._after_reconfigure(options)
+        self.disturbances.capture_cameras(self.scene.sensors)
 
     # episode ------------------------------------------------------------------
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
@@ -110,7 +120,7 @@ class UR5eTableEnv(BaseEnv):
         self.agent.reset(qpos.expand(len(env_idx), -1))
         self.agent.robot.set_pose(Pose.create_from_pq(torch.tensor(ROBOT_BASE_XYZ, device=self.device)))
         self.agent.ft_sensor.reset(env_idx)
-        self.disturbance_generator.manual_seed(int(self._episode_seed[int(env_idx[0])]) if self._episode_seed is not None else 0)
+        self.disturbances.reset(self, env_idx)
         self.action_delay.reset(env_idx, self.hold_action())
 
     def hold_action(self) -> torch.Tensor:
@@ -128,14 +138,16 @@ class UR5eTableEnv(BaseEnv):
         return super()._step_action(action)
 
     def _get_obs_sensor_data(self, apply_texture_transforms: bool = True) -> dict:
-        data = super()._get_obs_sensor_data(apply_texture_transforms)
-        d, gen = self.disturbance, self.disturbance_generator
-        for camera in data.values():
-            if "rgb" in camera:
-                camera["rgb"] = perturb_rgb(camera["rgb"], d.rgb_noise_std, gen)
-            if "depth" in camera:
-                camera["depth"] = perturb_depth(camera["depth"], d.depth_noise_coeff, d.depth_dropout_prob, gen)
-        return data
+        return self.disturbances.perturb_images(super()._get_obs_sensor_data(apply_texture_transforms))
+
+    def get_sensor_params(self) -> dict:
+        return self.disturbances.nominal_sensor_params(super().get_sensor_params())
+
+    def _before_control_step(self):
+        self.disturbances.before_control_step(self)
+
+    def _before_simulation_step(self):
+        self.disturbances.before_simulation_step(self)
 
     def _after_simulation_step(self):
         self.agent.ft_sensor.accumulate()

@@ -142,6 +142,7 @@ class UR5eGraspEnv(UR5eTableEnv):
             self.remove_from_state_dict_registry(parts[-1])
         self.obj = Actor.merge(parts, name="grasp_object")
         self.add_to_state_dict_registry(self.obj)
+        self.disturbed_object = self.obj
         self.object_half_heights = torch.tensor([s.half_height for s in self.object_specs], device=self.device)
         self.object_grasp_widths = torch.tensor([s.grasp_width for s in self.object_specs], device=self.device)
 

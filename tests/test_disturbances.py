@@ -67,3 +67,67 @@ def test_action_delay_shifts_the_executed_action():
     assert heights["prompt"][0] > 0.015
     assert abs(heights["delayed"][0]) < 1e-3 and abs(heights["delayed"][1]) < 1e-3
     assert heights["delayed"][2] == pytest.approx(heights["prompt"][0], abs=2e-3)
+
+
+def _table(**knobs):
+    return gym.make("UR5eTable-v1", obs_mode="rgbd", camera_width=48, camera_height=48, **knobs)
+
+
+def _scene(obs, key="rgb"):
+    return obs["sensor_data"]["scene_camera"][key].float()
+
+
+def test_lighting_changes_between_and_within_episodes():
+    lit, clean = _table(light_intensity_range=0.9, light_change_period_s=1.0), _table()
+    brightness = {"lit": [], "clean": []}
+    for name, env in (("lit", lit), ("clean", clean)):
+        for seed in range(4):
+            obs, _ = env.reset(seed=seed)
+            brightness[name].append(float(_scene(obs).mean()))
+    assert torch.tensor(brightness["clean"]).std() < 0.5
+    assert torch.tensor(brightness["lit"]).std() > 5.0
+    lit.reset(seed=0)
+    within = [float(_scene(lit.step(lit.unwrapped.hold_action())[0]).mean()) for _ in range(10)]
+    assert max(within) - min(within) > 5.0
+    lit.close(), clean.close()
+
+
+def test_occluder_hides_part_of_the_scene_camera_view():
+    occluded, clean = _table(occlusion_prob=1.0, occluder_size=0.1), _table()
+    hidden = []
+    for name, env in (("occluded", occluded), ("clean", clean)):
+        env.reset(seed=3)
+        depths = [_scene(env.step(env.unwrapped.hold_action())[0], "depth") for _ in range(30)]
+        hidden.append(depths)
+    changed = [float(((a - b).abs() > 50).float().mean()) for a, b in zip(*hidden)]
+    assert max(changed) > 0.02  # the occluder sits in front of the table for part of the sweep
+    assert min(changed) < max(changed)  # and it moves
+    occluded.close(), clean.close()
+
+
+def test_camera_jitter_moves_the_camera_but_reports_the_calibrated_pose():
+    jittered, clean = _table(camera_position_jitter_mm=10.0, camera_rotation_jitter_deg=2.0), _table()
+    a, _ = jittered.reset(seed=2)
+    b, _ = clean.reset(seed=2)
+    for uid in ("scene_camera", "wrist_camera"):
+        for key in ("extrinsic_cv", "cam2world_gl", "intrinsic_cv"):
+            torch.testing.assert_close(a["sensor_param"][uid][key], b["sensor_param"][uid][key], atol=1e-4, rtol=0)
+        assert float((a["sensor_data"][uid]["depth"].float() - b["sensor_data"][uid]["depth"].float()).abs().mean()) > 1.0
+    jittered.close(), clean.close()
+
+
+def test_pushes_change_object_velocity_and_arm_position():
+    def run(**knobs):
+        env = gym.make("UR5eGrasp-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose", **knobs)
+        env.reset(seed=4)
+        env.step(env.unwrapped.hold_action())
+        u = env.unwrapped
+        result = float(u.obj.get_linear_velocity()[0, :2].norm()), u.agent.tcp_pose.p[0].clone()
+        env.close()
+        return result
+
+    calm_speed, calm_tcp = run()
+    kicked_speed, _ = run(push_rate_hz=1000.0, push_object_speed=0.3)
+    _, pushed_tcp = run(push_rate_hz=1000.0, push_force_n=300.0)
+    assert calm_speed < 0.01 and kicked_speed > 0.05
+    assert float((pushed_tcp - calm_tcp)[:2].norm()) > 5e-4

@@ -92,3 +92,11 @@ def test_every_package_folder_is_installed():
             rel = init.parent.relative_to(ROOT / src).parts
             found.add(".".join([dist, *rel]))
     assert found <= listed, f"package folders missing from pyproject.toml: {sorted(found - listed)}"
+
+
+def test_position_jacobian_matches_autograd():
+    from bvcf.agents.ur5e.kinematics import forward_kinematics, position_jacobian
+
+    qpos = torch.randn(5, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    autograd = torch.func.vmap(torch.func.jacrev(lambda q: forward_kinematics(q)[:3, 3]))(qpos)
+    torch.testing.assert_close(position_jacobian(qpos), autograd)

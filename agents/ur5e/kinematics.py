@@ -31,3 +31,16 @@ def forward_kinematics(qpos: torch.Tensor) -> torch.Tensor:
     for i, row in enumerate(DH):
         pose = pose @ dh_transform(qpos[..., i], row.d, row.a, row.alpha)
     return pose
+
+
+def position_jacobian(qpos: torch.Tensor) -> torch.Tensor:
+    """Geometric Jacobian of the flange position in the base frame, (..., 3, 6):
+    column i is z_{i-1} x (p_flange - p_{i-1}) for the DH frames of the revolute joints."""
+    qpos = torch.as_tensor(qpos, dtype=torch.float64)
+    pose = torch.eye(4, dtype=qpos.dtype).expand(*qpos.shape[:-1], 4, 4)
+    frames = []
+    for i, row in enumerate(DH):
+        frames.append(pose)
+        pose = pose @ dh_transform(qpos[..., i], row.d, row.a, row.alpha)
+    tip = pose[..., :3, 3]
+    return torch.stack([torch.linalg.cross(f[..., :3, 2], tip - f[..., :3, 3]) for f in frames], dim=-1)
