@@ -2,5 +2,6 @@
 
 from .base import UR5eTableEnv, UR5eTableSandboxEnv
 from .grasp import UR5eGraspEnv
+from .peg_insertion import UR5ePegInsertionEnv
 
-__all__ = ["UR5eTableEnv", "UR5eTableSandboxEnv", "UR5eGraspEnv"]
+__all__ = ["UR5eTableEnv", "UR5eTableSandboxEnv", "UR5eGraspEnv", "UR5ePegInsertionEnv"]

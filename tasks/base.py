@@ -44,7 +44,27 @@ class UR5eTableEnv(BaseEnv):
 
     Extra observations: ``tcp_pose`` (7, position + wxyz quaternion, world
     frame) and ``ft_wrench`` (6, flange frame, see :mod:`bvcf.agents.ur5e.ft_sensor`).
+
+    Metrics every task reports in ``info`` (tasks add their own):
+
+    - ``success`` (bool).
+    - ``completion_time``: s from reset to the first step with success, ``nan`` before.
+    - ``trajectory_error``: mm, the mean over the control steps so far of the
+      distance from the TCP position to the episode's *reference path*: the
+      polyline through the task's waypoints computed at reset from the seed's
+      initial state (start TCP position, then each waypoint a scripted expert
+      heads for; each task lists its waypoints). It measures how directly a
+      policy moves, not whether it succeeds.
+    - ``peak_contact_force``: N, the largest task contact force so far (each
+      task says which contact).
+
+    The robustness score the evaluation reports is defined over these: for a
+    policy and a set of seeds, ``robustness = success rate under the strong
+    preset / success rate under none`` (see :mod:`bvcf.tasks.disturbances`).
     """
+
+    reference_waypoints = 1
+    """number of points of the reference path after the start point"""
 
     SUPPORTED_ROBOTS = ["ur5e"]
     SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]
@@ -113,6 +133,14 @@ class UR5eTableEnv(BaseEnv):
     def _after_reconfigure(self, options: dict):
         super()._after_reconfigure(options)
         self.disturbances.capture_cameras(self.scene.sensors)
+        with torch.device(self.device):
+            n = self.num_envs
+            self.reference_path = torch.zeros(n, self.reference_waypoints + 1, 3)
+            self._path_error_sum = torch.zeros(n)
+            self._path_steps = torch.zeros(n)
+            self._peak_force = torch.zeros(n)
+            self._completion_time = torch.full((n,), float("nan"))
+            self._evaluated_step = torch.full((n,), -1, dtype=torch.int32)
 
     # episode ------------------------------------------------------------------
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
@@ -122,13 +150,22 @@ class UR5eTableEnv(BaseEnv):
         self.agent.ft_sensor.reset(env_idx)
         self.disturbances.reset(self, env_idx)
         self.action_delay.reset(env_idx, self.hold_action())
+        self.reference_path[env_idx] = self.agent.tcp_pose.p[env_idx, None, :]
+        self._path_error_sum[env_idx] = 0
+        self._path_steps[env_idx] = 0
+        self._peak_force[env_idx] = 0
+        self._completion_time[env_idx] = float("nan")
+        self._evaluated_step[env_idx] = -1
+
+    hold_gripper = 1.0
+    """gripper command of ``hold_action``: +1 open, -1 closed"""
 
     def hold_action(self) -> torch.Tensor:
-        """(N, A) action that keeps the arm where it is with the gripper open."""
+        """(N, A) action that keeps the arm where it is and the gripper as the task starts it."""
         hold = torch.zeros(self.num_envs, self.agent.action_space.shape[-1], device=self.device)
         if self.agent.control_mode == "pd_joint_pos":
             hold[:, :6] = self.agent.robot.get_qpos()[:, :6]
-        hold[:, -1] = 1.0
+        hold[:, -1] = self.hold_gripper
         return hold
 
     def _step_action(self, action):
@@ -153,7 +190,35 @@ class UR5eTableEnv(BaseEnv):
         self.agent.ft_sensor.accumulate()
 
     def evaluate(self) -> dict[str, Any]:
+        # ManiSkill and wrappers may evaluate a state more than once; only the
+        # first evaluation after a control step updates the running metrics.
+        steps = torch.as_tensor(self._elapsed_steps, device=self.device).to(torch.int32)
+        fresh = steps != self._evaluated_step
+        self._evaluated_step = torch.where(fresh, steps, self._evaluated_step)
+        info = self._evaluate_task(fresh)
+        success = info.get("success", torch.zeros(self.num_envs, dtype=torch.bool, device=self.device))
+        error = distance_to_polyline(self.agent.tcp_pose.p, self.reference_path)
+        self._path_error_sum += torch.where(fresh, error, torch.zeros_like(error))
+        self._path_steps += fresh.float()
+        self._peak_force = torch.maximum(self._peak_force, self._task_contact_force())
+        elapsed = steps.float() * self.control_timestep
+        self._completion_time = torch.where(success & torch.isnan(self._completion_time), elapsed, self._completion_time)
+        info.update(success=success, completion_time=self._completion_time.clone(),
+                    trajectory_error=1000.0 * self._path_error_sum / self._path_steps.clamp(min=1),
+                    peak_contact_force=self._peak_force.clone())
+        return info
+
+    def _evaluate_task(self, fresh: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The task's own info; ``fresh`` marks the envs whose state is new since the last call."""
         return {}
+
+    def _task_contact_force(self) -> torch.Tensor:
+        """(N,) the contact force whose peak the task reports, N."""
+        return torch.zeros(self.num_envs, device=self.device)
+
+    def finger_contact_force(self) -> torch.Tensor:
+        """(N,) the larger net contact force on the two fingers."""
+        return torch.stack([torch.linalg.norm(f.get_net_contact_forces(), dim=1) for f in self.agent.fingers], 1).max(1).values
 
     def _get_obs_extra(self, info: dict):
         return dict(tcp_pose=self.agent.tcp_pose.raw_pose, ft_wrench=self.agent.ft_sensor.read())
@@ -163,6 +228,16 @@ class UR5eTableEnv(BaseEnv):
 
     def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return self.compute_dense_reward(obs, action, info)
+
+
+def distance_to_polyline(points: torch.Tensor, path: torch.Tensor) -> torch.Tensor:
+    """(N,) distance of points (N, 3) to the polylines path (N, K, 3)."""
+    start, end = path[:, :-1], path[:, 1:]
+    segment = end - start
+    length2 = (segment**2).sum(-1).clamp(min=1e-12)
+    t = (((points[:, None] - start) * segment).sum(-1) / length2).clamp(0, 1)
+    nearest = start + t[..., None] * segment
+    return torch.linalg.norm(points[:, None] - nearest, dim=-1).min(1).values
 
 
 @register_env("UR5eTable-v1", max_episode_steps=200)

@@ -22,6 +22,7 @@ from bvcf.agents.ur5e.urdf import cache_folder
 from .base import UR5eTableEnv
 
 OBJECT_DENSITY = 600.0  # kg/m^3, light wood
+OBJECT_ANGULAR_DAMPING = 2.0  # 1/s
 WORKSPACE_CENTER = (-0.1, 0.0)  # x, y of the region objects appear in
 WORKSPACE_HALF = (0.08, 0.12)
 
@@ -95,10 +96,17 @@ def build_grasp_object(scene, spec: GraspObject, name: str, scene_idxs=None) -> 
     builder.initial_pose = sapien.Pose(p=[0, 0, spec.half_height])
     if scene_idxs is not None:
         builder.set_scene_idxs(scene_idxs)
-    return builder.build(name=name)
+    actor = builder.build(name=name)
+    for body in actor._bodies:
+        # Two pads pinch a sphere or a lying capsule at points, about which PhysX
+        # lets it spin freely; real pads' contact patches resist that.
+        body.set_angular_damping(OBJECT_ANGULAR_DAMPING)
+    return actor
 
 
 LIFT_HEIGHT = 0.05  # m above the resting height
+APPROACH_HEIGHT = 0.10  # m, pre-grasp height above the grasp point
+GRASP_MIN_HEIGHT = 0.012  # m, lowest TCP height of a grasp: the fingertips stay off the table
 HOLD_TIME = 0.5  # s the lifted object must stay still
 STILL_LINEAR_SPEED = 0.02  # m/s
 STILL_ANGULAR_SPEED = 0.5  # rad/s
@@ -122,10 +130,13 @@ class UR5eGraspEnv(UR5eTableEnv):
     < 2 cm/s, angular speed < 0.5 rad/s, both from its pose change over each
     control step) for ``HOLD_TIME`` (0.5 s) in a row.
 
-    **Metrics in info:** ``success``; ``lifted``; ``is_grasped``;
-    ``completion_time`` (s from reset to the first success, ``nan`` before);
-    ``peak_contact_force`` (N, the largest net contact force on a finger so far).
+    **Metrics in info:** ``lifted``, ``is_grasped`` and the common metrics of
+    :class:`UR5eTableEnv`; ``peak_contact_force`` is the largest net contact
+    force on a finger. Reference path: start, 10 cm above the grasp point, the
+    grasp point, 10 cm above it again.
     """
+
+    reference_waypoints = 3
 
     def __init__(self, *args, reconfiguration_freq=None, num_envs: int = 1, **kwargs):
         if reconfiguration_freq is None:
@@ -159,21 +170,21 @@ class UR5eGraspEnv(UR5eTableEnv):
             self.obj.set_pose(Pose.create_from_pq(p=xyz, q=q))
             if not hasattr(self, "_still_steps"):
                 self._still_steps = torch.zeros(self.num_envs, dtype=torch.int32)
-                self._peak_force = torch.zeros(self.num_envs)
-                self._completion_time = torch.full((self.num_envs,), float("nan"))
                 self._last_obj_p = torch.zeros(self.num_envs, 3)
                 self._last_obj_q = torch.zeros(self.num_envs, 4)
             self._last_obj_p[env_idx] = xyz
             self._last_obj_q[env_idx] = q
             self._still_steps[env_idx] = 0
-            self._peak_force[env_idx] = 0.0
-            self._completion_time[env_idx] = float("nan")
+            grasp_point = xyz.clone()
+            grasp_point[:, 2] = grasp_point[:, 2].clamp(min=GRASP_MIN_HEIGHT)
+            lift = torch.tensor([0.0, 0.0, APPROACH_HEIGHT])
+            self.reference_path[env_idx, 1:] = torch.stack([grasp_point + lift, grasp_point, grasp_point + lift], 1)
 
     @property
     def hold_steps(self) -> int:
         return int(math.ceil(HOLD_TIME * self.control_freq))
 
-    def evaluate(self) -> dict[str, Any]:
+    def _evaluate_task(self, fresh: torch.Tensor) -> dict[str, Any]:
         lifted = self.obj.pose.p[:, 2] >= self.object_half_heights + LIFT_HEIGHT
         grasped = self.agent.is_grasping(self.obj)
         # Speeds from the pose change over the control step: PhysX's reported
@@ -182,17 +193,17 @@ class UR5eGraspEnv(UR5eTableEnv):
         linear = torch.linalg.norm(pose.p - self._last_obj_p, dim=1) / self.control_timestep
         turn = 2 * torch.acos(torch.abs((pose.q * self._last_obj_q).sum(1)).clamp(max=1.0))
         angular = turn / self.control_timestep
-        self._last_obj_p, self._last_obj_q = pose.p.clone(), pose.q.clone()
+        self._last_obj_p = torch.where(fresh[:, None], pose.p, self._last_obj_p)
+        self._last_obj_q = torch.where(fresh[:, None], pose.q, self._last_obj_q)
         still = (linear < STILL_LINEAR_SPEED) & (angular < STILL_ANGULAR_SPEED)
         holding = lifted & grasped & still
-        self._still_steps = torch.where(holding, self._still_steps + 1, torch.zeros_like(self._still_steps))
+        counted = torch.where(holding, self._still_steps + 1, torch.zeros_like(self._still_steps))
+        self._still_steps = torch.where(fresh, counted, self._still_steps)
         success = self._still_steps >= self.hold_steps
-        finger_force = torch.stack([torch.linalg.norm(f.get_net_contact_forces(), dim=1) for f in self.agent.fingers], 1)
-        self._peak_force = torch.maximum(self._peak_force, finger_force.max(1).values)
-        elapsed = self.elapsed_steps.float() * self.control_timestep
-        self._completion_time = torch.where(success & torch.isnan(self._completion_time), elapsed, self._completion_time)
-        return dict(success=success, lifted=lifted, is_grasped=grasped, completion_time=self._completion_time.clone(),
-                    peak_contact_force=self._peak_force.clone())
+        return dict(success=success, lifted=lifted, is_grasped=grasped)
+
+    def _task_contact_force(self) -> torch.Tensor:
+        return self.finger_contact_force()
 
     def _get_obs_extra(self, info: dict):
         obs = super()._get_obs_extra(info)

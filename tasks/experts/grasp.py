@@ -15,10 +15,14 @@ import torch
 
 from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 
-APPROACH_HEIGHT = 0.10  # m above the grasp point
+from ..grasp import APPROACH_HEIGHT, GRASP_MIN_HEIGHT
+
 LIFT = 0.12  # m above the grasp point
 CLOSE_STEPS = 6
 MAX_STEP = 0.025  # m per control step
+# Each step commands this fraction of the remaining error. Below 1 so that the
+# loop stays stable when actions reach the robot a control step or two late.
+FEEDBACK_GAIN = 0.5
 
 
 def _wrap_half_turn(angle: torch.Tensor) -> torch.Tensor:
@@ -60,7 +64,7 @@ class GraspExpert:
         env = self.env
         tcp, obj = env.agent.tcp_pose, env.obj.pose
         grasp_point = obj.p.clone()
-        grasp_point[:, 2] = torch.clamp(obj.p[:, 2], min=0.012)  # keep the fingertips off the table
+        grasp_point[:, 2] = torch.clamp(obj.p[:, 2], min=GRASP_MIN_HEIGHT)
         target = grasp_point.clone()
         above = self.phase == 0
         target[above, 2] += APPROACH_HEIGHT
@@ -83,10 +87,10 @@ class GraspExpert:
         start_lift = advance & (self.phase == 3)
         self.lift_target[start_lift] = tcp.p[start_lift] + torch.tensor([0.0, 0.0, LIFT], device=env.device)
 
-        step = error.clamp(-MAX_STEP, MAX_STEP)
+        step = (FEEDBACK_GAIN * error).clamp(-MAX_STEP, MAX_STEP)
         action = torch.zeros(env.num_envs, 7, device=env.device)
         action[:, :3] = step / self.pos_scale
         # the rotation command turns about the TCP's z axis, which points down
-        action[:, 5] = (-yaw_error / self.rot_scale).clamp(-1, 1)
+        action[:, 5] = (-FEEDBACK_GAIN * yaw_error / self.rot_scale).clamp(-1, 1)
         action[:, 6] = torch.where(self.phase >= 2, -1.0, 1.0)
         return action.clamp(-1, 1)

@@ -1,0 +1,71 @@
+"""Scripted insertion expert for UR5ePegInsertion-v1, from privileged peg and hole poses.
+
+Under ``pd_ee_delta_pose``: line the peg's tip up above the hole and turn it
+to the hole's yaw, then descend slowly while correcting the tip's horizontal
+error. The peg is held rigidly, so a TCP displacement moves the tip alike and
+each step commands the tip's remaining error, clipped. Batched.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from ..peg_insertion import APPROACH_CLEARANCE, HOLE_DEPTH, INSERT_DEPTH
+from .grasp import FEEDBACK_GAIN, object_yaw
+
+ALIGN_TOLERANCE = 0.0008  # m of tip-to-axis error before descending
+YAW_TOLERANCE = 0.02  # rad
+MAX_STEP = 0.02  # m per control step in free space
+DESCENT_STEP = 0.004  # m per control step once lined up
+EXTRA_DEPTH = 0.006  # m below the success depth the descent aims for
+
+
+def _wrap_quarter_turn(angle: torch.Tensor) -> torch.Tensor:
+    """Angle modulo pi/2 into [-pi/4, pi/4): a square peg fits every quarter turn."""
+    return torch.remainder(angle + math.pi / 4, math.pi / 2) - math.pi / 4
+
+
+class PegInsertionExpert:
+    """Batched phase machine: 0 line up above the hole, 1 descend into it."""
+
+    def __init__(self, env):
+        self.env = env.unwrapped
+        if self.env.agent.control_mode != "pd_ee_delta_pose":
+            raise ValueError(f"PegInsertionExpert drives pd_ee_delta_pose, the env uses {self.env.agent.control_mode!r}")
+        arm = self.env.agent.controller.controllers["arm"].config
+        self.pos_scale, self.rot_scale = float(arm.pos_upper), float(arm.rot_upper)
+        self.phase = torch.zeros(self.env.num_envs, dtype=torch.long, device=self.env.device)
+        self.target_yaw = torch.full((self.env.num_envs,), float("nan"), device=self.env.device)
+
+    def reset(self, env_idx: torch.Tensor | None = None) -> None:
+        idx = slice(None) if env_idx is None else env_idx
+        self.phase[idx] = 0
+        self.target_yaw[idx] = float("nan")
+
+    def act(self) -> torch.Tensor:
+        env = self.env
+        tip, hole = env.peg_tip(), env.fixture.pose
+        target = hole.p.clone()
+        target[:, 2] = torch.where(self.phase == 0, HOLE_DEPTH + APPROACH_CLEARANCE,
+                                   torch.full_like(target[:, 2], HOLE_DEPTH - INSERT_DEPTH - EXTRA_DEPTH))
+        error = target - tip
+        # The peg fits the hole at four yaws. Pick the nearest once per episode:
+        # re-picking each step chatters between two when the peg starts halfway.
+        peg_yaw = object_yaw(env.peg.pose.q)
+        unset = torch.isnan(self.target_yaw)
+        self.target_yaw[unset] = (peg_yaw + _wrap_quarter_turn(object_yaw(hole.q) - peg_yaw))[unset]
+        yaw_error = torch.remainder(self.target_yaw - peg_yaw + math.pi, 2 * math.pi) - math.pi
+        lined_up = (torch.linalg.norm(error[:, :2], dim=1) < ALIGN_TOLERANCE) & (yaw_error.abs() < YAW_TOLERANCE) \
+            & (error[:, 2].abs() < 0.004)
+        self.phase = torch.where((self.phase == 0) & lined_up, torch.ones_like(self.phase), self.phase)
+
+        step = (FEEDBACK_GAIN * error).clamp(-MAX_STEP, MAX_STEP)
+        descending = self.phase == 1
+        step[descending, 2] = (FEEDBACK_GAIN * error[descending, 2]).clamp(-DESCENT_STEP, DESCENT_STEP)
+        action = torch.zeros(env.num_envs, 7, device=env.device)
+        action[:, :3] = step / self.pos_scale
+        action[:, 5] = (-FEEDBACK_GAIN * yaw_error / self.rot_scale).clamp(-1, 1)  # TCP z points down
+        action[:, 6] = -1.0
+        return action.clamp(-1, 1)
