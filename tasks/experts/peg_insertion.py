@@ -13,7 +13,7 @@ import math
 import torch
 
 from ..peg_insertion import APPROACH_CLEARANCE, HOLE_DEPTH, INSERT_DEPTH
-from .grasp import FEEDBACK_GAIN, object_yaw
+from .pick_place import FEEDBACK_GAIN, object_yaw
 
 ALIGN_TOLERANCE = 0.0008  # m of tip-to-axis error before descending
 YAW_TOLERANCE = 0.02  # rad

@@ -1,0 +1,131 @@
+"""Scripted pick (UR5eGrasp-v1) and pick-and-place (UR5eDynamicOps-v1) experts, from privileged object state.
+
+Cartesian waypoints under the ``pd_ee_delta_pose`` controller: turn the jaws
+across the object's narrow side while moving above it, descend, close, lift;
+then either hold (grasp), or carry above the goal, lower, open and rise
+(pick-and-place, repeated for each sub-goal). Each step commands a fraction
+of the remaining error, clipped to the controller's range, so it is
+closed-loop and recovers from pushes. All state is batched over environments.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
+
+from ..grasp import APPROACH_HEIGHT, GRASP_MIN_HEIGHT
+
+LIFT = 0.12  # m above the grasp point
+CLOSE_STEPS = 6
+OPEN_STEPS = 4
+PLACE_ABOVE_GRASP = 0.004  # m, the TCP releases this much above the height it grasped at
+MAX_STEP = 0.025  # m per control step
+# Each step commands this fraction of the remaining error. Below 1 so that the
+# loop stays stable when actions reach the robot a control step or two late.
+FEEDBACK_GAIN = 0.5
+REACHED = 0.006  # m
+
+
+def _wrap_half_turn(angle: torch.Tensor) -> torch.Tensor:
+    """Angle modulo pi into [-pi/2, pi/2): a parallel gripper is symmetric under a half turn."""
+    return torch.remainder(angle + math.pi / 2, math.pi) - math.pi / 2
+
+
+def gripper_yaw(tcp_quat: torch.Tensor) -> torch.Tensor:
+    """Yaw of the jaws' closing axis (the TCP's y axis) about world z, 0 along world y."""
+    y_axis = quaternion_to_matrix(tcp_quat)[..., :, 1]
+    return torch.atan2(y_axis[..., 1], y_axis[..., 0]) - math.pi / 2
+
+
+def object_yaw(obj_quat: torch.Tensor) -> torch.Tensor:
+    x_axis = quaternion_to_matrix(obj_quat)[..., :, 0]
+    return torch.atan2(x_axis[..., 1], x_axis[..., 0])
+
+
+ABOVE, DESCEND, CLOSE, LIFT_UP, HOLD, CARRY, LOWER, OPEN, RETREAT = range(9)
+
+
+class PickPlaceExpert:
+    """Batched phase machine: above, descend, close, lift, then hold (``place=False``)
+    or carry, lower, open, retreat and start over for the env's next goal."""
+
+    def __init__(self, env, place: bool = True):
+        self.env = env.unwrapped
+        if self.env.agent.control_mode != "pd_ee_delta_pose":
+            raise ValueError(f"{type(self).__name__} drives pd_ee_delta_pose, the env uses {self.env.agent.control_mode!r}")
+        if place and not hasattr(self.env, "goal_position"):
+            raise ValueError(f"{type(self.env).__name__} has no goal_position to place at")
+        arm = self.env.agent.controller.controllers["arm"].config
+        self.pos_scale, self.rot_scale = float(arm.pos_upper), float(arm.rot_upper)
+        self.place = place
+        n, device = self.env.num_envs, self.env.device
+        self.phase = torch.zeros(n, dtype=torch.long, device=device)
+        self.timer = torch.zeros(n, dtype=torch.long, device=device)
+        self.hold_target = torch.zeros(n, 3, device=device)
+        self.grasp_height = torch.zeros(n, device=device)
+
+    def reset(self, env_idx: torch.Tensor | None = None) -> None:
+        idx = slice(None) if env_idx is None else env_idx
+        self.phase[idx] = ABOVE
+        self.timer[idx] = 0
+
+    def act(self) -> torch.Tensor:
+        env = self.env
+        tcp, obj = env.agent.tcp_pose, env.obj.pose
+        phase = self.phase
+        grasp_point = obj.p.clone()
+        grasp_point[:, 2] = torch.clamp(obj.p[:, 2], min=GRASP_MIN_HEIGHT)
+        target = grasp_point.clone()
+        target[phase == ABOVE, 2] += APPROACH_HEIGHT
+        holding = (phase == LIFT_UP) | (phase == HOLD) | (phase == RETREAT)
+        target[holding] = self.hold_target[holding]
+        still = (phase == CLOSE) | (phase == OPEN)
+        target[still] = tcp.p[still]
+        if self.place:
+            goal = env.goal_position
+            carry = phase == CARRY
+            target[carry] = goal[carry]
+            target[carry, 2] = self.grasp_height[carry] + LIFT
+            lower = phase == LOWER
+            target[lower] = goal[lower]
+            target[lower, 2] = self.grasp_height[lower] + PLACE_ABOVE_GRASP
+        error = target - tcp.p
+        yaw_error = _wrap_half_turn(object_yaw(obj.q) - gripper_yaw(tcp.q))
+        yaw_error = torch.where(phase <= DESCEND, yaw_error, torch.zeros_like(yaw_error))
+
+        reached = torch.linalg.norm(error, dim=1) < REACHED
+        aligned = yaw_error.abs() < 0.03
+        self.timer += 1
+        advance = ((phase == ABOVE) & reached & aligned) | ((phase == DESCEND) & reached) \
+            | ((phase == CLOSE) & (self.timer >= CLOSE_STEPS)) | ((phase == LIFT_UP) & reached) \
+            | ((phase == CARRY) & reached) | ((phase == LOWER) & reached) \
+            | ((phase == OPEN) & (self.timer >= OPEN_STEPS)) | ((phase == RETREAT) & reached)
+        following = {ABOVE: DESCEND, DESCEND: CLOSE, CLOSE: LIFT_UP, LIFT_UP: CARRY if self.place else HOLD,
+                     CARRY: LOWER, LOWER: OPEN, OPEN: RETREAT, RETREAT: ABOVE, HOLD: HOLD}
+        next_phase = torch.tensor([following[p] for p in range(9)], device=env.device)[phase]
+        new_phase = torch.where(advance, next_phase, phase)
+        self.timer = torch.where(advance, torch.zeros_like(self.timer), self.timer)
+        lifting = advance & (new_phase == LIFT_UP)
+        self.grasp_height = torch.where(lifting, tcp.p[:, 2], self.grasp_height)
+        rising = advance & ((new_phase == LIFT_UP) | (new_phase == RETREAT))
+        self.hold_target[rising] = tcp.p[rising] + torch.tensor([0.0, 0.0, LIFT], device=env.device)
+        self.phase = new_phase
+
+        step = (FEEDBACK_GAIN * error).clamp(-MAX_STEP, MAX_STEP)
+        action = torch.zeros(env.num_envs, 7, device=env.device)
+        action[:, :3] = step / self.pos_scale
+        # the rotation command turns about the TCP's z axis, which points down
+        action[:, 5] = (-FEEDBACK_GAIN * yaw_error / self.rot_scale).clamp(-1, 1)
+        closed = (phase >= CLOSE) & (phase <= LOWER)
+        action[:, 6] = torch.where(closed, -1.0, 1.0)
+        return action.clamp(-1, 1)
+
+
+class GraspExpert(PickPlaceExpert):
+    """Pick the object up and hold it (UR5eGrasp-v1)."""
+
+    def __init__(self, env):
+        super().__init__(env, place=False)
