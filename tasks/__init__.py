@@ -8,4 +8,14 @@ from .dynamic_ops import UR5eDynamicOpsEnv
 TASK_IDS = ("UR5eGrasp-v1", "UR5ePegInsertion-v1", "UR5eDynamicOps-v1")
 """the tasks of the paper's evaluation"""
 
-__all__ = ["TASK_IDS", "UR5eTableEnv", "UR5eTableSandboxEnv", "UR5eGraspEnv", "UR5ePegInsertionEnv", "UR5eDynamicOpsEnv"]
+
+def make_task(task_id: str, **kwargs):
+    """``gym.make`` for one of ``TASK_IDS``, with an error listing them for any other id."""
+    import gymnasium as gym
+
+    if task_id not in TASK_IDS:
+        raise ValueError(f"unknown task id {task_id!r}; our tasks: {', '.join(TASK_IDS)}")
+    return gym.make(task_id, **kwargs)
+
+
+__all__ = ["TASK_IDS", "make_task", "UR5eTableEnv", "UR5eTableSandboxEnv", "UR5eGraspEnv", "UR5ePegInsertionEnv", "UR5eDynamicOpsEnv"]

@@ -221,7 +221,7 @@ class UR5eTableEnv(BaseEnv):
         return torch.stack([torch.linalg.norm(f.get_net_contact_forces(), dim=1) for f in self.agent.fingers], 1).max(1).values
 
     def _get_obs_extra(self, info: dict):
-        return dict(tcp_pose=self.agent.tcp_pose.raw_pose, ft_wrench=self.agent.ft_sensor.read())
+        return dict(tcp_pose=self.agent.tcp_pose.raw_pose, ft_wrench=self.agent.ft_sensor.read(self.disturbances.generators))
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return torch.zeros(self.num_envs, device=self.device)

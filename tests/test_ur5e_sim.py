@@ -77,12 +77,12 @@ def test_ft_sensor_noise_bias_and_filter(probe_env):
     np.testing.assert_allclose((agent.ft_sensor.read() - ideal)[0].numpy(), bias, atol=1e-5)
     agent.configure_ft_sensor(FTSensorConfig(force_noise_std=0.5))
     gen = torch.Generator().manual_seed(0)
-    samples = torch.stack([agent.ft_sensor.read(gen)[0] - agent.ft_sensor.ideal_wrench()[0] for _ in range(400)])
+    samples = torch.stack([agent.ft_sensor.read([gen])[0] - agent.ft_sensor.ideal_wrench()[0] for _ in range(400)])
     assert float(samples[:, :3].std()) == pytest.approx(0.5, rel=0.15)
     assert float(samples[:, 3:].abs().max()) == 0.0
     agent.configure_ft_sensor(FTSensorConfig(force_noise_std=0.5, lowpass_cutoff_hz=1.0))
     gen = torch.Generator().manual_seed(0)
-    filtered = torch.stack([agent.ft_sensor.read(gen)[0] - agent.ft_sensor.ideal_wrench()[0] for _ in range(400)])
+    filtered = torch.stack([agent.ft_sensor.read([gen])[0] - agent.ft_sensor.ideal_wrench()[0] for _ in range(400)])
     assert float(filtered[50:, :3].std(dim=0).max()) < 0.5 * float(samples[:, :3].std())
     agent.configure_ft_sensor(FTSensorConfig())
     with pytest.raises(ValueError, match="force_noise_std"):

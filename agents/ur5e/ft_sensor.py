@@ -177,11 +177,16 @@ class WristFTSensor:
         else:
             self._filtered[env_idx] = float("nan")
 
-    def read(self, generator: Optional[torch.Generator] = None) -> torch.Tensor:
-        """(N, 6) sensor reading: ideal wrench + bias + noise, then low-pass filtered."""
+    def read(self, generators: Optional[Sequence[torch.Generator]] = None) -> torch.Tensor:
+        """(N, 6) sensor reading: ideal wrench + bias + noise, then low-pass filtered.
+
+        ``generators``: one per environment, so each env's noise follows its own seed."""
         wrench = self._control_step_mean() + self._bias
         if bool((self._noise_std > 0).any()):
-            noise = torch.randn(wrench.shape, generator=generator, device=generator.device if generator else self.device)
+            if generators is None:
+                noise = torch.randn(wrench.shape, device=self.device)
+            else:
+                noise = torch.stack([torch.randn(wrench.shape[1:], generator=g) for g in generators])
             wrench = wrench + noise.to(self.device) * self._noise_std
         cutoff = self.config.lowpass_cutoff_hz
         if cutoff is None:

@@ -1,0 +1,119 @@
+"""The three tasks: every obs mode steps without NaN, seeding, success for the expert only, metrics."""
+
+import gymnasium as gym
+import pytest
+import torch
+
+import bvcf  # noqa: F401
+from bvcf.tasks import TASK_IDS
+from bvcf.tasks.experts import EXPERTS
+from bvcf.tasks.grasp import OBJECTS
+
+
+def _leaves(tree):
+    stack, leaves = [tree], []
+    while stack:
+        node = stack.pop()
+        if isinstance(node, dict):
+            stack.extend(node.values())
+        else:
+            leaves.append(node)
+    return leaves
+
+
+@pytest.mark.parametrize("obs_mode", ["state", "rgbd", "pointcloud"])
+@pytest.mark.parametrize("task", TASK_IDS)
+def test_steps_with_random_actions_without_nan(task, obs_mode):
+    env = gym.make(task, obs_mode=obs_mode, camera_width=32, camera_height=32, disturbance="strong")
+    env.action_space.seed(0)
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert torch.isfinite(reward).all()
+    metrics = {k: v for k, v in info.items() if k != "completion_time"}  # nan until success, by definition
+    for leaf in _leaves(obs) + _leaves(metrics):
+        if isinstance(leaf, torch.Tensor) and leaf.is_floating_point():
+            assert torch.isfinite(leaf).all()
+    if obs_mode == "rgbd":
+        camera = obs["sensor_data"]["wrist_camera"]
+        assert camera["rgb"].dtype == torch.uint8 and camera["depth"].dtype == torch.int16
+        assert set(obs["sensor_param"]["scene_camera"]) >= {"intrinsic_cv", "extrinsic_cv", "cam2world_gl"}
+        assert obs["extra"]["ft_wrench"].shape == (1, 6)
+    env.close()
+
+
+@pytest.mark.parametrize("task", TASK_IDS)
+def test_same_seed_same_start_different_seed_differs(task):
+    env = gym.make(task, obs_mode="rgbd", camera_width=32, camera_height=32, disturbance="moderate")
+    first, _ = env.reset(seed=3)
+    again, _ = env.reset(seed=3)
+    other, _ = env.reset(seed=4)
+    for a, b in zip(_leaves(first), _leaves(again)):
+        torch.testing.assert_close(a, b)
+    assert not torch.equal(first["sensor_data"]["scene_camera"]["rgb"], other["sensor_data"]["scene_camera"]["rgb"])
+    assert not torch.equal(first["agent"]["qpos"], other["agent"]["qpos"]) or \
+        not torch.equal(first["sensor_data"]["scene_camera"]["depth"], other["sensor_data"]["scene_camera"]["depth"])
+    env.close()
+
+
+def run_episode(env, policy, seed, steps):
+    env.reset(seed=seed)
+    for _ in range(steps):
+        _, reward, _, _, info = env.step(policy())
+        if bool(info["success"][0]):
+            break
+    return info
+
+
+@pytest.mark.parametrize("task", TASK_IDS)
+def test_expert_succeeds_and_zero_action_does_not(task):
+    env = gym.make(task, obs_mode="state_dict", control_mode="pd_ee_delta_pose")
+    expert = EXPERTS[task](env)
+    expert.reset()
+    info = run_episode(env, expert.act, seed=1, steps=400)
+    assert bool(info["success"][0])
+    assert 0 < float(info["completion_time"][0]) <= 20.0
+    expert_error = float(info["trajectory_error"][0])
+
+    zero = torch.zeros(1, env.action_space.shape[-1])
+    info = run_episode(env, lambda: zero, seed=1, steps=40)
+    assert not bool(info["success"][0]) and torch.isnan(info["completion_time"]).all()
+    wander = torch.zeros(1, env.action_space.shape[-1])
+    wander[0, 1] = 0.5  # 5 cm a step sideways, off any reference path
+    info = run_episode(env, lambda: wander, seed=1, steps=6)
+    assert float(info["trajectory_error"][0]) > expert_error + 20.0
+    env.close()
+
+
+def test_grasp_seeds_cover_several_shapes():
+    env = gym.make("UR5eGrasp-v1", obs_mode="state")
+    names = set()
+    for seed in range(12):
+        env.reset(seed=seed)
+        names.add(env.unwrapped.object_specs[0].name)
+    assert len(names) >= 4 and names <= {o.name for o in OBJECTS}
+    env.close()
+
+
+def test_dynamic_ops_is_disturbed_by_default_and_counts_subgoals():
+    env = gym.make("UR5eDynamicOps-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose")
+    assert env.unwrapped.disturbance.light_intensity_range > 0 and env.unwrapped.disturbance.push_rate_hz > 0
+    expert = EXPERTS["UR5eDynamicOps-v1"](env)
+    env.reset(seed=0)
+    expert.reset()
+    done = []
+    for _ in range(400):
+        obs, reward, _, _, info = env.step(expert.act())
+        done.append(int(info["subgoals_done"][0]))
+        if bool(info["success"][0]):
+            break
+    assert done == sorted(done) and done[-1] == 3 and {1, 2} <= set(done)
+    assert float(reward[0]) == pytest.approx(1.0)  # normalized dense reward at success
+    env.close()
+
+
+def test_unknown_task_id_lists_ours():
+    from bvcf.tasks import make_task
+
+    with pytest.raises(ValueError, match="UR5eGrasp-v1, UR5ePegInsertion-v1, UR5eDynamicOps-v1"):
+        make_task("UR5eGrap-v1")
