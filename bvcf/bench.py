@@ -6,6 +6,12 @@
 capture: time per 128x128 RGB-D capture of the UR5e on its table (scene
 camera, through ManiSkill) next to a bare SAPIEN scene's capture (one box,
 one camera) and ManiSkill's stock Panda scene (PickCube-v1), as ratios.
+
+env_steps: env steps/s of each task with obs_mode ``state`` and ``rgbd``
+(both cameras at the resolution), random actions, each task's default
+disturbance, next to ManiSkill's PickCube-v1 in the same obs mode, as
+ratios. ``--sim-backend physx_cuda --num-envs 64`` measures the GPU-batched
+path where a GPU exists.
 """
 
 from __future__ import annotations
@@ -92,16 +98,59 @@ def bench_capture(resolution: int = 128, repeats: int = 100) -> dict[str, float]
     return dict(bare_s=bare, ur5e_s=ur5e, panda_s=panda, ur5e_ratio=ur5e / bare, panda_ratio=panda / bare)
 
 
+def env_steps_per_second(env_id: str, obs_mode: str, steps: int, num_envs: int, sim_backend: str,
+                         **kwargs) -> float:
+    env = gym.make(env_id, obs_mode=obs_mode, num_envs=num_envs, sim_backend=sim_backend, **kwargs)
+    env.action_space.seed(0)
+    env.reset(seed=0)
+    for _ in range(5):
+        env.step(env.action_space.sample())
+    start = time.perf_counter()
+    for i in range(steps):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if num_envs == 1 and bool((terminated | truncated).any()):
+            env.reset(seed=i + 1)
+    elapsed = time.perf_counter() - start
+    env.close()
+    return steps * num_envs / elapsed
+
+
+def bench_env_steps(resolution: int = 128, steps: int = 200, num_envs: int = 1,
+                    sim_backend: str = "physx_cpu") -> dict[str, float]:
+    from bvcf.tasks import TASK_IDS
+
+    results: dict[str, float] = {}
+    print(f"\n== env_steps: steps/s, random actions, {steps} steps x {num_envs} envs, {sim_backend}, "
+          f"cameras {resolution}x{resolution} ==")
+    print(f"{'task':<24}{'obs':>7}{'steps/s':>10}{'x PickCube':>12}")
+    for obs_mode in ("state", "rgbd"):
+        camera = dict(sensor_configs=dict(width=resolution, height=resolution))
+        baseline = env_steps_per_second("PickCube-v1", obs_mode, steps, num_envs, sim_backend, **camera)
+        print(f"{'PickCube-v1 (Panda)':<24}{obs_mode:>7}{baseline:>10.1f}{1.0:>12.2f}")
+        results[f"PickCube-v1/{obs_mode}"] = baseline
+        for task in TASK_IDS:
+            rate = env_steps_per_second(task, obs_mode, steps, num_envs, sim_backend,
+                                        camera_width=resolution, camera_height=resolution)
+            results[f"{task}/{obs_mode}"] = rate
+            print(f"{task:<24}{obs_mode:>7}{rate:>10.1f}{rate / baseline:>12.2f}")
+    return results
+
+
 @dataclass
 class BenchConfig:
-    only: Optional[Literal["capture"]] = None
+    only: Optional[Literal["capture", "env_steps"]] = None
     """run one section only"""
     resolution: int = 128
     repeats: int = 100
+    steps: int = 200
+    """env steps per measurement (env_steps)"""
+    num_envs: int = 1
+    sim_backend: str = "physx_cpu"
 
 
 def main(cfg: BenchConfig) -> None:
-    sections = {"capture": lambda: bench_capture(cfg.resolution, cfg.repeats)}
+    sections = {"capture": lambda: bench_capture(cfg.resolution, cfg.repeats),
+                "env_steps": lambda: bench_env_steps(cfg.resolution, cfg.steps, cfg.num_envs, cfg.sim_backend)}
     for name, run in sections.items():
         if cfg.only in (None, name):
             run()
