@@ -117,3 +117,14 @@ def test_unknown_task_id_lists_ours():
 
     with pytest.raises(ValueError, match="UR5eGrasp-v1, UR5ePegInsertion-v1, UR5eDynamicOps-v1"):
         make_task("UR5eGrap-v1")
+
+
+def test_paper_resolution_works():
+    env = gym.make("UR5ePegInsertion-v1", obs_mode="rgbd", camera_width=1280, camera_height=720)
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step(env.unwrapped.hold_action())
+    for uid in ("wrist_camera", "scene_camera"):
+        assert obs["sensor_data"][uid]["rgb"].shape == (1, 720, 1280, 3)
+        assert obs["sensor_data"][uid]["depth"].shape == (1, 720, 1280, 1)
+    assert (obs["sensor_data"]["scene_camera"]["depth"] > 0).float().mean() > 0.3  # table and floor in view
+    env.close()

@@ -1,0 +1,1 @@
+"""Demonstrations: collection in ManiSkill's trajectory format, and loading."""

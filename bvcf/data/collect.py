@@ -1,0 +1,241 @@
+"""Expert demonstrations in ManiSkill's trajectory format.
+
+    python -m bvcf.collect --task UR5ePegInsertion-v1 --episodes 100 --obs-mode rgbd
+
+writes ``demos/UR5ePegInsertion-v1/trajectory.rgbd.pd_ee_delta_pose.physx_cpu.h5``
+and its ``.json`` (env_info, episodes with reset_kwargs and success; the h5
+holds actions, env_states, obs and rewards per ``traj_<id>``), which
+ManiSkill's own tools read; ``python -m bvcf.replay`` replays it.
+
+Episode ``k`` is seeded with ``seed_start + k``. Each episode is written to
+disk as soon as it ends, into ``*.partNNN.h5`` files next to a manifest of
+the seeds tried; a run that is interrupted picks up after the last seed on
+disk, and the parts are merged into the one file when the count is reached.
+By default only successful episodes are kept.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import h5py
+import torch
+import tyro
+from tqdm import tqdm
+
+import bvcf  # noqa: F401  registers the tasks
+from bvcf.tasks import make_task
+from bvcf.tasks.experts import EXPERTS
+
+CONTROL_MODE = "pd_ee_delta_pose"
+MANIFEST = "collect_manifest.json"
+
+
+@dataclass
+class CollectConfig:
+    task: str = "UR5ePegInsertion-v1"
+    """one of our task ids"""
+    episodes: int = 100
+    """episodes to keep (successful ones unless --keep-failures)"""
+    obs_mode: Literal["state", "state_dict", "rgbd", "rgb", "depth", "pointcloud"] = "state"
+    out: Optional[Path] = None
+    """output folder; default demos/<task>"""
+    disturbance: Optional[str] = None
+    """disturbance preset (none, moderate, strong); default: the task's own"""
+    camera_size: int = 128
+    """width and height of both cameras"""
+    seed_start: int = 0
+    keep_failures: bool = False
+    """keep failed episodes too"""
+    overwrite: bool = False
+    """replace an existing, different collection in the output folder"""
+    max_attempts: Optional[int] = None
+    """give up after this many episodes tried; default 2 * episodes + 10"""
+
+
+@dataclass
+class CollectResult:
+    trajectory_path: Path
+    kept: int
+    attempted: int
+
+
+def _settings(config: CollectConfig) -> dict:
+    """What must match for a folder's episodes to belong to one collection."""
+    return dict(task=config.task, obs_mode=config.obs_mode, control_mode=CONTROL_MODE,
+                disturbance=config.disturbance, camera_size=config.camera_size,
+                seed_start=config.seed_start, keep_failures=config.keep_failures)
+
+
+def trajectory_stem(config: CollectConfig) -> str:
+    return f"trajectory.{config.obs_mode}.{CONTROL_MODE}.physx_cpu"
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def _valid_episodes(h5_path: Path) -> list[dict]:
+    """The episodes of one file that are listed in its json and complete in its h5."""
+    json_path = h5_path.with_suffix(".json")
+    try:
+        listed = json.loads(json_path.read_text())["episodes"]
+        with h5py.File(h5_path, "r") as h5:
+            return [ep for ep in listed if f"traj_{ep['episode_id']}" in h5
+                    and len(h5[f"traj_{ep['episode_id']}"]["actions"]) == ep["elapsed_steps"]]
+    except (OSError, KeyError, ValueError):
+        return []
+
+
+def _repair(h5_path: Path, episodes: list[dict]) -> None:
+    """Drop from a file's json the episodes its h5 lost (an interrupted write)."""
+    json_path = h5_path.with_suffix(".json")
+    data = json.loads(json_path.read_text())
+    if len(data["episodes"]) != len(episodes):
+        data["episodes"] = episodes
+        _write_json(json_path, data)
+
+
+class Collection:
+    """The state of one output folder: its manifest and its trajectory files."""
+
+    def __init__(self, config: CollectConfig):
+        self.config = config
+        self.folder = Path(config.out or Path("demos") / config.task)
+        self.stem = trajectory_stem(config)
+        self.manifest_path = self.folder / MANIFEST
+
+    def files(self) -> list[Path]:
+        pattern = re.compile(re.escape(self.stem) + r"(\.part\d{3})?\.h5$")
+        return sorted(p for p in self.folder.glob("trajectory.*.h5") if pattern.match(p.name))
+
+    def prepare(self) -> dict[int, bool]:
+        """Check the folder, clear it on --overwrite, and return {seed: kept} of the episodes done."""
+        foreign = [p for p in self.folder.glob("trajectory.*") if not p.name.startswith(self.stem + ".")]
+        manifest = json.loads(self.manifest_path.read_text()) if self.manifest_path.exists() else None
+        incompatible = bool(foreign) or (manifest is not None and manifest["settings"] != _settings(self.config)) \
+            or (manifest is None and bool(self.files()))
+        if incompatible and not self.config.overwrite:
+            found = manifest["settings"] if manifest else [p.name for p in foreign or self.files()]
+            raise SystemExit(f"{self.folder} holds a different collection ({found}); "
+                             f"pick another --out or pass --overwrite to replace it")
+        if incompatible or (self.config.overwrite and self.folder.exists()):
+            for path in list(self.folder.glob("trajectory.*")) + [self.manifest_path]:
+                path.unlink(missing_ok=True)
+            manifest = None
+        self.folder.mkdir(parents=True, exist_ok=True)
+        done: dict[int, bool] = {int(k): v for k, v in (manifest or {}).get("attempts", {}).items()}
+        on_disk = set()
+        for path in self.files():
+            episodes = _valid_episodes(path)
+            if not episodes and path.exists():
+                path.unlink()
+                path.with_suffix(".json").unlink(missing_ok=True)
+                continue
+            _repair(path, episodes)
+            on_disk |= {int(ep["reset_kwargs"]["seed"]) for ep in episodes}
+        # a kept episode whose file was lost is tried again; one on disk but not yet in the manifest counts
+        done = {seed: kept for seed, kept in done.items() if not kept or seed in on_disk}
+        done.update({seed: True for seed in on_disk})
+        return done
+
+    def next_part(self) -> Path:
+        numbers = [int(m.group(1)) for p in self.files() if (m := re.search(r"\.part(\d{3})\.h5$", p.name))]
+        return self.folder / f"{self.stem}.part{max(numbers, default=-1) + 1:03d}"
+
+    def save_manifest(self, done: dict[int, bool]) -> None:
+        _write_json(self.manifest_path, dict(settings=_settings(self.config),
+                                             attempts={str(k): v for k, v in sorted(done.items())}))
+
+    def merge(self) -> Path:
+        """Merge every file into ``<stem>.h5`` (atomically) and remove the parts."""
+        from mani_skill.trajectory.merge_trajectory import merge_trajectories
+
+        final = self.folder / f"{self.stem}.h5"
+        files = self.files()
+        if files == [final]:
+            return final
+        tmp = self.folder / f"{self.stem}.merging.h5"
+        merge_trajectories(str(tmp), [str(p) for p in files])
+        data = json.loads(tmp.with_suffix(".json").read_text())
+        data["episodes"].sort(key=lambda ep: ep["episode_id"])
+        _write_json(tmp.with_suffix(".json"), data)
+        os.replace(tmp, final)
+        os.replace(tmp.with_suffix(".json"), final.with_suffix(".json"))
+        for path in files:
+            if path != final:
+                path.unlink()
+                path.with_suffix(".json").unlink(missing_ok=True)
+        return final
+
+
+def collect(config: CollectConfig) -> CollectResult:
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    if config.task not in EXPERTS:
+        make_task(config.task)  # raises with the list of our ids
+    if config.episodes < 1:
+        raise SystemExit("--episodes must be at least 1")
+    collection = Collection(config)
+    done = collection.prepare()
+    kept = sum(done.values())
+    attempts_left = (config.max_attempts or 2 * config.episodes + 10) - len(done)
+    if kept >= config.episodes:
+        return CollectResult(collection.merge(), kept, len(done))
+
+    kwargs = dict(obs_mode=config.obs_mode, control_mode=CONTROL_MODE, render_mode="rgb_array",
+                  camera_width=config.camera_size, camera_height=config.camera_size)
+    if config.disturbance is not None:
+        kwargs["disturbance"] = config.disturbance
+    env = make_task(config.task, **kwargs)
+    part = collection.next_part()
+    env = RecordEpisode(env, str(collection.folder), trajectory_name=part.name, save_video=False,
+                        save_on_reset=False, source_type="motion_planning",
+                        source_desc=f"bvcf scripted expert {EXPERTS[config.task].__name__}")
+    expert = EXPERTS[config.task](env)
+    max_steps = env.max_episode_steps
+    seed = config.seed_start
+    progress = tqdm(total=config.episodes, initial=kept, desc=f"{config.task} demos", unit="ep")
+    try:
+        while kept < config.episodes and attempts_left > 0:
+            while seed in done:
+                seed += 1
+            env.reset(seed=seed)
+            expert.reset()
+            for _ in range(max_steps):
+                _, _, _, _, info = env.step(expert.act())
+                if bool(info["success"][0]):
+                    break
+            success = bool(info["success"][0])
+            keep = success or config.keep_failures
+            env.flush_trajectory(save=keep)
+            env._h5_file.flush()
+            done[seed] = keep
+            collection.save_manifest(done)
+            kept += keep
+            attempts_left -= 1
+            progress.update(int(keep))
+            progress.set_postfix(seed=seed, success_rate=f"{sum(done.values())}/{len(done)}")
+    finally:
+        progress.close()
+        env.close()
+    if kept < config.episodes:
+        raise SystemExit(f"only {kept} of {config.episodes} episodes succeeded in {len(done)} tries; "
+                         f"run again to go on or raise --max-attempts")
+    return CollectResult(collection.merge(), kept, len(done))
+
+
+def main(config: CollectConfig) -> None:
+    result = collect(config)
+    print(f"{result.kept} episodes ({result.attempted} tried) in {result.trajectory_path}")
+
+
+if __name__ == "__main__":
+    main(tyro.cli(CollectConfig))
