@@ -230,6 +230,17 @@ class UR5eTableEnv(BaseEnv):
         return self.compute_dense_reward(obs, action, info)
 
 
+def sample_planar_pose(rng, count: int, center, half, yaw_range: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Positions uniform in ``center +- half`` (x, y) and yaws uniform in
+    [-yaw_range, yaw_range) from a batched episode rng; returns xy (count, 2)
+    and the wxyz quaternions (count, 4) of those yaws."""
+    xy = torch.as_tensor(rng.uniform(-1.0, 1.0, size=(2,)), dtype=torch.float32).reshape(count, 2)
+    xy = xy * torch.tensor(half) + torch.tensor(center)
+    yaw = torch.as_tensor(rng.uniform(-yaw_range, yaw_range), dtype=torch.float32).reshape(count)
+    zero = torch.zeros(count)
+    return xy, torch.stack([torch.cos(yaw / 2), zero, zero, torch.sin(yaw / 2)], dim=1)
+
+
 def distance_to_polyline(points: torch.Tensor, path: torch.Tensor) -> torch.Tensor:
     """(N,) distance of points (N, 3) to the polylines path (N, K, 3)."""
     start, end = path[:, :-1], path[:, 1:]

@@ -10,11 +10,9 @@ import sapien
 import torch
 
 from mani_skill.utils.registration import register_env
-from mani_skill.utils.structs import Actor
 from mani_skill.utils.structs.pose import Pose
 
-from .grasp import APPROACH_HEIGHT, GRASP_MIN_HEIGHT, OBJECTS, WORKSPACE_CENTER, WORKSPACE_HALF, build_grasp_object
-from .base import UR5eTableEnv
+from .grasp import APPROACH_HEIGHT, GRASP_MIN_HEIGHT, OBJECTS, WORKSPACE_CENTER, WORKSPACE_HALF, TabletopObjectEnv
 
 NUM_SUBGOALS = 3
 PLACE_TOLERANCE = 0.025  # m, horizontal distance of the object's centre to the goal
@@ -26,7 +24,7 @@ DYNAMIC_OPS_OBJECTS = tuple(o for o in OBJECTS if o.name in ("cube_small", "cube
 
 
 @register_env("UR5eDynamicOps-v1", max_episode_steps=400)
-class UR5eDynamicOpsEnv(UR5eTableEnv):
+class UR5eDynamicOpsEnv(TabletopObjectEnv):
     """**Task Description:** a continuous operation of ``NUM_SUBGOALS`` (3)
     pick-and-place sub-goals in one episode: pick the object up and put it
     down on the lit goal spot; when it rests there, released, the next spot
@@ -57,26 +55,12 @@ class UR5eDynamicOpsEnv(UR5eTableEnv):
     above it.
     """
 
+    object_pool = DYNAMIC_OPS_OBJECTS
     default_disturbance = "moderate"
     reference_waypoints = 3 * (NUM_SUBGOALS + 1)
 
-    def __init__(self, *args, reconfiguration_freq=None, num_envs: int = 1, **kwargs):
-        if reconfiguration_freq is None:
-            reconfiguration_freq = 1 if num_envs == 1 else 0
-        super().__init__(*args, reconfiguration_freq=reconfiguration_freq, num_envs=num_envs, **kwargs)
-
     def _load_scene(self, options: dict):
         super()._load_scene(options)
-        choice = self._batched_episode_rng.choice(len(DYNAMIC_OPS_OBJECTS), replace=True)
-        self.object_specs = [DYNAMIC_OPS_OBJECTS[int(i)] for i in np.atleast_1d(choice)]
-        parts = []
-        for i, spec in enumerate(self.object_specs):
-            parts.append(build_grasp_object(self.scene, spec, f"{spec.name}-{i}", scene_idxs=[i]))
-            self.remove_from_state_dict_registry(parts[-1])
-        self.obj = Actor.merge(parts, name="object")
-        self.add_to_state_dict_registry(self.obj)
-        self.disturbed_object = self.obj
-        self.object_half_heights = torch.tensor([s.half_height for s in self.object_specs], device=self.device)
         builder = self.scene.create_actor_builder()
         builder.add_cylinder_visual(radius=GOAL_MARKER_RADIUS, half_length=0.001,
                                     pose=sapien.Pose(q=[math.cos(math.pi / 4), 0, -math.sin(math.pi / 4), 0]),
@@ -101,10 +85,9 @@ class UR5eDynamicOpsEnv(UR5eTableEnv):
                                  for i in env_idx.tolist()]).to(self.device)  # (b, 4, 2)
             yaw = torch.as_tensor(self._batched_episode_rng[env_idx].uniform(-math.pi, math.pi),
                                   dtype=torch.float32).reshape(b)
+            zero = torch.zeros(b)
+            self.place_object(env_idx, spots[:, 0], torch.stack([torch.cos(yaw / 2), zero, zero, torch.sin(yaw / 2)], 1))
             half = self.object_half_heights[env_idx]
-            xyz = torch.cat([spots[:, 0], half[:, None]], 1)
-            q = torch.stack([torch.cos(yaw / 2), torch.zeros(b), torch.zeros(b), torch.sin(yaw / 2)], dim=1)
-            self.obj.set_pose(Pose.create_from_pq(p=xyz, q=q))
             if not hasattr(self, "goal_spots"):
                 self.goal_spots = torch.zeros(self.num_envs, NUM_SUBGOALS, 2)
                 self.subgoals_done = torch.zeros(self.num_envs, dtype=torch.long)

@@ -19,7 +19,7 @@ from mani_skill.utils.structs.pose import Pose
 
 from bvcf.agents.ur5e.urdf import cache_folder
 
-from .base import UR5eTableEnv
+from .base import UR5eTableEnv, sample_planar_pose
 
 OBJECT_DENSITY = 600.0  # kg/m^3, light wood
 OBJECT_ANGULAR_DAMPING = 2.0  # 1/s
@@ -112,8 +112,42 @@ STILL_LINEAR_SPEED = 0.02  # m/s
 STILL_ANGULAR_SPEED = 0.5  # rad/s
 
 
+class TabletopObjectEnv(UR5eTableEnv):
+    """A table scene with one object per environment, drawn from ``object_pool``
+    at each reconfiguration (every episode when ``num_envs == 1``, as
+    ManiSkill's PickSingleYCB-v1 does). The object is ``self.obj``, the target
+    of object pushes."""
+
+    object_pool: tuple[GraspObject, ...] = OBJECTS
+
+    def __init__(self, *args, reconfiguration_freq=None, num_envs: int = 1, **kwargs):
+        if reconfiguration_freq is None:
+            reconfiguration_freq = 1 if num_envs == 1 else 0
+        super().__init__(*args, reconfiguration_freq=reconfiguration_freq, num_envs=num_envs, **kwargs)
+
+    def _load_scene(self, options: dict):
+        super()._load_scene(options)
+        choice = self._batched_episode_rng.choice(len(self.object_pool), replace=True)
+        self.object_specs = [self.object_pool[int(i)] for i in np.atleast_1d(choice)]
+        parts = []
+        for i, spec in enumerate(self.object_specs):
+            parts.append(build_grasp_object(self.scene, spec, f"{spec.name}-{i}", scene_idxs=[i]))
+            self.remove_from_state_dict_registry(parts[-1])
+        self.obj = Actor.merge(parts, name="object")
+        self.add_to_state_dict_registry(self.obj)
+        self.disturbed_object = self.obj
+        self.object_half_heights = torch.tensor([s.half_height for s in self.object_specs], device=self.device)
+        self.object_grasp_widths = torch.tensor([s.grasp_width for s in self.object_specs], device=self.device)
+
+    def place_object(self, env_idx: torch.Tensor, xy: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """Set the objects of ``env_idx`` resting on the table at xy with orientation q; returns their centres."""
+        xyz = torch.cat([xy, self.object_half_heights[env_idx, None]], dim=1)
+        self.obj.set_pose(Pose.create_from_pq(p=xyz, q=q))
+        return xyz
+
+
 @register_env("UR5eGrasp-v1", max_episode_steps=120)
-class UR5eGraspEnv(UR5eTableEnv):
+class UR5eGraspEnv(TabletopObjectEnv):
     """**Task Description:** grasp the object on the table with the UR5e's
     parallel gripper, lift it and hold it still.
 
@@ -138,36 +172,12 @@ class UR5eGraspEnv(UR5eTableEnv):
 
     reference_waypoints = 3
 
-    def __init__(self, *args, reconfiguration_freq=None, num_envs: int = 1, **kwargs):
-        if reconfiguration_freq is None:
-            reconfiguration_freq = 1 if num_envs == 1 else 0
-        super().__init__(*args, reconfiguration_freq=reconfiguration_freq, num_envs=num_envs, **kwargs)
-
-    def _load_scene(self, options: dict):
-        super()._load_scene(options)
-        choice = self._batched_episode_rng.choice(len(OBJECTS), replace=True)
-        self.object_specs = [OBJECTS[int(i)] for i in np.atleast_1d(choice)]
-        parts = []
-        for i, spec in enumerate(self.object_specs):
-            parts.append(build_grasp_object(self.scene, spec, f"{spec.name}-{i}", scene_idxs=[i]))
-            self.remove_from_state_dict_registry(parts[-1])
-        self.obj = Actor.merge(parts, name="grasp_object")
-        self.add_to_state_dict_registry(self.obj)
-        self.disturbed_object = self.obj
-        self.object_half_heights = torch.tensor([s.half_height for s in self.object_specs], device=self.device)
-        self.object_grasp_widths = torch.tensor([s.grasp_width for s in self.object_specs], device=self.device)
-
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         super()._initialize_episode(env_idx, options)
         with torch.device(self.device):
             b = len(env_idx)
-            rng = self._batched_episode_rng[env_idx]
-            xy = torch.as_tensor(rng.uniform(-1.0, 1.0, size=(2,)), dtype=torch.float32).reshape(b, 2)
-            xy = xy * torch.tensor(WORKSPACE_HALF) + torch.tensor(WORKSPACE_CENTER)
-            yaw = torch.as_tensor(rng.uniform(-math.pi, math.pi), dtype=torch.float32).reshape(b)
-            xyz = torch.cat([xy, self.object_half_heights[env_idx, None]], dim=1)
-            q = torch.stack([torch.cos(yaw / 2), torch.zeros(b), torch.zeros(b), torch.sin(yaw / 2)], dim=1)
-            self.obj.set_pose(Pose.create_from_pq(p=xyz, q=q))
+            xy, q = sample_planar_pose(self._batched_episode_rng[env_idx], b, WORKSPACE_CENTER, WORKSPACE_HALF, math.pi)
+            xyz = self.place_object(env_idx, xy, q)
             if not hasattr(self, "_still_steps"):
                 self._still_steps = torch.zeros(self.num_envs, dtype=torch.int32)
                 self._last_obj_p = torch.zeros(self.num_envs, 3)

@@ -11,7 +11,7 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
-from .base import UR5eTableEnv
+from .base import UR5eTableEnv, sample_planar_pose
 from .grasp import OBJECT_DENSITY
 
 PEG_HALF_WIDTH = 0.0125  # m, a 25 mm square peg
@@ -87,11 +87,8 @@ class UR5ePegInsertionEnv(UR5eTableEnv):
         with torch.device(self.device):
             b = len(env_idx)
             rng = self._batched_episode_rng[env_idx]
-            xy = torch.as_tensor(rng.uniform(-1.0, 1.0, size=(2,)), dtype=torch.float32).reshape(b, 2)
-            xy = xy * torch.tensor(HOLE_REGION_HALF) + torch.tensor(HOLE_REGION_CENTER)
-            yaw = torch.as_tensor(rng.uniform(-HOLE_YAW_RANGE, HOLE_YAW_RANGE), dtype=torch.float32).reshape(b)
+            xy, q = sample_planar_pose(rng, b, HOLE_REGION_CENTER, HOLE_REGION_HALF, HOLE_YAW_RANGE)
             slip = torch.as_tensor(rng.uniform(-GRIP_OFFSET_RANGE, GRIP_OFFSET_RANGE), dtype=torch.float32).reshape(b)
-            q = torch.stack([torch.cos(yaw / 2), torch.zeros(b), torch.zeros(b), torch.sin(yaw / 2)], dim=1)
             self.fixture.set_pose(Pose.create_from_pq(p=torch.cat([xy, torch.zeros(b, 1)], 1), q=q))
 
             # the peg upright between the closed pads, its faces along the jaws

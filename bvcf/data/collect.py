@@ -24,13 +24,12 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import h5py
-import torch
 import tyro
 from tqdm import tqdm
 
 import bvcf  # noqa: F401  registers the tasks
 from bvcf.tasks import make_task
-from bvcf.tasks.experts import EXPERTS
+from bvcf.tasks.experts import EXPERTS, run_expert_episode
 
 CONTROL_MODE = "pd_ee_delta_pose"
 MANIFEST = "collect_manifest.json"
@@ -207,12 +206,7 @@ def collect(config: CollectConfig) -> CollectResult:
         while kept < config.episodes and attempts_left > 0:
             while seed in done:
                 seed += 1
-            env.reset(seed=seed)
-            expert.reset()
-            for _ in range(max_steps):
-                _, _, _, _, info = env.step(expert.act())
-                if bool(info["success"][0]):
-                    break
+            info = run_expert_episode(env, expert, seed, max_steps)
             success = bool(info["success"][0])
             keep = success or config.keep_failures
             env.flush_trajectory(save=keep)

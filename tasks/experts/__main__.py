@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 import bvcf  # noqa: F401
 from bvcf.tasks import TASK_IDS, make_task
-from bvcf.tasks.experts import EXPERTS
+from bvcf.tasks.experts import EXPERTS, run_expert_episode
 
 
 def wilson_interval(successes: int, n: int) -> tuple[float, float]:
@@ -29,15 +29,9 @@ def wilson_interval(successes: int, n: int) -> tuple[float, float]:
 def run_expert(task: str, level: str, seeds: range) -> dict:
     env = make_task(task, obs_mode="state_dict", control_mode="pd_ee_delta_pose", disturbance=level)
     expert = EXPERTS[task](env)
-    max_steps = env._max_episode_steps
     outcomes, times, errors, failed = [], [], [], []
     for seed in tqdm(seeds, desc=f"{task} {level}", leave=False):
-        env.reset(seed=seed)
-        expert.reset()
-        for _ in range(max_steps):
-            _, _, _, _, info = env.step(expert.act())
-            if bool(info["success"][0]):
-                break
+        info = run_expert_episode(env, expert, seed)
         success = bool(info["success"][0])
         outcomes.append(success)
         if success:
