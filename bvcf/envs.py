@@ -1,0 +1,103 @@
+"""torchrl environment over our ManiSkill tasks, and the one observation layout every policy reads.
+
+``flatten_observation`` turns ManiSkill's nested rgbd observation into the
+flat keys of :data:`bvcf.model.policy.OBS_KEYS` (wrist camera RGB-D with its
+intrinsics and extrinsics, joint state, TCP pose, wrist wrench) plus
+``scene_rgb``/``scene_depth`` of the fixed camera. ``ManiSkillTorchRLEnv``
+is a native torchrl ``EnvBase`` with ``batch_size=[num_envs]``.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+import bvcf  # noqa: F401  registers the tasks
+from bvcf.tasks import make_task
+
+WRIST, SCENE = "wrist_camera", "scene_camera"
+
+
+def flatten_observation(obs: dict) -> dict[str, torch.Tensor]:
+    """ManiSkill ``rgbd`` observation (nested dict, batch first) -> flat dict of tensors."""
+    wrist, scene = obs["sensor_data"][WRIST], obs["sensor_data"][SCENE]
+    params = obs["sensor_param"][WRIST]
+    return dict(rgb=wrist["rgb"], depth=wrist["depth"], intrinsic=params["intrinsic_cv"],
+                extrinsic=params["extrinsic_cv"], scene_rgb=scene["rgb"], scene_depth=scene["depth"],
+                qpos=obs["agent"]["qpos"], qvel=obs["agent"]["qvel"], tcp_pose=obs["extra"]["tcp_pose"],
+                ft_wrench=obs["extra"]["ft_wrench"])
+
+
+class ManiSkillTorchRLEnv(EnvBase):
+    """One of our tasks as a torchrl env: observations per :func:`flatten_observation`,
+    ``action`` in [-1, 1]^7 (``pd_ee_delta_pose``), ``reward``, ``done``/``terminated``
+    (success)/``truncated`` (time limit) and ``success``."""
+
+    def __init__(self, task: str = "UR5eGrasp-v1", num_envs: int = 1, camera_size: int = 64,
+                 disturbance: Optional[str] = None, sim_backend: str = "physx_cpu", seed: int = 0, **kwargs):
+        kwargs = dict(kwargs, obs_mode="rgbd", control_mode="pd_ee_delta_pose", num_envs=num_envs,
+                      camera_width=camera_size, camera_height=camera_size, sim_backend=sim_backend)
+        if disturbance is not None:
+            kwargs["disturbance"] = disturbance
+        self.task = task
+        self._env = make_task(task, **kwargs)
+        device = self._env.unwrapped.device
+        super().__init__(batch_size=torch.Size([num_envs]), device=device)
+        self._next_seed = seed
+        obs, _ = self._env.reset(seed=seed)
+        self._make_specs(flatten_observation(obs))
+
+    def _make_specs(self, sample: dict[str, torch.Tensor]) -> None:
+        shape = self.batch_size
+        observation = {}
+        for key, value in sample.items():
+            if value.dtype == torch.uint8:
+                observation[key] = Bounded(0, 255, shape=value.shape, dtype=torch.uint8, device=self.device)
+            elif value.dtype == torch.int16:
+                observation[key] = Bounded(0, 32767, shape=value.shape, dtype=torch.int16, device=self.device)
+            else:
+                observation[key] = Unbounded(shape=value.shape, dtype=value.dtype, device=self.device)
+        self.observation_spec = Composite(**observation, success=Bounded(0, 1, shape=(*shape, 1), dtype=torch.bool,
+                                                                         device=self.device), shape=shape)
+        action_dim = self._env.action_space.shape[-1]
+        self.action_spec = Bounded(-1.0, 1.0, shape=(*shape, action_dim), device=self.device)
+        self.reward_spec = Unbounded(shape=(*shape, 1), device=self.device)
+        flag = lambda: Bounded(0, 1, shape=(*shape, 1), dtype=torch.bool, device=self.device)  # noqa: E731
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=shape)
+
+    def _observation_td(self, obs: dict, success: torch.Tensor) -> TensorDict:
+        flat = flatten_observation(obs)
+        return TensorDict({**flat, "success": success.reshape(*self.batch_size, 1).to(torch.bool)},
+                          batch_size=self.batch_size, device=self.device)
+
+    def _reset(self, tensordict: Optional[TensorDictBase] = None, **kwargs) -> TensorDict:
+        obs, info = self._env.reset(seed=self._next_seed)
+        self._next_seed += 1
+        td = self._observation_td(obs, info["success"])
+        done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
+        td.update(dict(done=done, terminated=done.clone(), truncated=done.clone()))
+        return td
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDict:
+        obs, reward, terminated, truncated, info = self._env.step(tensordict["action"])
+        td = self._observation_td(obs, info["success"])
+        terminated = terminated.reshape(*self.batch_size, 1).to(torch.bool)
+        truncated = torch.as_tensor(truncated, device=self.device).reshape(*self.batch_size, 1).to(torch.bool)
+        td.update(dict(reward=reward.reshape(*self.batch_size, 1).float(), terminated=terminated,
+                       truncated=truncated, done=terminated | truncated))
+        return td
+
+    def _set_seed(self, seed: Optional[int]) -> None:
+        self._next_seed = int(seed or 0)
+
+    @property
+    def maniskill_env(self):
+        return self._env
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        self._env.close()
+        super().close(raise_if_closed=raise_if_closed)

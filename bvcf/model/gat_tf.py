@@ -1,0 +1,66 @@
+"""Graph-attention temporal fusion (GAT-TF), eq. 15-17.
+
+The modality nodes (visual, joint state, force, control) form a complete
+graph with self-loops, so N(i) is every node. Each of K heads scores a pair
+by LeakyReLU(a^T [W h_i || W h_j]) and normalises over j (eq. 15); node i's
+update is the concatenation over heads of sigma(sum_j alpha_ij W h_j)
+(eq. 16, sigma = ELU). The updated nodes, flattened, step an LSTM over time
+(eq. 17). ``enabled=False`` is the no-GAT-TF ablation: the nodes are
+concatenated into an MLP and there is no LSTM.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class GraphAttention(nn.Module):
+    """Multi-head graph attention over a complete graph of ``num_nodes`` nodes (eq. 15-16)."""
+
+    def __init__(self, dim: int, heads: int = 4, head_dim: int = 16, negative_slope: float = 0.2):
+        super().__init__()
+        self.heads, self.head_dim = heads, head_dim
+        self.W = nn.Linear(dim, heads * head_dim, bias=False)
+        self.a_src = nn.Parameter(torch.randn(heads, head_dim) * 0.1)  # a = [a_src || a_dst]
+        self.a_dst = nn.Parameter(torch.randn(heads, head_dim) * 0.1)
+        self.negative_slope = negative_slope
+
+    def forward(self, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """h (B, N, dim) -> (h' (B, N, heads * head_dim), alpha (B, heads, N, N), rows i sum to 1 over j)."""
+        b, n, _ = h.shape
+        wh = self.W(h).view(b, n, self.heads, self.head_dim).transpose(1, 2)  # (B, K, N, d)
+        score_i = (wh * self.a_src[None, :, None]).sum(-1)  # a^T part on W h_i
+        score_j = (wh * self.a_dst[None, :, None]).sum(-1)  # a^T part on W h_j
+        scores = F.leaky_relu(score_i[..., :, None] + score_j[..., None, :], self.negative_slope)
+        alpha = torch.softmax(scores, dim=-1)  # eq. 15
+        out = F.elu(alpha @ wh)  # eq. 16, per head
+        return out.transpose(1, 2).reshape(b, n, self.heads * self.head_dim), alpha
+
+
+class GATTemporalFusion(nn.Module):
+    """Nodes (B, N, dim) per time step -> a fused feature (B, hidden), with an LSTM state across steps."""
+
+    def __init__(self, dim: int, num_nodes: int = 4, heads: int = 4, head_dim: int = 16, hidden: int = 128,
+                 enabled: bool = True):
+        super().__init__()
+        self.enabled = enabled
+        self.num_nodes, self.heads = num_nodes, heads
+        self.hidden = hidden
+        if enabled:
+            self.attention = GraphAttention(dim, heads, head_dim)
+            self.lstm = nn.LSTM(num_nodes * heads * head_dim, hidden, batch_first=True)
+        else:
+            self.mlp = nn.Sequential(nn.Linear(num_nodes * dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+
+    def forward(self, nodes: torch.Tensor, state: Optional[tuple[torch.Tensor, torch.Tensor]] = None):
+        """nodes (B, T, N, dim) -> (out (B, T, hidden), attention (B, T, heads, N, N) or None, new LSTM state)."""
+        b, t, n, d = nodes.shape
+        if not self.enabled:
+            return self.mlp(nodes.reshape(b, t, n * d)), None, None
+        updated, alpha = self.attention(nodes.reshape(b * t, n, d))
+        out, state = self.lstm(updated.reshape(b, t, -1), state)  # eq. 17
+        return out, alpha.view(b, t, self.heads, n, n), state

@@ -1,0 +1,121 @@
+"""Visual perception, eq. 5-7: features, keypoints in 3-D, and the visual uncertainty sigma_v.
+
+A small CNN on the wrist camera's RGB-D image (eq. 5, f_v = phi(I_t; theta_v))
+ends in ``num_keypoints`` feature maps. A spatial softmax over each map gives
+a probability distribution over pixels, p(f_v), so its entropy H(p) is a
+real entropy (log(HW) when uniform). Each pixel of the feature grid, with
+its measured depth, is back-projected through the intrinsics
+(eq. 6, p_c = K^-1 u d) and carried into the world frame with the camera
+extrinsics; a keypoint is the p-weighted mean of those points, and the
+p-weighted covariance of those points, Sigma_v, is how spread out it is.
+sigma_v = H(p) + tr(Sigma_v) (eq. 7), averaged over the keypoints, with
+tr in dm^2 so that both terms are of order one (a 10 cm spread is 1).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def spatial_softmax(logits: torch.Tensor) -> torch.Tensor:
+    """(B, K, h, w) -> (B, K, h*w) probabilities over pixels per keypoint map."""
+    return torch.softmax(logits.flatten(2), dim=-1)
+
+
+def entropy(p: torch.Tensor) -> torch.Tensor:
+    """Shannon entropy (nats) over the last dimension."""
+    return -(p * torch.log(p.clamp(min=1e-12))).sum(-1)
+
+
+def pixel_grid(height: int, width: int, image_height: int, image_width: int, device=None) -> torch.Tensor:
+    """(h*w, 2) pixel coordinates (u, v) in the full image of the centres of an h x w grid's cells."""
+    v = (torch.arange(height, device=device, dtype=torch.float32) + 0.5) * image_height / height
+    u = (torch.arange(width, device=device, dtype=torch.float32) + 0.5) * image_width / width
+    vv, uu = torch.meshgrid(v, u, indexing="ij")
+    return torch.stack([uu.flatten(), vv.flatten()], -1)
+
+
+def back_project(pixels: torch.Tensor, depth: torch.Tensor, intrinsic: torch.Tensor) -> torch.Tensor:
+    """Eq. 6, p_c = K^-1 [u, v, 1]^T d: pixels (B, P, 2), depth (B, P) in m, K (B, 3, 3) -> (B, P, 3), OpenCV camera frame."""
+    homogeneous = torch.cat([pixels, torch.ones_like(pixels[..., :1])], -1)
+    rays = torch.linalg.solve(intrinsic, homogeneous.transpose(1, 2)).transpose(1, 2)
+    return rays * depth[..., None]
+
+
+def camera_to_world(points: torch.Tensor, extrinsic_cv: torch.Tensor) -> torch.Tensor:
+    """OpenCV camera-frame points (B, P, 3) to world, given world-to-camera extrinsics (B, 3, 4)."""
+    rotation, translation = extrinsic_cv[:, :, :3], extrinsic_cv[:, :, 3]
+    return (points - translation[:, None]) @ rotation
+
+
+@dataclass
+class PerceptionOutput:
+    features: torch.Tensor  # f_v (B, d_v)
+    keypoints_world: torch.Tensor  # (B, K, 3) m
+    keypoints_pixel: torch.Tensor  # (B, K, 2) image coordinates
+    keypoint_depth: torch.Tensor  # (B, K) m
+    probabilities: torch.Tensor  # p(f_v) (B, K, h*w)
+    entropy: torch.Tensor  # H(p) (B,), mean over keypoints
+    covariance_trace: torch.Tensor  # tr(Sigma_v) (B,), dm^2, mean over keypoints
+    sigma_v: torch.Tensor  # eq. 7 (B,)
+    feature_maps: torch.Tensor  # (B, C, h, w), input of the reconstruction decoder
+
+
+class VisualPerception(nn.Module):
+    """Eq. 5-7 on one RGB-D camera. Input: rgb uint8 (B, H, W, 3), depth int16 mm (B, H, W, 1),
+    intrinsic (B, 3, 3), extrinsic_cv (B, 3, 4)."""
+
+    def __init__(self, num_keypoints: int = 16, channels: int = 32, feature_dim: int = 64):
+        super().__init__()
+        self.num_keypoints = num_keypoints
+        self.trunk = nn.Sequential(
+            nn.Conv2d(4, channels, 5, stride=2, padding=2), nn.GroupNorm(4, channels), nn.ReLU(),
+            nn.Conv2d(channels, channels, 3, stride=2, padding=1), nn.GroupNorm(4, channels), nn.ReLU(),
+            nn.Conv2d(channels, channels, 3, stride=1, padding=1), nn.GroupNorm(4, channels), nn.ReLU(),
+        )
+        self.keypoint_logits = nn.Conv2d(channels, num_keypoints, 1)
+        self.project = nn.Sequential(nn.Linear(num_keypoints * 7 + channels, feature_dim), nn.ReLU(),
+                                     nn.Linear(feature_dim, feature_dim))
+        self.feature_dim = feature_dim
+        self.channels = channels
+
+    @staticmethod
+    def image_tensor(rgb: torch.Tensor, depth_mm: torch.Tensor) -> torch.Tensor:
+        """(B, 4, H, W) float: RGB in [0, 1], depth in m."""
+        rgb = rgb.float().permute(0, 3, 1, 2) / 255.0
+        depth = depth_mm.float().permute(0, 3, 1, 2) / 1000.0
+        return torch.cat([rgb, depth], 1)
+
+    def forward(self, rgb: torch.Tensor, depth_mm: torch.Tensor, intrinsic: torch.Tensor,
+                extrinsic_cv: torch.Tensor) -> PerceptionOutput:
+        image = self.image_tensor(rgb, depth_mm)
+        b, _, height, width = image.shape
+        maps = self.trunk(image)
+        logits = self.keypoint_logits(maps)
+        h, w = logits.shape[-2:]
+        p = spatial_softmax(logits)  # (B, K, h*w)
+        # measured depth per grid cell: the nearest valid return in the cell (0 = dropout)
+        depth = image[:, 3:4]
+        valid = depth > 0
+        cell_depth = -F.adaptive_max_pool2d(torch.where(valid, -depth, torch.full_like(depth, -10.0)), (h, w))
+        cell_depth = torch.where(cell_depth >= 10.0, torch.zeros_like(cell_depth), cell_depth).flatten(1)  # (B, h*w)
+        pixels = pixel_grid(h, w, height, width, image.device).expand(b, -1, -1)
+        points = camera_to_world(back_project(pixels, cell_depth, intrinsic.float()), extrinsic_cv.float())
+        mean = torch.einsum("bkp,bpc->bkc", p, points)
+        spread = points[:, None] - mean[:, :, None]  # (B, K, P, 3)
+        covariance_trace = (p * (spread**2).sum(-1)).sum(-1) * 100.0  # dm^2
+        keypoint_pixel = torch.einsum("bkp,bpc->bkc", p, pixels)
+        keypoint_depth = torch.einsum("bkp,bp->bk", p, cell_depth)
+        h_p = entropy(p)
+        pooled = maps.mean((2, 3))
+        features = self.project(torch.cat([mean.flatten(1), (keypoint_pixel / max(height, width)).flatten(1),
+                                           keypoint_depth, h_p / math.log(h * w), pooled], 1))
+        h_mean, tr_mean = h_p.mean(1), covariance_trace.mean(1)
+        return PerceptionOutput(features=features, keypoints_world=mean, keypoints_pixel=keypoint_pixel,
+                                keypoint_depth=keypoint_depth, probabilities=p, entropy=h_mean,
+                                covariance_trace=tr_mean, sigma_v=h_mean + tr_mean, feature_maps=maps)

@@ -1,0 +1,169 @@
+"""The BVCF policy: perception -> control -> UAAF -> GAT-TF -> action, and its composite loss (eq. 18-23).
+
+Observations are a TensorDict with the keys of :data:`OBS_KEYS` (what
+:mod:`bvcf.envs` produces), batched (B,) for ``act`` and (B, T) time windows
+for ``loss``. The action is the task controller's normalised
+``pd_ee_delta_pose`` command (3 translation, 3 rotation, gripper).
+
+Loss (eq. 18): L = L_task + lambda_1 L_stab + lambda_2 L_recon, where
+- L_task (eq. 19) compares what the fused state decodes to with the
+  demonstrated motion x_d: the squared error of the action, plus the
+  Gaussian negative log-likelihood of the demonstrated TCP velocity under the
+  control branch's command v_cmd and its covariance Sigma_c (which is how
+  Sigma_c of eq. 12 is learned);
+- L_stab (eq. 20) = max(0, Vdot + eta ||s||) with Vdot = s^T sdot for the
+  fused action's velocity under the nominal model (see :mod:`.control`);
+- L_recon (eq. 21) = ||I_t - I_hat_t||^2 of a decoder from the visual
+  feature maps to the RGB-D image at 1/4 resolution.
+The visual target x_d that the control branch servoes to comes from the
+keypoints, so L_task and L_stab reach theta_v through the control path
+(eq. 22) unless ``e2e=False``, which detaches every visual output before it
+meets the control branch, the fusion or the head (only L_recon trains vision).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from torch import nn
+
+from bvcf.agents.ur5e.kinematics import position_jacobian
+
+from .control import SlidingModeImpedance, lyapunov_hinge, normalize_pixels, visual_error_correction
+from .fusion import UAAF
+from .gat_tf import GATTemporalFusion
+from .perception import VisualPerception
+
+OBS_KEYS = ("rgb", "depth", "intrinsic", "extrinsic", "qpos", "qvel", "tcp_pose", "ft_wrench")
+ACTION_DIM = 7
+
+
+@dataclass
+class BVCFConfig:
+    num_keypoints: int = 16
+    channels: int = 32
+    feature_dim: int = 64
+    heads: int = 4
+    head_dim: int = 16
+    hidden: int = 128
+    beta: float = 1.0
+    """UAAF temperature (eq. 13)"""
+    lambda_1: float = 0.1
+    """weight of L_stab (eq. 18)"""
+    lambda_2: float = 0.1
+    """weight of L_recon (eq. 18)"""
+    eta: float = 0.05
+    """Lyapunov decrease rate of eq. 4 / 20"""
+    uaaf: bool = True
+    gat_tf: bool = True
+    e2e: bool = True
+    control_dt: float = 0.05
+    """s per control step"""
+    pos_scale: float = 0.1
+    """m per unit of the normalised translation action"""
+
+
+class BVCFPolicy(nn.Module):
+    def __init__(self, config: Optional[BVCFConfig] = None):
+        super().__init__()
+        self.config = c = config or BVCFConfig()
+        self.perception = VisualPerception(c.num_keypoints, c.channels, c.feature_dim)
+        self.target_weights = nn.Linear(c.feature_dim, c.num_keypoints)
+        self.target_offset = nn.Linear(c.feature_dim, 3)
+        self.desired_features = nn.Parameter(torch.zeros(c.num_keypoints, 2))  # s_v* of eq. 11
+        self.control = SlidingModeImpedance(dt=c.control_dt, feature_dim=c.feature_dim)
+        control_dim = 3 + 3 + 3 + 1  # u, s, e_f, V
+        self.uaaf = UAAF(c.feature_dim, control_dim, c.feature_dim, c.beta, adaptive=c.uaaf)
+        self.joint_encoder = nn.Sequential(nn.Linear(16 + 7, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
+        self.force_encoder = nn.Sequential(nn.Linear(6, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
+        self.temporal = GATTemporalFusion(c.feature_dim, 4, c.heads, c.head_dim, c.hidden, enabled=c.gat_tf)
+        self.head = nn.Sequential(nn.Linear(c.hidden + c.feature_dim, c.hidden), nn.ReLU(), nn.Linear(c.hidden, ACTION_DIM))
+        self.decoder = nn.Sequential(nn.Conv2d(c.channels, c.channels, 3, padding=1), nn.ReLU(), nn.Conv2d(c.channels, 4, 1))
+        self._state: Optional[tuple[torch.Tensor, torch.Tensor]] = None
+
+    # one time step, flattened over (B*T) ---------------------------------------
+    def _step_features(self, obs: TensorDict) -> dict:
+        c = self.config
+        per = self.perception(obs["rgb"], obs["depth"], obs["intrinsic"], obs["extrinsic"])
+        detach = (lambda t: t.detach()) if not c.e2e else (lambda t: t)
+        features = detach(per.features)
+        weights = torch.softmax(self.target_weights(features), -1)
+        target = (weights[..., None] * detach(per.keypoints_world)).sum(1) + 0.1 * torch.tanh(self.target_offset(features))
+        tcp = obs["tcp_pose"].float()
+        qpos, qvel = obs["qpos"].float(), obs["qvel"].float()
+        x_dot = (position_jacobian(qpos[:, :6]).float() @ qvel[:, :6, None])[..., 0]
+        force = obs["ft_wrench"].float()
+        rotation_wc = obs["extrinsic"][:, :, :3].float().transpose(1, 2)
+        normalized = normalize_pixels(detach(per.keypoints_pixel), obs["intrinsic"].float())
+        correction = visual_error_correction(normalized, torch.tanh(self.desired_features).expand_as(normalized),
+                                             detach(per.keypoint_depth), rotation_wc)
+        # the correction is a small servo term: bound it to the scale of the workspace
+        correction = 0.05 * torch.tanh(correction / 0.05)
+        ctrl = self.control(tcp[:, :3], x_dot, target, force[:, :3], correction)
+        control_state = torch.cat([ctrl.u, ctrl.s, ctrl.e_f, ctrl.V[:, None]], -1)
+        x_f, x_v, x_c, w_v, w_c = self.uaaf(features, control_state, detach(per.sigma_v), ctrl.sigma_c)
+        joint = self.joint_encoder(torch.cat([qpos, qvel, tcp], -1))
+        wrench = self.force_encoder(force)
+        nodes = torch.stack([2 * w_v[:, None] * x_v, joint, wrench, 2 * w_c[:, None] * x_c], 1)
+        return dict(per=per, ctrl=ctrl, x_f=x_f, w_v=w_v, w_c=w_c, nodes=nodes, x_dot=x_dot, target=target)
+
+    def forward(self, obs: TensorDict, state=None):
+        """obs with batch (B, T) -> (action (B, T, 7), step features, attention, new LSTM state)."""
+        b, t = obs.batch_size[:2]
+        flat = obs.reshape(b * t)
+        step = self._step_features(flat)
+        out, attention, state = self.temporal(step["nodes"].view(b, t, *step["nodes"].shape[1:]), state)
+        raw = self.head(torch.cat([out, step["x_f"].view(b, t, -1)], -1))
+        return torch.tanh(raw), step, attention, state
+
+    # the policy interface -------------------------------------------------------
+    def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
+        """Forget the LSTM state of the given envs (all if None)."""
+        if self._state is None or env_ids is None:
+            self._state = None
+            return
+        for part in self._state:
+            part[:, env_ids] = 0.0
+
+    @torch.no_grad()
+    def act(self, obs: TensorDict) -> TensorDict:
+        """One step for a (B,) batch of observations; keeps the LSTM state between calls."""
+        action, step, attention, self._state = self.forward(obs.unsqueeze(1), self._state)
+        per, ctrl = step["per"], step["ctrl"]
+        out = TensorDict(action=action[:, 0], w_v=step["w_v"], w_c=step["w_c"], sigma_v=per.sigma_v,
+                         sigma_c=ctrl.sigma_c, V=ctrl.V, keypoints=per.keypoints_pixel,
+                         visual_target=step["target"], batch_size=obs.batch_size)
+        if attention is not None:
+            out["attention"] = attention[:, 0]
+        return out
+
+    def loss(self, batch: TensorDict) -> TensorDict:
+        """Named loss terms for a (B, T) window batch with ``observation`` and ``action`` entries."""
+        c = self.config
+        obs, target_action = batch["observation"], batch["action"].float()
+        b, t = obs.batch_size[:2]
+        action, step, _, _ = self.forward(obs)
+        per, ctrl = step["per"], step["ctrl"]
+        action_error = F.mse_loss(action, target_action)
+        demo_velocity = target_action[..., :3].reshape(b * t, 3) * c.pos_scale / c.control_dt
+        nll = F.gaussian_nll_loss(ctrl.v_cmd, demo_velocity, ctrl.log_var.exp(), full=False)
+        loss_task = action_error + 0.01 * nll
+        # eq. 20: Vdot = s^T sdot, sdot = -(v_f - xdot) / dt - lambda xdot for the fused action's velocity v_f
+        v_f = action[..., :3].reshape(b * t, 3) * c.pos_scale / c.control_dt
+        s_dot = -(v_f - step["x_dot"]) / c.control_dt - ctrl.lam * step["x_dot"]
+        loss_stab = lyapunov_hinge((ctrl.s * s_dot).sum(-1), ctrl.s, c.eta).mean()
+        image = self.perception.image_tensor(obs["rgb"].reshape(b * t, *obs["rgb"].shape[2:]),
+                                             obs["depth"].reshape(b * t, *obs["depth"].shape[2:]))
+        reconstruction = self.decoder(per.feature_maps)
+        loss_recon = F.mse_loss(reconstruction, F.adaptive_avg_pool2d(image, reconstruction.shape[-2:]))
+        total = loss_task + c.lambda_1 * loss_stab + c.lambda_2 * loss_recon
+        return TensorDict(loss=total, loss_task=loss_task, loss_stab=loss_stab, loss_recon=loss_recon,
+                          w_v=step["w_v"].mean().detach(), batch_size=[])
+
+    def config_dict(self) -> dict:
+        return asdict(self.config)
+
