@@ -1,0 +1,108 @@
+"""Demonstrations from ManiSkill trajectory files into a torchrl replay buffer of time windows.
+
+``load_demonstrations`` reads a ``bvcf.collect`` file (rgbd obs) into one
+flat TensorDict of steps with the policy's observation keys, the action and
+an ``episode`` index; ``window_buffer`` puts it in a ``LazyTensorStorage``
+with a ``SliceSampler`` that draws windows of consecutive steps from one
+episode, as the LSTM of GAT-TF needs. ``augment`` shifts RGB and depth by
+the same random crop (moving the principal point with them) and jitters RGB
+brightness and contrast, leaving depth values untouched.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+
+from bvcf.envs import flatten_observation
+
+
+class DemonstrationError(RuntimeError):
+    pass
+
+
+def collect_command(task: str, obs_mode: str = "rgbd") -> str:
+    return f"python -m bvcf.collect --task {task} --obs-mode {obs_mode}"
+
+
+def _read(group) -> dict:
+    return {k: _read(v) if isinstance(v, h5py.Group) else torch.from_numpy(np.asarray(v[:])) for k, v in group.items()}
+
+
+def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
+    """All steps of all episodes in ``path``: observation keys, ``action``, ``episode``, ``step``."""
+    path = Path(path)
+    json_path = path.with_suffix(".json")
+    if not path.exists() or not json_path.exists():
+        raise DemonstrationError(f"no demonstrations at {path} (and its .json); make them with: {collect_command(task)}")
+    try:
+        meta = json.loads(json_path.read_text())
+        with h5py.File(path, "r") as h5:
+            episodes = []
+            for index, episode in enumerate(meta["episodes"]):
+                group = h5[f"traj_{episode['episode_id']}"]
+                if "obs" not in group or "sensor_data" not in group["obs"]:
+                    raise DemonstrationError(f"{path} holds no rgbd observations; make them with: "
+                                             f"{collect_command(meta['env_info']['env_id'])}")
+                obs = flatten_observation(_read(group["obs"]))
+                actions = torch.from_numpy(group["actions"][:]).float()
+                steps = len(actions)
+                td = TensorDict({k: v[:steps] for k, v in obs.items()}, batch_size=[steps])
+                episodes.append(TensorDict(observation=td, action=actions,
+                                           episode=torch.full((steps,), index, dtype=torch.long),
+                                           step=torch.arange(steps), batch_size=[steps]))
+    except DemonstrationError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as error:
+        raise DemonstrationError(f"cannot read the demonstrations in {path} ({error}); make them again with: "
+                                 f"{collect_command(task)} --overwrite") from error
+    if not episodes:
+        raise DemonstrationError(f"{path} holds no episodes; make them with: {collect_command(task)}")
+    return torch.cat(episodes)
+
+
+def window_buffer(steps: TensorDict, window: int, batch_windows: int) -> TensorDictReplayBuffer:
+    """Replay buffer sampling ``batch_windows`` windows of ``window`` consecutive steps (flat, B * window)."""
+    buffer = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(len(steps)),
+        sampler=SliceSampler(slice_len=window, traj_key="episode", strict_length=True),
+        batch_size=batch_windows * window)
+    buffer.extend(steps)
+    return buffer
+
+
+def augment(observation: TensorDict, max_shift: int, generator: torch.Generator | None = None) -> TensorDict:
+    """Random shift of the wrist RGB-D (one per window: (B, T, ...) batches share it over T) and RGB jitter."""
+    rgb, depth = observation["rgb"], observation["depth"]
+    b = rgb.shape[0]
+    height, width = rgb.shape[-3:-1]
+    shifts = torch.randint(-max_shift, max_shift + 1, (b, 2), generator=generator)
+    pad = max_shift
+
+    def padded(image):  # (B, ..., H, W, C) -> (B, prod(...) * C, H + 2 pad, W + 2 pad)
+        planes = image.movedim(-1, -3).float()
+        return torch.nn.functional.pad(planes.reshape(b, -1, height, width), (pad, pad, pad, pad), mode="replicate")
+
+    rgb_p, depth_p = padded(rgb), padded(depth)
+    rgb_out, depth_out = torch.empty_like(rgb), torch.empty_like(depth)
+    intrinsic = observation["intrinsic"].clone()
+    for i in range(b):
+        dx, dy = int(shifts[i, 0]), int(shifts[i, 1])
+        ys, xs = slice(pad + dy, pad + dy + height), slice(pad + dx, pad + dx + width)
+        rgb_out[i] = rgb_p[i, :, ys, xs].reshape(rgb.movedim(-1, -3).shape[1:]).movedim(-3, -1).to(rgb.dtype)
+        depth_out[i] = depth_p[i, :, ys, xs].reshape(depth.movedim(-1, -3).shape[1:]).movedim(-3, -1).to(depth.dtype)
+        intrinsic[i, ..., 0, 2] -= dx
+        intrinsic[i, ..., 1, 2] -= dy
+    gain = 1 + 0.2 * (torch.rand(b, generator=generator) * 2 - 1)
+    bias = 20 * (torch.rand(b, generator=generator) * 2 - 1)
+    shape = (b,) + (1,) * (rgb.dim() - 1)
+    rgb_out = (rgb_out.float() * gain.view(shape) + bias.view(shape)).round().clamp(0, 255).to(torch.uint8)
+    out = observation.clone(False)
+    out["rgb"], out["depth"], out["intrinsic"] = rgb_out, depth_out, intrinsic
+    return out

@@ -1,0 +1,268 @@
+"""Train a policy from expert demonstrations: ``python -m bvcf.train``.
+
+With no arguments: BVCF on UR5eGrasp-v1 at 64 x 64, the demonstrations
+collected first when missing (``python -m bvcf.collect``), then evaluated on
+held-out seeds. One loop serves every trainable method of
+:mod:`bvcf.registry`; ``--no-uaaf``, ``--no-gat-tf``, ``--no-e2e`` are the
+ablations.
+
+The run folder holds ``checkpoint.pt`` (written atomically every
+``--checkpoint-every`` steps, with the optimizer and every random state, so
+``--resume`` continues exactly where it was, losing at most one interval),
+TensorBoard scalars under ``tb/`` (every loss term, mean w_v, evaluation
+success) and ``result.json`` with the final evaluation.
+
+``torchrun --nproc_per_node 2 -m bvcf.train ...`` trains with DDP (gloo on
+the CPU, nccl on GPUs): each rank samples its own windows, gradients are
+averaged, rank 0 writes and evaluates.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import torch
+import torch.distributed as dist
+import tyro
+from torch import nn
+from tqdm import tqdm
+
+from bvcf.data.collect import CollectConfig, collect, trajectory_stem
+from bvcf.data.dataset import augment, load_demonstrations, window_buffer
+from bvcf.registry import ABLATIONS, build_policy, method_config
+
+
+@dataclass
+class TrainConfig:
+    task: str = "UR5eGrasp-v1"
+    method: str = "bvcf"
+    no_uaaf: bool = False
+    """ablation: fixed fusion weights 1/2"""
+    no_gat_tf: bool = False
+    """ablation: concatenation MLP instead of graph attention + LSTM"""
+    no_e2e: bool = False
+    """ablation: visual features detached from the control loss"""
+    camera_size: int = 64
+    demos: int = 100
+    """demonstration episodes (collected when the file is missing)"""
+    demo_path: Optional[Path] = None
+    """default: demos/<task>-<camera_size>/trajectory.rgbd.pd_ee_delta_pose.physx_cpu.h5"""
+    epochs: int = 60
+    """passes over the demonstration steps"""
+    batch_size: int = 16
+    """windows per gradient step"""
+    window: int = 8
+    """consecutive steps per window (the LSTM's horizon in training)"""
+    lr: float = 3e-4
+    lambda_1: float = 0.1
+    lambda_2: float = 0.1
+    beta: float = 1.0
+    augment_shift: int = 3
+    """pixels of random shift of the wrist RGB-D"""
+    seed: int = 0
+    device: str = "cpu"
+    run_dir: Path = Path("runs/train")
+    checkpoint_every: int = 200
+    eval_every: int = 0
+    """evaluate every this many epochs during training (0: only at the end)"""
+    eval_episodes: int = 20
+    eval_seed_start: int = 100_000
+    """held-out evaluation seeds start here (demonstrations use 0, 1, ...)"""
+    resume: bool = False
+
+
+def policy_fields(config: TrainConfig) -> dict:
+    fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta)
+    for switch, changes in ABLATIONS.items():
+        if getattr(config, switch):
+            fields.update(changes)
+    return fields
+
+
+def atomic_save(obj, path: Path) -> None:
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+class LossModule(nn.Module):
+    """Wraps ``policy.loss`` as a forward call, so that DDP sees the computation it must synchronise."""
+
+    def __init__(self, policy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch):
+        return self.policy.loss(batch)
+
+
+def demo_file(config: TrainConfig) -> Path:
+    if config.demo_path is not None:
+        return Path(config.demo_path)
+    collect_config = CollectConfig(task=config.task, episodes=config.demos, obs_mode="rgbd",
+                                   camera_size=config.camera_size)
+    return Path("demos") / f"{config.task}-{config.camera_size}" / f"{trajectory_stem(collect_config)}.h5"
+
+
+def ensure_demonstrations(config: TrainConfig) -> Path:
+    path = demo_file(config)
+    if config.demo_path is None and not path.exists():
+        print(f"collecting {config.demos} demonstrations into {path.parent}")
+        collect(CollectConfig(task=config.task, episodes=config.demos, obs_mode="rgbd",
+                              camera_size=config.camera_size, out=path.parent))
+    return path
+
+
+def _describe_difference(saved: dict, current: dict) -> str:
+    keys = sorted(set(saved) | set(current))
+    return ", ".join(f"{k}: checkpoint {saved.get(k)!r} vs now {current.get(k)!r}"
+                     for k in keys if saved.get(k) != current.get(k))
+
+
+def evaluate_policy(policy, task: str, episodes: int, seed_start: int, camera_size: int,
+                    device: str = "cpu", progress: bool = True) -> dict:
+    """Success rate of ``policy`` over ``episodes`` seeds of the task (its default disturbance)."""
+    from bvcf.envs import ManiSkillTorchRLEnv
+
+    env = ManiSkillTorchRLEnv(task, camera_size=camera_size, seed=seed_start)
+    max_steps = env.maniskill_env._max_episode_steps
+    successes, times = [], []
+    policy.eval()
+
+    def act(td):
+        return td.update(policy.act(td.to(device)).select("action").to(env.device))
+
+    for k in tqdm(range(episodes), desc="evaluate", leave=False, disable=not progress):
+        env.set_seed(seed_start + k)
+        policy.reset()
+        rollout = env.rollout(max_steps, act, break_when_any_done=True, auto_reset=True)
+        success = bool(rollout["next", "success"].any())
+        successes.append(success)
+        if success:
+            times.append(int(rollout["next", "success"].reshape(-1).float().argmax()) + 1)
+    env.close()
+    policy.train()
+    rate = sum(successes) / len(successes)
+    return dict(success_rate=rate, successes=sum(successes), episodes=len(successes),
+                mean_steps_to_success=(sum(times) / len(times)) if times else math.nan)
+
+
+def train(config: TrainConfig) -> dict:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if config.device.startswith("cuda") else "gloo")
+    main_rank = rank == 0
+    run_dir = Path(config.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    checkpoint_path = run_dir / "checkpoint.pt"
+
+    if main_rank:
+        path = ensure_demonstrations(config)
+    if world > 1:
+        dist.barrier()
+    path = demo_file(config)
+    steps = load_demonstrations(path, config.task)
+
+    torch.manual_seed(config.seed + rank)
+    policy_config = method_config(config.method, **policy_fields(config))
+    policy = build_policy(config.method, policy_config).to(config.device)
+    loss_module = LossModule(policy)
+    if world > 1:
+        loss_module = nn.parallel.DistributedDataParallel(loss_module)
+    optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
+    augment_generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
+    buffer = window_buffer(steps, config.window, config.batch_size)
+    steps_per_epoch = max(1, len(steps) // (config.batch_size * config.window))
+    total_steps = config.epochs * steps_per_epoch
+    identity = dict(method=config.method, task=config.task, camera_size=config.camera_size,
+                    policy=dataclasses.asdict(policy_config))
+    step = 0
+    if config.resume and checkpoint_path.exists():
+        checkpoint = torch.load(checkpoint_path, weights_only=False)
+        if checkpoint["identity"] != identity:
+            raise SystemExit(f"{checkpoint_path} is from a different run ("
+                             f"{_describe_difference(checkpoint['identity'], identity)}); "
+                             f"use another --run-dir or drop --resume")
+        policy.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        torch.set_rng_state(checkpoint["rng"][rank] if rank < len(checkpoint["rng"]) else checkpoint["rng"][0])
+        augment_generator.set_state(checkpoint["augment_rng"])
+        step = checkpoint["step"]
+    elif checkpoint_path.exists() and main_rank and not config.resume:
+        checkpoint_path.unlink()
+
+    writer = None
+    if main_rank:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(run_dir / "tb"))
+    progress = tqdm(total=total_steps, initial=step, desc=f"train {config.method} {config.task}",
+                    disable=not main_rank)
+    last_good = step
+    while step < total_steps:
+        batch = buffer.sample().reshape(config.batch_size, config.window).to(config.device)
+        batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator)
+        terms = loss_module(batch)
+        for name, value in terms.items():
+            if not torch.isfinite(value):
+                raise SystemExit(f"{name} is {float(value)} at step {step}; stopped. The last good checkpoint "
+                                 f"is {checkpoint_path} (step {last_good})")
+        optimizer.zero_grad()
+        terms["loss"].backward()
+        optimizer.step()
+        step += 1
+        if main_rank:
+            scalars = {k: float(v.detach()) for k, v in terms.items()}
+            for name, value in scalars.items():
+                writer.add_scalar(f"train/{name}", value, step)
+            progress.update(1)
+            progress.set_postfix({k.replace("loss_", ""): f"{v:.3g}" for k, v in scalars.items()})
+        if step % config.checkpoint_every == 0 or step == total_steps:
+            rng = [torch.get_rng_state()]
+            if world > 1:
+                gathered = [None] * world
+                dist.all_gather_object(gathered, torch.get_rng_state())
+                rng = gathered
+            if main_rank:
+                atomic_save(dict(identity=identity, model=policy.state_dict(), optimizer=optimizer.state_dict(),
+                                 step=step, rng=rng, augment_rng=augment_generator.get_state(),
+                                 train_config=dataclasses.asdict(config) | dict(run_dir=str(config.run_dir),
+                                                                               demo_path=str(path))),
+                            checkpoint_path)
+                last_good = step
+        if main_rank and config.eval_every and step % (config.eval_every * steps_per_epoch) == 0 and step < total_steps:
+            result = evaluate_policy(policy, config.task, max(1, config.eval_episodes // 4), config.eval_seed_start,
+                                     config.camera_size, config.device)
+            writer.add_scalar("eval/success_rate", result["success_rate"], step)
+    progress.close()
+
+    result: dict = dict(steps=step, demonstrations=str(path), demo_steps=len(steps))
+    if main_rank and config.eval_episodes > 0:
+        evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,
+                                     config.camera_size, config.device)
+        writer.add_scalar("eval/success_rate", evaluation["success_rate"], step)
+        result.update(evaluation)
+        print(f"{config.method} on {config.task}: success {evaluation['successes']}/{evaluation['episodes']} "
+              f"({evaluation['success_rate']:.0%}) on held-out seeds {config.eval_seed_start}.."
+              f"{config.eval_seed_start + config.eval_episodes - 1}")
+    if main_rank:
+        (run_dir / "result.json").write_text(json.dumps(result, indent=2))
+        writer.close()
+    if world > 1:
+        dist.destroy_process_group()
+    return dict(result, policy=policy)
+
+
+def main(config: TrainConfig) -> None:
+    train(config)
+
+
+if __name__ == "__main__":
+    main(tyro.cli(TrainConfig))
