@@ -75,6 +75,8 @@ class TrainConfig:
     eval_seed_start: int = 100_000
     """held-out evaluation seeds start here (demonstrations use 0, 1, ...)"""
     resume: bool = False
+    stop_after_steps: Optional[int] = None
+    """end this invocation (checkpointed) once this many steps are done; --resume goes on"""
 
 
 def policy_fields(config: TrainConfig) -> dict:
@@ -206,13 +208,14 @@ def train(config: TrainConfig) -> dict:
     progress = tqdm(total=total_steps, initial=step, desc=f"train {config.method} {config.task}",
                     disable=not main_rank)
     last_good = step
-    while step < total_steps:
+    end = total_steps if config.stop_after_steps is None else min(total_steps, config.stop_after_steps)
+    while step < end:
         batch = buffer.sample().reshape(config.batch_size, config.window).to(config.device)
         batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator)
         terms = loss_module(batch)
         for name, value in terms.items():
             if not torch.isfinite(value):
-                raise SystemExit(f"{name} is {float(value)} at step {step}; stopped. The last good checkpoint "
+                raise SystemExit(f"{name} is {float(value.detach())} at step {step}; stopped. The last good checkpoint "
                                  f"is {checkpoint_path} (step {last_good})")
         optimizer.zero_grad()
         terms["loss"].backward()
@@ -224,7 +227,7 @@ def train(config: TrainConfig) -> dict:
                 writer.add_scalar(f"train/{name}", value, step)
             progress.update(1)
             progress.set_postfix({k.replace("loss_", ""): f"{v:.3g}" for k, v in scalars.items()})
-        if step % config.checkpoint_every == 0 or step == total_steps:
+        if step % config.checkpoint_every == 0 or step == end:
             rng = [torch.get_rng_state()]
             if world > 1:
                 gathered = [None] * world
@@ -244,7 +247,7 @@ def train(config: TrainConfig) -> dict:
     progress.close()
 
     result: dict = dict(steps=step, demonstrations=str(path), demo_steps=len(steps))
-    if main_rank and config.eval_episodes > 0:
+    if main_rank and config.eval_episodes > 0 and step == total_steps:
         evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,
                                      config.camera_size, config.device)
         writer.add_scalar("eval/success_rate", evaluation["success_rate"], step)

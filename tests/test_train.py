@@ -1,0 +1,98 @@
+"""bvcf.train: the loss falls, resume is exact, bad checkpoints and NaNs stop with a message, DDP runs."""
+
+import dataclasses
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from bvcf.data.collect import CollectConfig, collect
+from bvcf.data.dataset import DemonstrationError, load_demonstrations, window_buffer
+from bvcf.model.policy import BVCFPolicy
+from bvcf.registry import build_policy, method_config
+from bvcf.train import TrainConfig, policy_fields, train
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("grasp-demos")
+    return collect(CollectConfig(task="UR5eGrasp-v1", episodes=2, obs_mode="rgbd", camera_size=32, out=out)).trajectory_path
+
+
+def tiny(demos, run_dir, **changes):
+    base = TrainConfig(demo_path=demos, camera_size=32, epochs=2, batch_size=2, window=4, run_dir=run_dir,
+                       checkpoint_every=3, eval_episodes=0)
+    return dataclasses.replace(base, **changes)
+
+
+def fixed_batch_loss(policy, demos):
+    torch.manual_seed(123)
+    batch = window_buffer(load_demonstrations(demos), 4, 4).sample().reshape(4, 4)
+    with torch.no_grad():
+        return float(policy.loss(batch)["loss"])
+
+
+def test_a_tiny_run_lowers_the_loss(demos, tmp_path):
+    config = tiny(demos, tmp_path, epochs=12, lr=1e-3)
+    torch.manual_seed(config.seed)
+    initial = build_policy("bvcf", method_config("bvcf", **policy_fields(config)))
+    trained = train(config)["policy"]
+    assert fixed_batch_loss(trained, demos) < 0.8 * fixed_batch_loss(initial, demos)
+
+
+def test_resume_after_a_stop_reproduces_the_uninterrupted_run(demos, tmp_path):
+    whole = train(tiny(demos, tmp_path / "whole"))
+    train(tiny(demos, tmp_path / "split", stop_after_steps=4))
+    resumed = train(tiny(demos, tmp_path / "split", resume=True))
+    assert resumed["steps"] == whole["steps"]
+    for (name, a), b in zip(whole["policy"].state_dict().items(), resumed["policy"].state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+    saved = [torch.load(tmp_path / run / "checkpoint.pt", weights_only=False)["optimizer"] for run in ("whole", "split")]
+    for a, b in zip(saved[0]["state"].values(), saved[1]["state"].values()):
+        torch.testing.assert_close(a["exp_avg"], b["exp_avg"], rtol=0, atol=0)
+
+
+def test_a_checkpoint_of_another_config_is_refused(demos, tmp_path):
+    train(tiny(demos, tmp_path, stop_after_steps=3))
+    with pytest.raises(SystemExit, match="uaaf"):
+        train(tiny(demos, tmp_path, no_uaaf=True, resume=True))
+
+
+def test_missing_or_corrupt_demonstrations_name_the_file_and_the_command(tmp_path):
+    missing = tmp_path / "nothing.h5"
+    with pytest.raises(DemonstrationError, match=r"nothing\.h5.*python -m bvcf\.collect"):
+        load_demonstrations(missing, "UR5eGrasp-v1")
+    broken = tmp_path / "broken.h5"
+    broken.write_bytes(b"not hdf5")
+    broken.with_suffix(".json").write_text('{"episodes": [{"episode_id": 0}]}')
+    with pytest.raises(DemonstrationError, match=r"broken\.h5.*python -m bvcf\.collect"):
+        load_demonstrations(broken, "UR5eGrasp-v1")
+
+
+def test_a_nan_loss_stops_naming_the_step_and_term(demos, tmp_path, monkeypatch):
+    calls = {"n": 0}
+    original = BVCFPolicy.loss
+
+    def poisoned(self, batch):
+        terms = original(self, batch)
+        calls["n"] += 1
+        if calls["n"] == 5:
+            terms["loss_recon"] = terms["loss_recon"] * float("nan")
+            terms["loss"] = terms["loss"] + terms["loss_recon"]
+        return terms
+
+    monkeypatch.setattr(BVCFPolicy, "loss", poisoned)
+    with pytest.raises(SystemExit, match=r"loss.* at step 4.*step 3"):
+        train(tiny(demos, tmp_path))
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["step"] == 3
+
+
+def test_ddp_with_torchrun_on_two_processes(demos, tmp_path):
+    command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "bvcf.train",
+               "--demo-path", str(demos), "--camera-size", "32", "--epochs", "1", "--batch-size", "2", "--window", "4",
+               "--eval-episodes", "0", "--run-dir", str(tmp_path)]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "result.json").exists()
