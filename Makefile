@@ -3,9 +3,9 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.bvcf-setup-done
-RUN_DIR ?= runs/first_run
+RUN_DIR ?= runs/train
 
-.PHONY: run test bench setup clean
+.PHONY: run first-run test bench setup clean
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
@@ -14,7 +14,10 @@ $(STAMP): pyproject.toml scripts/setup.sh
 setup: $(STAMP)
 
 run: $(STAMP)
-	$(PY) -m bvcf.first_run --run-dir $(RUN_DIR)
+	$(PY) -m bvcf.train --run-dir $(RUN_DIR)
+
+first-run: $(STAMP)
+	$(PY) -m bvcf.first_run --run-dir runs/first_run
 
 test: $(STAMP)
 	$(PY) -m pytest -q tests

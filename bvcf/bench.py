@@ -12,6 +12,10 @@ env_steps: env steps/s of each task with obs_mode ``state`` and ``rgbd``
 disturbance, next to ManiSkill's PickCube-v1 in the same obs mode, as
 ratios. ``--sim-backend physx_cuda --num-envs 64`` measures the GPU-batched
 path where a GPU exists.
+
+policy: BVCF inference latency (median ms of ``act``, 64 x 64 RGB-D) at
+batch 1 and 64, against a 3-layer MLP on the same proprioceptive input as
+the floor, and training samples/s (16 windows x 8 steps per step).
 """
 
 from __future__ import annotations
@@ -136,9 +140,72 @@ def bench_env_steps(resolution: int = 128, steps: int = 200, num_envs: int = 1,
     return results
 
 
+def _observation_batch(batch: int, size: int):
+    import torch
+    from tensordict import TensorDict
+
+    g = torch.Generator().manual_seed(0)
+    intrinsic = torch.tensor([[size * 0.9, 0, size / 2], [0, size * 0.9, size / 2], [0, 0, 1.0]])
+    extrinsic = torch.tensor([[1.0, 0, 0, 0.1], [0, -1, 0, 0.0], [0, 0, -1, 0.4]])
+    return TensorDict(
+        rgb=torch.randint(0, 255, (batch, size, size, 3), generator=g, dtype=torch.uint8),
+        depth=torch.randint(200, 600, (batch, size, size, 1), generator=g).to(torch.int16),
+        intrinsic=intrinsic.expand(batch, 3, 3).clone(), extrinsic=extrinsic.expand(batch, 3, 4).clone(),
+        qpos=torch.randn(batch, 8, generator=g), qvel=torch.randn(batch, 8, generator=g),
+        tcp_pose=torch.randn(batch, 7, generator=g), ft_wrench=torch.randn(batch, 6, generator=g), batch_size=[batch])
+
+
+def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
+    import torch
+
+    from bvcf.model.policy import BVCFPolicy
+
+    torch.manual_seed(0)
+    policy = BVCFPolicy().eval()
+    mlp = torch.nn.Sequential(torch.nn.Linear(29, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256), torch.nn.ReLU(),
+                              torch.nn.Linear(256, 7))
+    results = {}
+    print(f"\n== policy: inference, {resolution}x{resolution} RGB-D, median of {repeats}, "
+          f"{torch.get_num_threads()} threads ==")
+    print(f"{'batch':>6}{'BVCF ms':>10}{'Hz':>9}{'MLP ms':>9}{'x MLP':>8}")
+    for batch in (1, 64):
+        obs = _observation_batch(batch, resolution)
+        state = torch.cat([obs["qpos"], obs["qvel"], obs["tcp_pose"], obs["ft_wrench"]], -1)
+
+        def bvcf_act():
+            policy.reset()
+            return policy.act(obs)
+
+        with torch.no_grad():
+            bvcf = median_seconds(bvcf_act, repeats)
+            floor = median_seconds(lambda: mlp(state), repeats)
+        results[f"act_ms_batch{batch}"] = bvcf * 1e3
+        print(f"{batch:>6}{bvcf * 1e3:>10.2f}{batch / bvcf:>9.0f}{floor * 1e3:>9.3f}{bvcf / floor:>8.0f}")
+    from tensordict import TensorDict
+
+    policy.train()
+    optimizer = torch.optim.Adam(policy.parameters(), lr=3e-4)
+    windows, steps = 16, 8
+    obs = _observation_batch(windows * steps, resolution).reshape(windows, steps)
+    batch = TensorDict(observation=obs, action=torch.rand(windows, steps, 7) * 2 - 1, batch_size=[windows, steps])
+
+    def train_step():
+        loss = policy.loss(batch)["loss"]
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    seconds = median_seconds(train_step, max(5, repeats // 5), warmup=2)
+    results["train_samples_per_s"] = windows * steps / seconds
+    print(f"training: {windows * steps / seconds:.0f} samples/s ({seconds * 1e3:.0f} ms per step of "
+          f"{windows}x{steps})")
+    print(f"target: >= 500 Hz at batch 1  ->  measured {1e3 / results['act_ms_batch1']:.0f} Hz")
+    return results
+
+
 @dataclass
 class BenchConfig:
-    only: Optional[Literal["capture", "env_steps"]] = None
+    only: Optional[Literal["capture", "env_steps", "policy"]] = None
     """run one section only"""
     resolution: int = 128
     repeats: int = 100
@@ -150,7 +217,8 @@ class BenchConfig:
 
 def main(cfg: BenchConfig) -> None:
     sections = {"capture": lambda: bench_capture(cfg.resolution, cfg.repeats),
-                "env_steps": lambda: bench_env_steps(cfg.resolution, cfg.steps, cfg.num_envs, cfg.sim_backend)}
+                "env_steps": lambda: bench_env_steps(cfg.resolution, cfg.steps, cfg.num_envs, cfg.sim_backend),
+                "policy": lambda: bench_policy(64, cfg.repeats)}
     for name, run in sections.items():
         if cfg.only in (None, name):
             run()

@@ -1,4 +1,4 @@
-"""`make run`'s path: the robot in its scene, an RGB-D frame and a short motion, written to the run folder."""
+"""`make first-run`'s path: the robot in its scene, an RGB-D frame and a short motion, written to the run folder."""
 
 import json
 
