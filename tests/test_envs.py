@@ -1,0 +1,33 @@
+"""The torchrl env over our tasks: specs check out, rollouts run, ParallelEnv batches on the CPU."""
+
+import functools
+
+import torch
+from torchrl.envs import ParallelEnv
+from torchrl.envs.utils import check_env_specs
+
+from bvcf.envs import ManiSkillTorchRLEnv
+from bvcf.model.policy import OBS_KEYS
+
+
+def test_specs_match_the_data_and_a_rollout_runs():
+    env = ManiSkillTorchRLEnv("UR5ePegInsertion-v1", camera_size=32)
+    check_env_specs(env)
+    rollout = env.rollout(4)
+    assert rollout.batch_size == (1, 4)
+    assert set(OBS_KEYS) <= set(rollout.keys())
+    assert rollout["rgb"].dtype == torch.uint8 and rollout["depth"].dtype == torch.int16
+    assert rollout["next", "reward"].shape == (1, 4, 1)
+    env.close()
+
+
+def test_parallel_env_batches_cpu_processes():
+    make = functools.partial(ManiSkillTorchRLEnv, "UR5eGrasp-v1", camera_size=32)
+    env = ParallelEnv(2, make, mp_start_method="spawn")
+    try:
+        env.set_seed(0)  # worker i gets seed i
+        rollout = env.rollout(3)
+        assert rollout.batch_size == (2, 1, 3)  # workers x envs per worker x steps
+        assert not torch.equal(rollout["rgb"][0, 0, 0], rollout["rgb"][1, 0, 0])  # different objects and poses
+    finally:
+        env.close()
