@@ -8,8 +8,10 @@ its measured depth, is back-projected through the intrinsics
 (eq. 6, p_c = K^-1 u d) and carried into the world frame with the camera
 extrinsics; a keypoint is the p-weighted mean of those points, and the
 p-weighted covariance of those points, Sigma_v, is how spread out it is.
-sigma_v = H(p) + tr(Sigma_v) (eq. 7), averaged over the keypoints, with
-tr in dm^2 so that both terms are of order one (a 10 cm spread is 1).
+sigma_v = H(p) + tr(Sigma_v) (eq. 7), averaged over the keypoints. Both
+terms are put on a scale of order one, so that sigma_v and sigma_c meet in
+UAAF's softmax on equal terms: H in units of its maximum log(hw) (1 for a
+uniform map), tr in dm^2 (a 10 cm spread is 1).
 """
 
 from __future__ import annotations
@@ -60,7 +62,7 @@ class PerceptionOutput:
     keypoints_pixel: torch.Tensor  # (B, K, 2) image coordinates
     keypoint_depth: torch.Tensor  # (B, K) m
     probabilities: torch.Tensor  # p(f_v) (B, K, h*w)
-    entropy: torch.Tensor  # H(p) (B,), mean over keypoints
+    entropy: torch.Tensor  # H(p) / log(hw) (B,), mean over keypoints
     covariance_trace: torch.Tensor  # tr(Sigma_v) (B,), dm^2, mean over keypoints
     sigma_v: torch.Tensor  # eq. 7 (B,)
     feature_maps: torch.Tensor  # (B, C, h, w), input of the reconstruction decoder
@@ -115,7 +117,7 @@ class VisualPerception(nn.Module):
         pooled = maps.mean((2, 3))
         features = self.project(torch.cat([mean.flatten(1), (keypoint_pixel / max(height, width)).flatten(1),
                                            keypoint_depth, h_p / math.log(h * w), pooled], 1))
-        h_mean, tr_mean = h_p.mean(1), covariance_trace.mean(1)
+        h_mean, tr_mean = h_p.mean(1) / math.log(h * w), covariance_trace.mean(1)
         return PerceptionOutput(features=features, keypoints_world=mean, keypoints_pixel=keypoint_pixel,
                                 keypoint_depth=keypoint_depth, probabilities=p, entropy=h_mean,
                                 covariance_trace=tr_mean, sigma_v=h_mean + tr_mean, feature_maps=maps)
