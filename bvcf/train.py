@@ -80,7 +80,7 @@ class TrainConfig:
 
 
 def policy_fields(config: TrainConfig) -> dict:
-    fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta)
+    fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta, memory=config.window)
     for switch, changes in ABLATIONS.items():
         if getattr(config, switch):
             fields.update(changes)

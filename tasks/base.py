@@ -65,6 +65,8 @@ class UR5eTableEnv(BaseEnv):
 
     reference_waypoints = 1
     """number of points of the reference path after the start point"""
+    visual_target_actor: Optional[str] = None
+    """name of the actor whose position is the task's target state for vision (recorded in env_states)"""
 
     SUPPORTED_ROBOTS = ["ur5e"]
     SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]

@@ -119,6 +119,7 @@ class TabletopObjectEnv(UR5eTableEnv):
     of object pushes."""
 
     object_pool: tuple[GraspObject, ...] = OBJECTS
+    visual_target_actor = "object"
 
     def __init__(self, *args, reconfiguration_freq=None, num_envs: int = 1, **kwargs):
         if reconfiguration_freq is None:

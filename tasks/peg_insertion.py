@@ -55,6 +55,7 @@ class UR5ePegInsertionEnv(UR5eTableEnv):
     """
 
     reference_waypoints = 2
+    visual_target_actor = "hole_fixture"
     hold_gripper = -1.0  # the peg starts in the closed gripper
 
     def _load_scene(self, options: dict):

@@ -35,14 +35,24 @@ def _read(group) -> dict:
     return {k: _read(v) if isinstance(v, h5py.Group) else torch.from_numpy(np.asarray(v[:])) for k, v in group.items()}
 
 
+def visual_target_actor(env_id: str):
+    """The actor whose recorded position is the task's target state (None when the task names none)."""
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    spec = REGISTERED_ENVS.get(env_id)
+    return getattr(spec.cls, "visual_target_actor", None) if spec is not None else None
+
+
 def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
-    """All steps of all episodes in ``path``: observation keys, ``action``, ``episode``, ``step``."""
+    """All steps of all episodes in ``path``: observation keys, ``action``, ``episode``, ``step``, and
+    ``target_position`` (the task's target state, from the recorded env states) where the task names one."""
     path = Path(path)
     json_path = path.with_suffix(".json")
     if not path.exists() or not json_path.exists():
         raise DemonstrationError(f"no demonstrations at {path} (and its .json); make them with: {collect_command(task)}")
     try:
         meta = json.loads(json_path.read_text())
+        target_actor = visual_target_actor(meta["env_info"]["env_id"])
         with h5py.File(path, "r") as h5:
             episodes = []
             for index, episode in enumerate(meta["episodes"]):
@@ -54,9 +64,13 @@ def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
                 actions = torch.from_numpy(group["actions"][:]).float()
                 steps = len(actions)
                 td = TensorDict({k: v[:steps] for k, v in obs.items()}, batch_size=[steps])
-                episodes.append(TensorDict(observation=td, action=actions,
-                                           episode=torch.full((steps,), index, dtype=torch.long),
-                                           step=torch.arange(steps), batch_size=[steps]))
+                episode_td = TensorDict(observation=td, action=actions,
+                                        episode=torch.full((steps,), index, dtype=torch.long),
+                                        step=torch.arange(steps), batch_size=[steps])
+                if target_actor is not None:
+                    episode_td["target_position"] = torch.from_numpy(
+                        group["env_states"]["actors"][target_actor][:steps, :3]).float()
+                episodes.append(episode_td)
     except DemonstrationError:
         raise
     except (OSError, KeyError, ValueError, TypeError) as error:

@@ -100,7 +100,7 @@ class ControlOutput:
 class SlidingModeImpedance(nn.Module):
     """Eq. 8-12 with learnable positive gains (diagonal lambda, K_s, K_d; boundary layer phi)."""
 
-    def __init__(self, lam: float = 4.0, switching_gain: float = 0.5, stiffness: float = 300.0,
+    def __init__(self, lam: float = 4.0, switching_gain: float = 5.0, stiffness: float = 300.0,
                  boundary: float = 0.05, dt: float = 0.05, feature_dim: int = 64):
         super().__init__()
         inv = lambda v: torch.log(torch.expm1(torch.tensor(float(v))))  # softplus^-1

@@ -3,14 +3,19 @@
 Observations are a TensorDict with the keys of :data:`OBS_KEYS` (what
 :mod:`bvcf.envs` produces), batched (B,) for ``act`` and (B, T) time windows
 for ``loss``. The action is the task controller's normalised
-``pd_ee_delta_pose`` command (3 translation, 3 rotation, gripper).
+``pd_ee_delta_pose`` command (3 translation, 3 rotation, gripper): the
+translation is the control branch's velocity command ``v_cmd`` (servoing to
+the visual target) over one control step, plus the head's correction from
+the fused GAT-TF state; rotation and gripper come from the head.
 
 Loss (eq. 18): L = L_task + lambda_1 L_stab + lambda_2 L_recon, where
 - L_task (eq. 19) compares what the fused state decodes to with the
   demonstrated motion x_d: the squared error of the action, plus the
   Gaussian negative log-likelihood of the demonstrated TCP velocity under the
   control branch's command v_cmd and its covariance Sigma_c (which is how
-  Sigma_c of eq. 12 is learned);
+  Sigma_c of eq. 12 is learned), plus, where the demonstrations record the
+  task's target (``target_position``: the object, the hole), the squared
+  error of the visual target estimate that the control branch servoes to;
 - L_stab (eq. 20) = max(0, Vdot + eta ||s||) with Vdot = s^T sdot for the
   fused action's velocity under the nominal model (see :mod:`.control`);
 - L_recon (eq. 21) = ||I_t - I_hat_t||^2 of a decoder from the visual
@@ -65,6 +70,8 @@ class BVCFConfig:
     """s per control step"""
     pos_scale: float = 0.1
     """m per unit of the normalised translation action"""
+    memory: int = 8
+    """steps the LSTM sees in ``act``, from a zero state, as in the training windows"""
 
 
 class BVCFPolicy(nn.Module):
@@ -83,7 +90,8 @@ class BVCFPolicy(nn.Module):
         self.temporal = GATTemporalFusion(c.feature_dim, 4, c.heads, c.head_dim, c.hidden, enabled=c.gat_tf)
         self.head = nn.Sequential(nn.Linear(c.hidden + c.feature_dim, c.hidden), nn.ReLU(), nn.Linear(c.hidden, ACTION_DIM))
         self.decoder = nn.Sequential(nn.Conv2d(c.channels, c.channels, 3, padding=1), nn.ReLU(), nn.Conv2d(c.channels, 4, 1))
-        self._state: Optional[tuple[torch.Tensor, torch.Tensor]] = None
+        self._history: Optional[torch.Tensor] = None  # (B, memory, nodes, dim) of the last steps
+        self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset
 
     # one time step, flattened over (B*T) ---------------------------------------
     def _step_features(self, obs: TensorDict) -> dict:
@@ -92,7 +100,8 @@ class BVCFPolicy(nn.Module):
         detach = (lambda t: t.detach()) if not c.e2e else (lambda t: t)
         features = detach(per.features)
         weights = torch.softmax(self.target_weights(features), -1)
-        target = (weights[..., None] * detach(per.keypoints_world)).sum(1) + 0.1 * torch.tanh(self.target_offset(features))
+        estimate = (weights[..., None] * detach(per.keypoints_world)).sum(1)  # x_v: where vision puts the target
+        target = estimate + 0.1 * torch.tanh(self.target_offset(features))  # x_d the control branch servoes to
         tcp = obs["tcp_pose"].float()
         qpos, qvel = obs["qpos"].float(), obs["qvel"].float()
         x_dot = (position_jacobian(qpos[:, :6]).float() @ qvel[:, :6, None])[..., 0]
@@ -109,37 +118,64 @@ class BVCFPolicy(nn.Module):
         joint = self.joint_encoder(torch.cat([qpos, qvel, tcp], -1))
         wrench = self.force_encoder(force)
         nodes = torch.stack([2 * w_v[:, None] * x_v, joint, wrench, 2 * w_c[:, None] * x_c], 1)
-        return dict(per=per, ctrl=ctrl, x_f=x_f, w_v=w_v, w_c=w_c, nodes=nodes, x_dot=x_dot, target=target)
+        return dict(per=per, ctrl=ctrl, x_f=x_f, w_v=w_v, w_c=w_c, nodes=nodes, x_dot=x_dot, target=target,
+                    estimate=estimate)
 
     def forward(self, obs: TensorDict, state=None):
-        """obs with batch (B, T) -> (action (B, T, 7), step features, attention, new LSTM state)."""
+        """obs with batch (B, T), a window from a zero LSTM state -> (action (B, T, 7), step features,
+        attention, LSTM state)."""
         b, t = obs.batch_size[:2]
         flat = obs.reshape(b * t)
         step = self._step_features(flat)
         out, attention, state = self.temporal(step["nodes"].view(b, t, *step["nodes"].shape[1:]), state)
         raw = self.head(torch.cat([out, step["x_f"].view(b, t, -1)], -1))
-        return torch.tanh(raw), step, attention, state
+        return self._action(raw, step["ctrl"].v_cmd.view(b, t, 3)), step, attention, state
+
+    def _action(self, head: torch.Tensor, v_cmd: torch.Tensor) -> torch.Tensor:
+        """The control branch's velocity command as the translation step, plus the head's correction;
+        rotation and gripper from the head. Normalised to the controller's [-1, 1]."""
+        c = self.config
+        translation = v_cmd * c.control_dt / c.pos_scale + torch.tanh(head[..., :3])
+        return torch.cat([translation.clamp(-1, 1), torch.tanh(head[..., 3:])], -1)
 
     # the policy interface -------------------------------------------------------
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
-        """Forget the LSTM state of the given envs (all if None)."""
-        if self._state is None or env_ids is None:
-            self._state = None
+        """Forget the history of the given envs (all if None)."""
+        if self._history is None or env_ids is None:
+            self._history = None
             return
-        for part in self._state:
-            part[:, env_ids] = 0.0
+        self._count[env_ids] = 0
 
     @torch.no_grad()
     def act(self, obs: TensorDict) -> TensorDict:
-        """One step for a (B,) batch of observations; keeps the LSTM state between calls."""
-        action, step, attention, self._state = self.forward(obs.unsqueeze(1), self._state)
+        """One step for a (B,) batch of observations. The LSTM runs from a zero state over the
+        last ``memory`` steps of each env (fewer after a reset), as it does over training windows."""
+        b = obs.batch_size[0]
+        step = self._step_features(obs)
+        nodes = step["nodes"]
+        if self._history is None or self._history.shape[0] != b:
+            self._history = nodes.new_zeros(b, self.config.memory, *nodes.shape[1:])
+            self._count = torch.zeros(b, dtype=torch.long, device=nodes.device)
+        self._history = torch.cat([self._history[:, 1:], nodes[:, None]], 1)
+        self._count = (self._count + 1).clamp(max=self.config.memory)
+        out = nodes.new_zeros(b, self.temporal.hidden)
+        attention = None
+        for count in self._count.unique().tolist():
+            envs = (self._count == count).nonzero()[:, 0]
+            seq, alpha, _ = self.temporal(self._history[envs, -count:])
+            out[envs] = seq[:, -1]
+            if alpha is not None:
+                if attention is None:
+                    attention = alpha.new_zeros(b, *alpha.shape[2:])
+                attention[envs] = alpha[:, -1]
+        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd)
         per, ctrl = step["per"], step["ctrl"]
-        out = TensorDict(action=action[:, 0], w_v=step["w_v"], w_c=step["w_c"], sigma_v=per.sigma_v,
-                         sigma_c=ctrl.sigma_c, V=ctrl.V, keypoints=per.keypoints_pixel,
-                         visual_target=step["target"], batch_size=obs.batch_size)
+        result = TensorDict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=per.sigma_v,
+                            sigma_c=ctrl.sigma_c, V=ctrl.V, keypoints=per.keypoints_pixel,
+                            visual_target=step["estimate"], batch_size=obs.batch_size)
         if attention is not None:
-            out["attention"] = attention[:, 0]
-        return out
+            result["attention"] = attention
+        return result
 
     def loss(self, batch: TensorDict) -> TensorDict:
         """Named loss terms for a (B, T) window batch with ``observation`` and ``action`` entries."""
@@ -152,6 +188,11 @@ class BVCFPolicy(nn.Module):
         demo_velocity = target_action[..., :3].reshape(b * t, 3) * c.pos_scale / c.control_dt
         nll = F.gaussian_nll_loss(ctrl.v_cmd, demo_velocity, ctrl.log_var.exp(), full=False)
         loss_task = action_error + 0.01 * nll
+        if "target_position" in batch.keys():
+            # eq. 19 on the visual state estimate: x_v's target against the desired state x_d the
+            # demonstrations record (in dm, so that a 10 cm miss costs 1)
+            miss = (step["estimate"] - batch["target_position"].reshape(b * t, 3).float()) * 10.0
+            loss_task = loss_task + (miss**2).sum(-1).mean()
         # eq. 20: Vdot = s^T sdot, sdot = -(v_f - xdot) / dt - lambda xdot for the fused action's velocity v_f
         v_f = action[..., :3].reshape(b * t, 3) * c.pos_scale / c.control_dt
         s_dot = -(v_f - step["x_dot"]) / c.control_dt - ctrl.lam * step["x_dot"]
