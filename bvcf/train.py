@@ -49,11 +49,11 @@ class TrainConfig:
     no_e2e: bool = False
     """ablation: visual features detached from the control loss"""
     camera_size: int = 64
-    demos: int = 100
+    demos: int = 150
     """demonstration episodes (collected when the file is missing)"""
     demo_path: Optional[Path] = None
     """default: demos/<task>-<camera_size>/trajectory.rgbd.pd_ee_delta_pose.physx_cpu.h5"""
-    epochs: int = 60
+    epochs: int = 120
     """passes over the demonstration steps"""
     batch_size: int = 16
     """windows per gradient step"""
@@ -113,9 +113,9 @@ def demo_file(config: TrainConfig) -> Path:
 
 
 def ensure_demonstrations(config: TrainConfig) -> Path:
+    """The demonstration file; by default collected, or topped up to ``demos`` episodes, first."""
     path = demo_file(config)
-    if config.demo_path is None and not path.exists():
-        print(f"collecting {config.demos} demonstrations into {path.parent}")
+    if config.demo_path is None:
         collect(CollectConfig(task=config.task, episodes=config.demos, obs_mode="rgbd",
                               camera_size=config.camera_size, out=path.parent))
     return path
