@@ -52,7 +52,9 @@ class TrainConfig:
     demos: int = 150
     """demonstration episodes (collected when the file is missing)"""
     demo_path: Optional[Path] = None
-    """default: demos/<task>-<camera_size>/trajectory.rgbd.pd_ee_delta_pose.physx_cpu.h5"""
+    """default: demos/<task>-<camera_size>[-noise<n>]/trajectory.rgbd.pd_ee_delta_pose.physx_cpu.h5"""
+    demo_action_noise: float = 0.05
+    """noise on the expert's commands while collecting (see bvcf.collect --action-noise)"""
     epochs: int = 120
     """passes over the demonstration steps"""
     batch_size: int = 16
@@ -109,7 +111,8 @@ def demo_file(config: TrainConfig) -> Path:
         return Path(config.demo_path)
     collect_config = CollectConfig(task=config.task, episodes=config.demos, obs_mode="rgbd",
                                    camera_size=config.camera_size)
-    return Path("demos") / f"{config.task}-{config.camera_size}" / f"{trajectory_stem(collect_config)}.h5"
+    noise = f"-noise{config.demo_action_noise:g}" if config.demo_action_noise > 0 else ""
+    return Path("demos") / f"{config.task}-{config.camera_size}{noise}" / f"{trajectory_stem(collect_config)}.h5"
 
 
 def ensure_demonstrations(config: TrainConfig) -> Path:
@@ -117,7 +120,8 @@ def ensure_demonstrations(config: TrainConfig) -> Path:
     path = demo_file(config)
     if config.demo_path is None:
         collect(CollectConfig(task=config.task, episodes=config.demos, obs_mode="rgbd",
-                              camera_size=config.camera_size, out=path.parent))
+                              camera_size=config.camera_size, out=path.parent,
+                              action_noise=config.demo_action_noise))
     return path
 
 

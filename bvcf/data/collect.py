@@ -50,6 +50,9 @@ class CollectConfig:
     """width and height of both cameras"""
     seed_start: int = 0
     keep_failures: bool = False
+    action_noise: float = 0.0
+    """std of noise on the expert's translation command (normalised units), so demonstrations
+    include the expert recovering from off-path states"""
     """keep failed episodes too"""
     overwrite: bool = False
     """replace an existing, different collection in the output folder"""
@@ -68,7 +71,7 @@ def _settings(config: CollectConfig) -> dict:
     """What must match for a folder's episodes to belong to one collection."""
     return dict(task=config.task, obs_mode=config.obs_mode, control_mode=CONTROL_MODE,
                 disturbance=config.disturbance, camera_size=config.camera_size,
-                seed_start=config.seed_start, keep_failures=config.keep_failures)
+                seed_start=config.seed_start, keep_failures=config.keep_failures, action_noise=config.action_noise)
 
 
 def trajectory_stem(config: CollectConfig) -> str:
@@ -206,7 +209,7 @@ def collect(config: CollectConfig) -> CollectResult:
         while kept < config.episodes and attempts_left > 0:
             while seed in done:
                 seed += 1
-            info = run_expert_episode(env, expert, seed, max_steps)
+            info = run_expert_episode(env, expert, seed, max_steps, config.action_noise)
             success = bool(info["success"][0])
             keep = success or config.keep_failures
             env.flush_trajectory(save=keep)
