@@ -128,3 +128,15 @@ def test_paper_resolution_works():
         assert obs["sensor_data"][uid]["depth"].shape == (1, 720, 1280, 1)
     assert (obs["sensor_data"]["scene_camera"]["depth"] > 0).float().mean() > 0.3  # table and floor in view
     env.close()
+
+
+def test_expert_recovers_from_noise_on_its_approach():
+    from bvcf.tasks.experts import run_expert_episode
+
+    env = gym.make("UR5eGrasp-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose")
+    expert = EXPERTS["UR5eGrasp-v1"](env)
+    clean = run_expert_episode(env, expert, seed=2)
+    noisy = run_expert_episode(env, expert, seed=2, action_noise=0.05)
+    assert bool(clean["success"][0]) and bool(noisy["success"][0])
+    assert float(noisy["trajectory_error"][0]) > float(clean["trajectory_error"][0])
+    env.close()
