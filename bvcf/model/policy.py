@@ -80,7 +80,9 @@ class BVCFPolicy(nn.Module):
         self.config = c = config or BVCFConfig()
         self.perception = VisualPerception(c.num_keypoints, c.channels, c.feature_dim)
         self.target_weights = nn.Linear(c.feature_dim, c.num_keypoints)
-        self.target_offset = nn.Linear(c.feature_dim, 3)
+        # where to go relative to the target depends on the phase, which the arm and gripper state tell
+        self.target_offset = nn.Sequential(nn.Linear(c.feature_dim + 8 + 7, c.feature_dim), nn.ReLU(),
+                                           nn.Linear(c.feature_dim, 3))
         self.desired_features = nn.Parameter(torch.zeros(c.num_keypoints, 2))  # s_v* of eq. 11
         self.control = SlidingModeImpedance(dt=c.control_dt, feature_dim=c.feature_dim)
         control_dim = 3 + 3 + 3 + 1  # u, s, e_f, V
@@ -101,9 +103,10 @@ class BVCFPolicy(nn.Module):
         features = detach(per.features)
         weights = torch.softmax(self.target_weights(features), -1)
         estimate = (weights[..., None] * detach(per.keypoints_world)).sum(1)  # x_v: where vision puts the target
-        target = estimate + 0.1 * torch.tanh(self.target_offset(features))  # x_d the control branch servoes to
         tcp = obs["tcp_pose"].float()
         qpos, qvel = obs["qpos"].float(), obs["qvel"].float()
+        offset = self.target_offset(torch.cat([features, qpos, tcp], -1))
+        target = estimate + 0.1 * torch.tanh(offset)  # x_d the control branch servoes to
         x_dot = (position_jacobian(qpos[:, :6]).float() @ qvel[:, :6, None])[..., 0]
         force = obs["ft_wrench"].float()
         rotation_wc = obs["extrinsic"][:, :, :3].float().transpose(1, 2)
