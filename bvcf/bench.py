@@ -172,12 +172,9 @@ def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
         obs = _observation_batch(batch, resolution)
         state = torch.cat([obs["qpos"], obs["qvel"], obs["tcp_pose"], obs["ft_wrench"]], -1)
 
-        def bvcf_act():
-            policy.reset()
-            return policy.act(obs)
-
-        with torch.no_grad():
-            bvcf = median_seconds(bvcf_act, repeats)
+        policy.reset()
+        with torch.no_grad():  # warm-up fills the LSTM's memory window: the steady state of a rollout
+            bvcf = median_seconds(lambda: policy.act(obs), repeats, warmup=policy.config.memory + 2)
             floor = median_seconds(lambda: mlp(state), repeats)
         results[f"act_ms_batch{batch}"] = bvcf * 1e3
         print(f"{batch:>6}{bvcf * 1e3:>10.2f}{batch / bvcf:>9.0f}{floor * 1e3:>9.3f}{bvcf / floor:>8.0f}")
