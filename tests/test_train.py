@@ -35,11 +35,12 @@ def fixed_batch_loss(policy, demos):
 
 
 def test_a_tiny_run_lowers_the_loss(demos, tmp_path):
-    config = tiny(demos, tmp_path, epochs=12, lr=1e-3)
+    config = tiny(demos, tmp_path, epochs=30, lr=1e-3)
     torch.manual_seed(config.seed)
     initial = build_policy("bvcf", method_config("bvcf", **policy_fields(config)))
     trained = train(config)["policy"]
-    assert fixed_batch_loss(trained, demos) < 0.8 * fixed_batch_loss(initial, demos)
+    before, after = fixed_batch_loss(initial, demos), fixed_batch_loss(trained, demos)
+    assert after < 0.7 * before, (before, after)
 
 
 def test_resume_after_a_stop_reproduces_the_uninterrupted_run(demos, tmp_path):
