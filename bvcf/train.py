@@ -169,11 +169,11 @@ def train(config: TrainConfig) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint_path = run_dir / "checkpoint.pt"
 
+    path = demo_file(config)
     if main_rank:
-        path = ensure_demonstrations(config)
+        ensure_demonstrations(config)
     if world > 1:
         dist.barrier()
-    path = demo_file(config)
     steps = load_demonstrations(path, config.task)
 
     torch.manual_seed(config.seed + rank)

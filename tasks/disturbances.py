@@ -194,6 +194,9 @@ OCCLUDER_SWEEP = 0.2  # m either side of the line of sight
 OCCLUDER_DEPTH_FRACTION = 0.45  # of the way from the scene camera to the workspace centre
 OCCLUDER_PARK = (0.0, 0.0, -3.0)  # below the floor, out of every view
 PUSH_DURATION_S = 0.2
+UP = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+# ROS-style camera body frame (x forward) -> OpenCV (z forward), as ManiSkill's extrinsics use it
+ROS_TO_CV = torch.tensor([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=torch.float64).T
 
 
 def _unit_vectors(n: int, generator: torch.Generator) -> torch.Tensor:
@@ -216,6 +219,9 @@ def _matrix_to_pose(m: torch.Tensor):
 
 def _pose_to_matrix(pose) -> torch.Tensor:
     return torch.as_tensor(pose.to_transformation_matrix(), dtype=torch.float64)
+
+
+GL_TO_ROS = _pose_to_matrix(sapien.Pose(q=[-0.5, -0.5, 0.5, 0.5]))
 
 
 class DisturbanceDriver:
@@ -246,6 +252,10 @@ class DisturbanceDriver:
         self.lights: list[list] = []
         self.nominal_lights: list[list[tuple]] = []
         self.occluder = None
+
+    @property
+    def moves_cameras(self) -> bool:
+        return self.config.camera_position_jitter_mm > 0 or self.config.camera_rotation_jitter_deg > 0
 
     @property
     def changes_lighting(self) -> bool:
@@ -289,8 +299,7 @@ class DisturbanceDriver:
             u = torch.rand(8, generator=gen, dtype=torch.float64)
             self.light_scale[i] = 1 + c.light_intensity_range * (2 * u[0] - 1)
             self.light_color[i] = 1 + c.light_color_jitter * (2 * u[1:4] - 1)
-            tilt_axis = torch.nn.functional.normalize(torch.cross(_unit_vectors(1, gen)[0],
-                                                                  torch.tensor([0, 0, 1.0], dtype=torch.float64), dim=0), dim=0)
+            tilt_axis = torch.nn.functional.normalize(torch.cross(_unit_vectors(1, gen)[0], UP, dim=0), dim=0)
             self.light_tilt[i] = _axis_angle_matrix(tilt_axis, math.radians(c.light_direction_jitter_deg) * u[4])
             self.light_phase[i] = 2 * math.pi * u[5]
             self.occluding[i] = bool(u[6] < c.occlusion_prob)
@@ -302,7 +311,7 @@ class DisturbanceDriver:
                                                     torch.tensor(math.radians(c.camera_rotation_jitter_deg), dtype=torch.float64))
                 jitter[:3, 3] = _unit_vectors(1, gen)[0] * c.camera_position_jitter_mm / 1000.0
                 self.camera_jitter[uid][i] = jitter
-                if c.camera_position_jitter_mm > 0 or c.camera_rotation_jitter_deg > 0:
+                if self.moves_cameras:
                     camera = env.scene.sensors[uid].camera
                     camera._render_cameras[i].set_local_pose(_matrix_to_pose(_pose_to_matrix(poses[i]) @ jitter))
                     camera._cached_local_pose = None
@@ -321,7 +330,7 @@ class DisturbanceDriver:
             scale = (self.light_scale * (1 + c.light_intensity_range * drift)).clamp(min=0.05)
             swing = math.radians(c.light_direction_jitter_deg) * drift
             for i in idx:
-                turn = _axis_angle_matrix(torch.tensor([0, 0, 1.0], dtype=torch.float64), swing[i]) @ self.light_tilt[i]
+                turn = _axis_angle_matrix(UP, swing[i]) @ self.light_tilt[i]
                 ambient = self.nominal_ambient[i] * scale[i] * self.light_color[i]
                 env.scene.sub_scenes[i].render_system.ambient_light = ambient.clamp(min=0).tolist()
                 for light, (color, direction) in zip(self.lights[i], self.nominal_lights[i]):
@@ -332,7 +341,7 @@ class DisturbanceDriver:
         if self.occluder is not None:
             eye, target = (torch.tensor(v, dtype=torch.float64) for v in env.occlusion_line_of_sight)
             sight = target - eye
-            lateral = torch.nn.functional.normalize(torch.cross(sight, torch.tensor([0, 0, 1.0], dtype=torch.float64), dim=0), dim=0)
+            lateral = torch.nn.functional.normalize(torch.cross(sight, UP, dim=0), dim=0)
             sweep = torch.sin(2 * math.pi * t / OCCLUDER_PERIOD_S + self.occluder_phase)
             centre = eye + OCCLUDER_DEPTH_FRACTION * sight
             p = centre + OCCLUDER_SWEEP * sweep[:, None] * lateral
@@ -397,24 +406,21 @@ class DisturbanceDriver:
 
     def nominal_sensor_params(self, params: dict) -> dict:
         """Camera parameters as calibrated, i.e. without the extrinsic jitter."""
+        if not self.moves_cameras:
+            return params
         for uid, jitter in self.camera_jitter.items():
-            if uid not in params or torch.equal(jitter, torch.eye(4, dtype=torch.float64).expand_as(jitter)):
+            if uid not in params:
                 continue
             p = params[uid]
             device = p["extrinsic_cv"].device
-            ros_to_cv = torch.tensor([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=torch.float64).T
-            gl_to_ros = _pose_to_matrix(_gl_to_ros_pose())
             extrinsic = torch.eye(4, dtype=torch.float64).repeat(self.num_envs, 1, 1)
             extrinsic[:, :3, :] = p["extrinsic_cv"].double().cpu()
-            extrinsic = ros_to_cv @ jitter @ torch.linalg.inv(ros_to_cv) @ extrinsic
-            model = p["cam2world_gl"].double().cpu() @ torch.linalg.inv(gl_to_ros) @ torch.linalg.inv(jitter) @ gl_to_ros
+            extrinsic = ROS_TO_CV @ jitter @ torch.linalg.inv(ROS_TO_CV) @ extrinsic
+            model = p["cam2world_gl"].double().cpu() @ torch.linalg.inv(GL_TO_ROS) @ torch.linalg.inv(jitter) @ GL_TO_ROS
             params[uid] = dict(p, extrinsic_cv=extrinsic[:, :3, :].float().to(device),
                                cam2world_gl=model.float().to(device))
         return params
 
-
-def _gl_to_ros_pose():
-    return sapien.Pose(q=[-0.5, -0.5, 0.5, 0.5])
 
 
 def _shortest_rotation_quat(direction: torch.Tensor) -> list[float]:

@@ -68,6 +68,12 @@ class UR5eDynamicOpsEnv(TabletopObjectEnv):
         builder.initial_pose = sapien.Pose(p=[0, 0, 0.001])
         self.goal_marker = builder.build_kinematic(name="goal_marker")
 
+    def _after_reconfigure(self, options: dict):
+        super()._after_reconfigure(options)
+        with torch.device(self.device):
+            self.goal_spots = torch.zeros(self.num_envs, NUM_SUBGOALS, 2)
+            self.subgoals_done = torch.zeros(self.num_envs, dtype=torch.long)
+
     def _draw_spots(self, rng, count: int) -> torch.Tensor:
         """(count, 2) spots at least MIN_SPOT_SEPARATION apart, by rejection from one env's rng."""
         spots: list[np.ndarray] = []
@@ -88,9 +94,6 @@ class UR5eDynamicOpsEnv(TabletopObjectEnv):
             zero = torch.zeros(b)
             self.place_object(env_idx, spots[:, 0], torch.stack([torch.cos(yaw / 2), zero, zero, torch.sin(yaw / 2)], 1))
             half = self.object_half_heights[env_idx]
-            if not hasattr(self, "goal_spots"):
-                self.goal_spots = torch.zeros(self.num_envs, NUM_SUBGOALS, 2)
-                self.subgoals_done = torch.zeros(self.num_envs, dtype=torch.long)
             self.goal_spots[env_idx] = spots[:, 1:]
             self.subgoals_done[env_idx] = 0
             grasp_z = half.clamp(min=GRASP_MIN_HEIGHT)

@@ -138,7 +138,6 @@ class TabletopObjectEnv(UR5eTableEnv):
         self.add_to_state_dict_registry(self.obj)
         self.disturbed_object = self.obj
         self.object_half_heights = torch.tensor([s.half_height for s in self.object_specs], device=self.device)
-        self.object_grasp_widths = torch.tensor([s.grasp_width for s in self.object_specs], device=self.device)
 
     def place_object(self, env_idx: torch.Tensor, xy: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         """Set the objects of ``env_idx`` resting on the table at xy with orientation q; returns their centres."""
@@ -179,10 +178,6 @@ class UR5eGraspEnv(TabletopObjectEnv):
             b = len(env_idx)
             xy, q = sample_planar_pose(self._batched_episode_rng[env_idx], b, WORKSPACE_CENTER, WORKSPACE_HALF, math.pi)
             xyz = self.place_object(env_idx, xy, q)
-            if not hasattr(self, "_still_steps"):
-                self._still_steps = torch.zeros(self.num_envs, dtype=torch.int32)
-                self._last_obj_p = torch.zeros(self.num_envs, 3)
-                self._last_obj_q = torch.zeros(self.num_envs, 4)
             self._last_obj_p[env_idx] = xyz
             self._last_obj_q[env_idx] = q
             self._still_steps[env_idx] = 0
@@ -190,6 +185,13 @@ class UR5eGraspEnv(TabletopObjectEnv):
             grasp_point[:, 2] = grasp_point[:, 2].clamp(min=GRASP_MIN_HEIGHT)
             lift = torch.tensor([0.0, 0.0, APPROACH_HEIGHT])
             self.reference_path[env_idx, 1:] = torch.stack([grasp_point + lift, grasp_point, grasp_point + lift], 1)
+
+    def _after_reconfigure(self, options: dict):
+        super()._after_reconfigure(options)
+        with torch.device(self.device):
+            self._still_steps = torch.zeros(self.num_envs, dtype=torch.int32)
+            self._last_obj_p = torch.zeros(self.num_envs, 3)
+            self._last_obj_q = torch.zeros(self.num_envs, 4)
 
     @property
     def hold_steps(self) -> int:

@@ -103,11 +103,6 @@ class UR5ePegInsertionEnv(UR5eTableEnv):
             qpos[:, 6:8] = PEG_HALF_WIDTH
             self.agent.robot.set_qpos(qpos)
 
-            if not hasattr(self, "hole_xy"):
-                self.hole_xy = torch.zeros(self.num_envs, 2)
-                self.tip_below_tcp = torch.zeros(self.num_envs)
-            self.hole_xy[env_idx] = xy
-            self.tip_below_tcp[env_idx] = tip_below_tcp
             above = torch.cat([xy, (HOLE_DEPTH + APPROACH_CLEARANCE + tip_below_tcp)[:, None]], 1)
             inserted = torch.cat([xy, (HOLE_DEPTH - INSERT_DEPTH + tip_below_tcp)[:, None]], 1)
             self.reference_path[env_idx, 1:] = torch.stack([above, inserted], 1)

@@ -28,7 +28,7 @@ meets the control branch, the fusion or the head (only L_recon trains vision).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Optional
 
 import torch
@@ -207,7 +207,4 @@ class BVCFPolicy(nn.Module):
         total = loss_task + c.lambda_1 * loss_stab + c.lambda_2 * loss_recon
         return TensorDict(loss=total, loss_task=loss_task, loss_stab=loss_stab, loss_recon=loss_recon,
                           w_v=step["w_v"].mean().detach(), batch_size=[])
-
-    def config_dict(self) -> dict:
-        return asdict(self.config)
 

@@ -66,6 +66,9 @@ class PickPlaceExpert:
         self.timer = torch.zeros(n, dtype=torch.long, device=device)
         self.hold_target = torch.zeros(n, 3, device=device)
         self.grasp_height = torch.zeros(n, device=device)
+        following = {ABOVE: DESCEND, DESCEND: CLOSE, CLOSE: LIFT_UP, LIFT_UP: CARRY if place else HOLD,
+                     CARRY: LOWER, LOWER: OPEN, OPEN: RETREAT, RETREAT: ABOVE, HOLD: HOLD}
+        self.next_phase = torch.tensor([following[p] for p in range(9)], device=device)
 
     def reset(self, env_idx: torch.Tensor | None = None) -> None:
         idx = slice(None) if env_idx is None else env_idx
@@ -103,10 +106,7 @@ class PickPlaceExpert:
             | ((phase == CLOSE) & (self.timer >= CLOSE_STEPS)) | ((phase == LIFT_UP) & reached) \
             | ((phase == CARRY) & reached) | ((phase == LOWER) & reached) \
             | ((phase == OPEN) & (self.timer >= OPEN_STEPS)) | ((phase == RETREAT) & reached)
-        following = {ABOVE: DESCEND, DESCEND: CLOSE, CLOSE: LIFT_UP, LIFT_UP: CARRY if self.place else HOLD,
-                     CARRY: LOWER, LOWER: OPEN, OPEN: RETREAT, RETREAT: ABOVE, HOLD: HOLD}
-        next_phase = torch.tensor([following[p] for p in range(9)], device=env.device)[phase]
-        new_phase = torch.where(advance, next_phase, phase)
+        new_phase = torch.where(advance, self.next_phase[phase], phase)
         self.timer = torch.where(advance, torch.zeros_like(self.timer), self.timer)
         lifting = advance & (new_phase == LIFT_UP)
         self.grasp_height = torch.where(lifting, tcp.p[:, 2], self.grasp_height)
