@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.bvcf-setup-done
 RUN_DIR ?= runs/train
 
-.PHONY: run first-run test bench setup clean
+.PHONY: run first-run test bench web setup clean
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
@@ -24,6 +24,9 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bvcf.bench
+
+web: $(STAMP)
+	$(PY) -m bvcf.web --runs runs
 
 clean:
 	rm -rf $(VENV) runs

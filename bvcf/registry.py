@@ -32,3 +32,22 @@ def method_config(method: str, **fields) -> Any:
 
 def build_policy(method: str, config: Any):
     return METHODS[method][1](config)
+
+
+def load_policy(checkpoint_path, device: str = "cpu"):
+    """(policy in eval mode, the checkpoint's identity: method, task, camera_size, policy config) from a
+    checkpoint written by :mod:`bvcf.train`."""
+    from pathlib import Path
+
+    import torch
+
+    path = Path(checkpoint_path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such checkpoint (python -m bvcf.train --run-dir {path.parent} writes one)")
+    checkpoint = torch.load(path, map_location=device, weights_only=False)
+    identity = checkpoint.get("identity") if isinstance(checkpoint, dict) else None
+    if not identity or "method" not in identity:
+        raise ValueError(f"{path} is not a bvcf.train checkpoint (no identity)")
+    policy = build_policy(identity["method"], method_config(identity["method"], **identity.get("policy", {})))
+    policy.load_state_dict(checkpoint["model"])
+    return policy.to(device).eval(), identity

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +34,7 @@ from tqdm import tqdm
 
 from bvcf.data.collect import CollectConfig, collect, trajectory_stem
 from bvcf.data.dataset import augment, load_demonstrations, window_buffer
+from bvcf.evaluate import evaluate_policy
 from bvcf.registry import ABLATIONS, build_policy, method_config
 
 
@@ -131,34 +131,6 @@ def _describe_difference(saved: dict, current: dict) -> str:
                      for k in keys if saved.get(k) != current.get(k))
 
 
-def evaluate_policy(policy, task: str, episodes: int, seed_start: int, camera_size: int,
-                    device: str = "cpu", progress: bool = True) -> dict:
-    """Success rate of ``policy`` over ``episodes`` seeds of the task (its default disturbance)."""
-    from bvcf.envs import ManiSkillTorchRLEnv
-
-    env = ManiSkillTorchRLEnv(task, camera_size=camera_size, seed=seed_start)
-    max_steps = env.maniskill_env._max_episode_steps
-    successes, times = [], []
-    policy.eval()
-
-    def act(td):
-        return td.update(policy.act(td.to(device)).select("action").to(env.device))
-
-    for k in tqdm(range(episodes), desc="evaluate", leave=False, disable=not progress):
-        env.set_seed(seed_start + k)
-        policy.reset()
-        rollout = env.rollout(max_steps, act, break_when_any_done=True, auto_reset=True)
-        success = bool(rollout["next", "success"].any())
-        successes.append(success)
-        if success:
-            times.append(int(rollout["next", "success"].reshape(-1).float().argmax()) + 1)
-    env.close()
-    policy.train()
-    rate = sum(successes) / len(successes)
-    return dict(success_rate=rate, successes=sum(successes), episodes=len(successes),
-                mean_steps_to_success=(sum(times) / len(times)) if times else math.nan)
-
-
 def train(config: TrainConfig) -> dict:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -253,7 +225,8 @@ def train(config: TrainConfig) -> dict:
     result: dict = dict(steps=step, demonstrations=str(path), demo_steps=len(steps))
     if main_rank and config.eval_episodes > 0 and step == total_steps:
         evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,
-                                     config.camera_size, config.device)
+                                     config.camera_size, config.device, record_dir=run_dir / "recordings",
+                                     meta=dict(method=config.method, checkpoint=str(checkpoint_path)))
         writer.add_scalar("eval/success_rate", evaluation["success_rate"], step)
         result.update(evaluation)
         print(f"{config.method} on {config.task}: success {evaluation['successes']}/{evaluation['episodes']} "

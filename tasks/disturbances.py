@@ -193,6 +193,9 @@ OCCLUDER_PERIOD_S = 3.0  # s for one back-and-forth sweep
 OCCLUDER_SWEEP = 0.2  # m either side of the line of sight
 OCCLUDER_DEPTH_FRACTION = 0.45  # of the way from the scene camera to the workspace centre
 OCCLUDER_PARK = (0.0, 0.0, -3.0)  # below the floor, out of every view
+EVENTS = ("object_push", "arm_push", "occluded")
+"""Disturbance events reported per control step: an object velocity kick began, a wrist force is
+acting, the occluder is within half its sweep of the scene camera's line of sight."""
 PUSH_DURATION_S = 0.2
 UP = torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
 # ROS-style camera body frame (x forward) -> OpenCV (z forward), as ManiSkill's extrinsics use it
@@ -252,6 +255,8 @@ class DisturbanceDriver:
         self.lights: list[list] = []
         self.nominal_lights: list[list[tuple]] = []
         self.occluder = None
+        self.events = {name: torch.zeros(n, dtype=torch.bool) for name in EVENTS}
+        """what happened in each env during the last control step (see :data:`EVENTS`)"""
 
     @property
     def moves_cameras(self) -> bool:
@@ -346,12 +351,15 @@ class DisturbanceDriver:
             centre = eye + OCCLUDER_DEPTH_FRACTION * sight
             p = centre + OCCLUDER_SWEEP * sweep[:, None] * lateral
             p[~self.occluding] = torch.tensor(OCCLUDER_PARK, dtype=torch.float64)
+            self.events["occluded"] = self.occluding & (sweep.abs() < 0.5)
             # during a partial reset ManiSkill writes poses of the envs being reset only
             self.occluder.set_pose(Pose.create_from_pq(p[list(idx)].float().to(env.device)))
 
     def before_control_step(self, env) -> None:
         c = self.config
         self.update_scene(env)
+        self.events["object_push"] = torch.zeros(self.num_envs, dtype=torch.bool)
+        self.events["arm_push"] = self.push_steps_left > 0
         if c.push_rate_hz <= 0 or (c.push_force_n <= 0 and c.push_object_speed <= 0):
             return
         probability = 1 - math.exp(-c.push_rate_hz * env.control_timestep)
@@ -372,6 +380,8 @@ class DisturbanceDriver:
         if objects is not None and bool((kicks != 0).any()):
             objects.set_linear_velocity(objects.get_linear_velocity() + kicks.to(env.device))
         pushing = self.push_steps_left > 0
+        self.events["object_push"] = (kicks != 0).any(1)
+        self.events["arm_push"] = pushing.clone()
         if self.arm_torque is None and not bool(pushing.any()):
             return
         qpos = env.agent.robot.get_qpos()[:, :6].double().cpu()

@@ -51,7 +51,7 @@ def test_sliding_mode_law_drives_s_to_zero_and_keeps_the_lyapunov_condition():
         for _ in range(400):
             out = control(x, v, target, force)
             norms.append(float(out.s.norm()))
-            v = v + out.u * control.dt
+            v = out.v_cmd  # the nominal model: the arm reaches the command within the step
             x = x + v * control.dt
     assert norms[-1] < 0.02 * norms[0]
     assert float((target - x).norm()) < 5e-3

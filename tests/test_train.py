@@ -97,3 +97,20 @@ def test_ddp_with_torchrun_on_two_processes(demos, tmp_path):
     done = subprocess.run(command, capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert done.returncode == 0, done.stderr[-2000:]
     assert (tmp_path / "checkpoint.pt").exists() and (tmp_path / "result.json").exists()
+
+
+def test_the_final_evaluation_records_each_episode_and_the_checkpoint_reloads(demos, tmp_path):
+    from bvcf.data.recording import find_recordings, load_recording
+    from bvcf.registry import load_policy
+
+    result = train(tiny(demos, tmp_path, epochs=1, eval_episodes=1))
+    assert result["episodes"] == 1
+    (path,) = find_recordings(tmp_path)
+    recording = load_recording(path)
+    assert recording.meta["method"] == "bvcf" and recording.meta["seed"] == TrainConfig.eval_seed_start
+    assert {"w_v", "w_c", "sigma_v", "sigma_c", "attention"} <= set(recording.diagnostics)
+    assert recording.meta["success"] == bool(result["successes"])
+    policy, identity = load_policy(tmp_path / "checkpoint.pt")
+    assert identity["task"] == "UR5eGrasp-v1"
+    for (name, a), b in zip(result["policy"].state_dict().items(), policy.state_dict().values()):
+        torch.testing.assert_close(a, b, msg=name)

@@ -1,18 +1,25 @@
 """Control, eq. 3-4 and 8-12: impedance, sliding surface, sliding-mode law, extended visual error, V and sigma_c.
 
-Convention. The branch commands the TCP's Cartesian acceleration ``u``
-(m/s^2); the task controller receives the velocity ``v_cmd = xdot + u dt``
-as a position step. With e = x_d - x for a target that does not move,
-edot = -xdot and eddot = -u, so for the surface s = edot + lambda e (eq. 9)
+Convention. The task controller takes a position step per control step,
+so the arm is velocity-commanded: the branch computes the TCP acceleration
+``u`` (m/s^2) and hands over the velocity ``v_cmd = xdot + u dt``. The
+nominal model is that the arm reaches ``v_cmd`` within the step. With
+e = x_d - x for a target that does not move, edot = -xdot and eddot = -u, so
+for the surface s = edot + lambda e (eq. 9)
 
     sdot = -u - lambda xdot.
 
-The law (eq. 10) u = u_eq + K_s sat(s / phi) with u_eq = -lambda xdot (the
-nominal model f_hat) gives sdot = -K_s sat(s / phi), hence
-Vdot = s^T sdot = -K_s |s| <= -eta ||s|| outside the boundary layer
-whenever K_s >= eta (eq. 4). The paper's sgn is replaced by sat(s / phi), a
-boundary layer of width phi, which removes chattering; inside it the law is
-linear in s. (The paper writes -K_s sgn(s) for its sign convention of u.)
+The law (eq. 10) is u = u_eq + K_s sat(s / phi) with the equivalent control
+u_eq = -lambda xdot + s / dt, which reaches the surface within one control
+step under the nominal model. Then sdot = -s / dt - K_s sat(s / phi), hence
+Vdot = s^T sdot = -||s||^2 / dt - K_s s^T sat(s / phi) <= 0, and
+Vdot <= -eta ||s|| outside the boundary layer whenever K_s >= eta (eq. 4).
+Written out, v_cmd = lambda e_f - lambda dt xdot + K_s dt sat(s / phi):
+on the surface the arm closes the error at the rate lambda. The paper's sgn
+is replaced by sat(s / phi), a boundary layer of width phi, which removes
+chattering; inside it the law is linear in s. (The paper writes
+-K_s sgn(s) for its sign convention of u.) The command is limited smoothly
+to a learned speed v_max, v_cmd <- v_max tanh(v_cmd / v_max), per axis.
 
 Impedance (eq. 8), M_d eddot + D_d edot + K_d e = F_e, is used in its
 quasi-static form: a contact force F_e shifts the error the arm accepts by
@@ -27,7 +34,10 @@ its Moore-Penrose pseudo-inverse, and R_wc the camera's rotation to world.
 sigma_c = ||grad_x V|| + tr(Sigma_c) (eq. 12): grad_x V = -lambda s (since
 de/dx = -I), and Sigma_c is a learned diagonal covariance of the control
 command (a log-variance head trained by the Gaussian likelihood of the
-demonstrated motion).
+demonstrated motion). Both terms are put on the scale of sigma_v (order
+one): in dm of TCP motion per control step, ||grad_x V|| dt^2 and
+tr(Sigma_c) dt^2, times 10 and 100; otherwise the gain lambda alone would
+push UAAF's softmax to one side.
 """
 
 from __future__ import annotations
@@ -98,16 +108,17 @@ class ControlOutput:
 
 
 class SlidingModeImpedance(nn.Module):
-    """Eq. 8-12 with learnable positive gains (diagonal lambda, K_s, K_d; boundary layer phi)."""
+    """Eq. 8-12 with learnable positive gains (diagonal lambda, K_s, K_d; boundary layer phi; speed limit v_max)."""
 
-    def __init__(self, lam: float = 4.0, switching_gain: float = 5.0, stiffness: float = 300.0,
-                 boundary: float = 0.05, dt: float = 0.05, feature_dim: int = 64):
+    def __init__(self, lam: float = 20.0, switching_gain: float = 0.5, stiffness: float = 300.0,
+                 boundary: float = 0.05, dt: float = 0.05, feature_dim: int = 64, max_speed: float = 0.5):
         super().__init__()
         inv = lambda v: torch.log(torch.expm1(torch.tensor(float(v))))  # softplus^-1
         self.raw_lam = nn.Parameter(inv(lam).repeat(3))
         self.raw_switching = nn.Parameter(inv(switching_gain).repeat(3))
         self.raw_stiffness = nn.Parameter(inv(stiffness).repeat(3))
         self.raw_boundary = nn.Parameter(inv(boundary))
+        self.raw_max_speed = nn.Parameter(inv(max_speed))
         self.dt = dt
         self.log_var_head = nn.Sequential(nn.Linear(9, feature_dim), nn.ReLU(), nn.Linear(feature_dim, 3))
 
@@ -124,10 +135,12 @@ class SlidingModeImpedance(nn.Module):
         e_f = e_c if visual_correction is None else e_c - visual_correction  # eq. 11
         e_dot = -x_dot
         s = e_dot + lam * e_f  # eq. 9
-        u = -lam * x_dot + k_s * saturate(s / phi)  # eq. 10
-        v_cmd = x_dot + u * self.dt
+        u = -lam * x_dot + s / self.dt + k_s * saturate(s / phi)  # eq. 10, u_eq + switching
+        v_max = F.softplus(self.raw_max_speed)
+        v_cmd = v_max * torch.tanh((x_dot + u * self.dt) / v_max)
         grad_norm = torch.linalg.norm(lam * s, dim=-1)
         log_var = self.log_var_head(torch.cat([e_f, x_dot, force], -1)).clamp(-12, 6)
-        sigma_c = grad_norm + log_var.exp().sum(-1)  # eq. 12
+        step_dm = self.dt * 10.0  # m/s -> dm per control step
+        sigma_c = grad_norm * self.dt * step_dm + log_var.exp().sum(-1) * step_dm**2  # eq. 12
         return ControlOutput(u=u, v_cmd=v_cmd, s=s, V=lyapunov(s), e_f=e_f, grad_V_norm=grad_norm,
                              log_var=log_var, sigma_c=sigma_c, lam=lam)

@@ -70,6 +70,9 @@ class BVCFConfig:
     """s per control step"""
     pos_scale: float = 0.1
     """m per unit of the normalised translation action"""
+    translation_weight: float = 10.0
+    """weight of the translation dimensions in L_task's action error: a 1 cm step error (0.1) then
+    costs about what a 0.3 error of the gripper command does"""
     memory: int = 8
     """steps the LSTM sees in ``act``, from a zero state, as in the training windows"""
 
@@ -106,7 +109,7 @@ class BVCFPolicy(nn.Module):
         tcp = obs["tcp_pose"].float()
         qpos, qvel = obs["qpos"].float(), obs["qvel"].float()
         offset = self.target_offset(torch.cat([features, qpos, tcp], -1))
-        target = estimate + 0.1 * torch.tanh(offset)  # x_d the control branch servoes to
+        target = estimate + 0.2 * torch.tanh(offset)  # x_d the control branch servoes to: up to 20 cm off the target
         x_dot = (position_jacobian(qpos[:, :6]).float() @ qvel[:, :6, None])[..., 0]
         force = obs["ft_wrench"].float()
         rotation_wc = obs["extrinsic"][:, :, :3].float().transpose(1, 2)
@@ -187,7 +190,9 @@ class BVCFPolicy(nn.Module):
         b, t = obs.batch_size[:2]
         action, step, _, _ = self.forward(obs)
         per, ctrl = step["per"], step["ctrl"]
-        action_error = F.mse_loss(action, target_action)
+        weight = torch.ones(ACTION_DIM, device=action.device)
+        weight[:3] = c.translation_weight
+        action_error = (weight * (action - target_action) ** 2).mean()
         demo_velocity = target_action[..., :3].reshape(b * t, 3) * c.pos_scale / c.control_dt
         nll = F.gaussian_nll_loss(ctrl.v_cmd, demo_velocity, ctrl.log_var.exp(), full=False)
         loss_task = action_error + 0.01 * nll

@@ -1,0 +1,220 @@
+"""The web app: its data layer (recordings, catalog, colour maps) and, in headless Chromium, the page."""
+
+from __future__ import annotations
+
+import socket
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bvcf.data.recording import (CameraImages, Recording, RecordingError, SceneObject, load_recording,
+                                 recording_name)
+from bvcf.web.catalog import Catalog
+from bvcf.web.colors import CONTROL_COLOR, VISION_COLOR, attention_strip, depth_image, weight_colors
+
+STEPS = 60
+
+
+def synthetic_recording(method: str = "bvcf", seed: int = 7, steps: int = STEPS) -> Recording:
+    """A recording whose images, paths and diagnostics all change with the step."""
+    t = np.arange(steps, dtype=np.float32)
+    tcp = np.zeros((steps, 7), np.float32)
+    tcp[:, 0], tcp[:, 1], tcp[:, 2], tcp[:, 3] = -0.1 + 0.002 * t, 0.001 * t, 0.3 - 0.003 * t, 1.0
+    qpos = np.zeros((steps, 8), np.float32)
+    qpos[:, 1] = -1.2 + 0.01 * t
+    image_steps = np.arange(0, steps, 5)
+    rgb = np.zeros((len(image_steps), 16, 16, 3), np.uint8)
+    rgb[:] = (image_steps * 4 % 256).astype(np.uint8)[:, None, None, None]
+    depth = np.full((len(image_steps), 16, 16), 500, np.uint16) + image_steps[:, None, None].astype(np.uint16)
+    box = SceneObject("cube-0", np.array([[0, 0, 0], [0.03, 0, 0], [0, 0.03, 0], [0, 0, 0.03]], np.float32),
+                      np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]], np.int32),
+                      np.array([0.9, 0.2, 0.2, 1.0], np.float32),
+                      np.tile(np.array([-0.1, 0.0, 0.02, 1, 0, 0, 0], np.float32), (steps, 1)))
+    events = {"object_push": (t % 20 == 10), "arm_push": (t >= 30) & (t < 36), "occluded": t < 5}
+    w_v = 0.5 + 0.4 * np.sin(t / 7.0)
+    attention = np.random.default_rng(seed).dirichlet(np.ones(4), size=(steps, 2, 4)).astype(np.float32)
+    return Recording(
+        meta=dict(method=method, task="UR5eGrasp-v1", disturbance="moderate", seed=seed, success=True,
+                  completion_time=2.5, trajectory_error=8.0, peak_contact_force=12.0, control_dt=0.05,
+                  joint_names=["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint",
+                               "wrist_2_joint", "wrist_3_joint", "left_finger_joint", "right_finger_joint"]),
+        qpos=qpos, tcp=tcp, ft_wrench=np.random.default_rng(0).normal(size=(steps, 6)).astype(np.float32),
+        action=np.zeros((steps, 7), np.float32), trajectory_error=(2.0 + t).astype(np.float32),
+        success=t > steps - 5, reference_path=np.array([[-0.1, 0, 0.3], [-0.1, 0, 0.05]], np.float32),
+        robot_base=np.array([-0.55, 0, 0, 1, 0, 0, 0], np.float32), events=events,
+        diagnostics=dict(w_v=w_v.astype(np.float32), w_c=(1 - w_v).astype(np.float32),
+                         sigma_v=np.full(steps, 0.8, np.float32), sigma_c=np.full(steps, 0.6, np.float32),
+                         attention=attention),
+        objects=[box], images={"wrist_camera": CameraImages(image_steps, rgb, depth)})
+
+
+def test_recording_round_trips_and_indexes_by_step(tmp_path):
+    original = synthetic_recording()
+    path = original.save(tmp_path / "recordings" / recording_name("bvcf", "UR5eGrasp-v1", "moderate", 7))
+    loaded = load_recording(path)
+    assert len(loaded) == STEPS and loaded.meta == original.meta
+    np.testing.assert_array_equal(loaded.tcp, original.tcp)
+    np.testing.assert_array_equal(loaded.diagnostics["attention"], original.diagnostics["attention"])
+    np.testing.assert_array_equal(loaded.objects[0].faces, original.objects[0].faces)
+    images = loaded.images["wrist_camera"]
+    assert images.index_at(0) == 0 and images.index_at(4) == 0 and images.index_at(5) == 1
+    assert images.index_at(STEPS + 100) == len(images.steps) - 1
+    assert loaded.clamp_step(-3) == 0 and loaded.clamp_step(10_000) == STEPS - 1
+    np.testing.assert_array_equal(loaded.event_steps("object_push"), [10, 30, 50])
+    np.testing.assert_array_equal(loaded.event_steps("arm_push"), [30])
+    assert not list(tmp_path.rglob("*.tmp"))
+
+
+def test_missing_corrupt_and_foreign_recordings_raise_naming_the_file(tmp_path):
+    with pytest.raises(RecordingError, match="nowhere.h5"):
+        load_recording(tmp_path / "nowhere.h5")
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"not hdf5")
+    with pytest.raises(RecordingError, match="bad.h5"):
+        load_recording(bad)
+    import h5py
+
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f.attrs["schema"] = 99
+    with pytest.raises(RecordingError, match="schema 99"):
+        load_recording(tmp_path / "other.h5")
+
+
+def test_catalog_indexes_recordings_and_keeps_the_unreadable_apart(tmp_path):
+    folder = tmp_path / "run" / "recordings"
+    for method in ("bvcf", "dvs"):
+        synthetic_recording(method).save(folder / recording_name(method, "UR5eGrasp-v1", "moderate", 7))
+    synthetic_recording("bvcf", seed=8).save(folder / recording_name("bvcf", "UR5eGrasp-v1", "moderate", 8))
+    (folder / "broken.h5").write_bytes(b"\x00" * 64)
+    catalog = Catalog(tmp_path)
+    assert catalog.values("method") == ["bvcf", "dvs"]
+    assert catalog.values("seed", method="bvcf") == [7, 8]
+    assert catalog.values("seed", method="dvs") == [7]
+    assert list(catalog.errors) == [folder / "broken.h5"]
+    entry = catalog.find("dvs", "UR5eGrasp-v1", "moderate", 7)
+    assert catalog.load(entry).meta["method"] == "dvs"
+    assert catalog.find("dvs", "UR5eGrasp-v1", "moderate", 8) is None
+
+
+def test_weight_colour_map_runs_from_control_blue_to_vision_orange():
+    colors = weight_colors(np.array([0.0, 1.0, 0.5, np.nan, 3.0]))
+    np.testing.assert_array_equal(colors[0], np.round(CONTROL_COLOR * 255))
+    np.testing.assert_array_equal(colors[1], np.round(VISION_COLOR * 255))
+    np.testing.assert_array_equal(colors[4], colors[1])  # clipped
+    assert colors[3][0] == colors[3][1] == colors[3][2]  # grey where there is no weight
+    assert colors.dtype == np.uint8
+
+
+def test_depth_and_attention_images():
+    depth = np.array([[0, 400], [600, 800]], np.uint16)
+    image = depth_image(depth)
+    assert image.shape == (2, 2, 3) and image[0, 0].tolist() == [0, 0, 0]
+    assert image[0, 1].sum() < image[1, 1].sum()  # near is dark
+    strip = attention_strip(np.eye(4)[None].repeat(3, 0), cell=5, gap=2)
+    assert strip.shape == (20, 3 * 20 + 2 * 2, 3)
+    assert strip[0, 0].sum() > strip[0, 5].sum()  # the diagonal is bright
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_a_port_in_use_is_refused_naming_it(tmp_path):
+    from bvcf.web.__main__ import WebConfig, serve
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(SystemExit, match=f"port {port}"):
+            serve(WebConfig(runs=tmp_path, port=port))
+
+
+CHROMIUM = Path("/usr/bin/chromium")
+
+
+@pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium (scripts/setup.sh installs it)")
+def test_page_shows_the_scene_and_follows_the_timeline(tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    from bvcf.web.__main__ import WebConfig, serve
+
+    folder = tmp_path / "runs" / "eval" / "recordings"
+    for method in ("bvcf", "dvs"):
+        synthetic_recording(method).save(folder / recording_name(method, "UR5eGrasp-v1", "moderate", 7))
+    (folder / "corrupt.h5").write_bytes(b"garbage")
+    port = _free_port()
+    started = time.monotonic()
+    server, app = serve(WebConfig(runs=tmp_path / "runs", port=port))
+    try:
+        assert app.primary is not None and time.monotonic() - started < 10
+        with sync_playwright() as playwright:
+            browser = playwright.chromium.launch(executable_path=str(CHROMIUM),
+                                                 args=["--no-sandbox", "--enable-unsafe-swiftshader"])
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.goto(f"http://127.0.0.1:{port}")
+            page.wait_for_selector("canvas", timeout=60_000)
+            for text in ("Play", "Rescan recordings", "Compare with"):
+                page.get_by_text(text, exact=True).first.wait_for(timeout=30_000)
+            page.get_by_text("Run live", exact=True).first.wait_for(state="attached")  # in the folded Live folder
+            page.get_by_text("corrupt.h5").first.wait_for(timeout=30_000)  # the error is in the page
+            page.wait_for_selector(".js-plotly-plot .shapelayer path", timeout=30_000)
+
+            def images() -> list[str]:
+                return page.eval_on_selector_all("img", "els => els.map(e => e.src)")
+
+            def cursor() -> list[str]:
+                return page.eval_on_selector_all(".js-plotly-plot .shapelayer path",
+                                                 "els => els.map(e => e.getAttribute('d'))")
+
+            before_images, before_cursor = images(), cursor()
+            slider = page.get_by_role("slider").first
+            slider.focus()
+            slider.press("End")
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline and (images() == before_images or cursor() == before_cursor):
+                time.sleep(0.25)
+            assert app.step.value == STEPS - 1
+            assert images() != before_images, "the camera images did not follow the timeline"
+            assert cursor() != before_cursor, "the plots' cursor did not follow the timeline"
+            page.get_by_text(f"step {STEPS - 1} of {STEPS - 1}").first.wait_for(timeout=10_000)
+            page.screenshot(path=str(tmp_path / "web.png"))
+            browser.close()
+        assert (tmp_path / "web.png").stat().st_size > 10_000
+    finally:
+        app.close()
+        server.stop()
+
+
+def test_live_mode_runs_a_checkpoint_and_saves_what_it_showed(tmp_path):
+    import dataclasses
+
+    import viser
+
+    from bvcf.data.collect import CollectConfig, collect
+    from bvcf.data.recording import find_recordings
+    from bvcf.train import TrainConfig, train
+    from bvcf.web.app import WebApp
+
+    demos = collect(CollectConfig(task="UR5eGrasp-v1", episodes=1, obs_mode="rgbd", camera_size=32,
+                                  out=tmp_path / "demos")).trajectory_path
+    run = tmp_path / "runs" / "tiny"
+    train(dataclasses.replace(TrainConfig(), demo_path=demos, camera_size=32, epochs=1, batch_size=2, window=4,
+                              run_dir=run, eval_episodes=0))
+    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    app = WebApp(server, tmp_path / "runs")
+    try:
+        assert app.checkpoint.value == str(run / "checkpoint.pt")
+        app._live(run / "checkpoint.pt", "none", seed=5)
+        assert app.live_status.content.startswith("live run done"), app.live_status.content
+        (saved,) = find_recordings(tmp_path / "runs" / "live")
+        assert app.primary is not None and len(app.primary) == app.primary.meta["steps"]
+        assert app.primary.meta["live"] and app.primary.meta["seed"] == 5
+        assert app.catalog.find("bvcf", "UR5eGrasp-v1", "none", 5).path == saved
+    finally:
+        app.close()
+        server.stop()
