@@ -54,6 +54,11 @@ def _series(recording: Recording, name: str) -> Optional[np.ndarray]:
     return None if values is None else np.asarray(values, dtype=np.float64).reshape(len(recording), -1)[:, 0]
 
 
+def cursor_shape(x: float) -> dict:
+    return dict(type="line", xref="x", yref="paper", x0=x, x1=x, y0=0, y1=1, line=dict(color="black", width=2),
+                name="cursor")
+
+
 def timeline_figure(primary: Recording, compare: Optional[Recording], step: int) -> go.Figure:
     """Four stacked plots over time, disturbance events of ``primary`` marked, a cursor at ``step``."""
     fig = make_subplots(rows=4, cols=1, shared_xaxes=True, vertical_spacing=0.04,
@@ -76,16 +81,17 @@ def timeline_figure(primary: Recording, compare: Optional[Recording], step: int)
             fig.add_trace(go.Scatter(x=t, y=recording.ft_wrench[::stride, axis], name=f"F{name} {label}",
                                      mode="lines", line=dict(dash=dash)), row=4, col=1)
     dt = float(primary.meta.get("control_dt", 0.05))
+    shapes = []  # laid out at once: plotly's add_vrect/add_vline cost ~0.5 s each on stacked subplots
     for name, color in EVENT_STYLE.items():
-        flags = primary.events.get(name)
-        if flags is None:
-            continue
-        for start, end in _intervals(flags):
+        for start, end in _intervals(primary.events.get(name, np.zeros(0, bool))):
             if name == "object_push":
-                fig.add_vline(x=start * dt, line=dict(color=color, width=1, dash="dash"))
+                shapes.append(dict(type="line", xref="x", yref="paper", x0=start * dt, x1=start * dt, y0=0, y1=1,
+                                   line=dict(color=color, width=1, dash="dash")))
             else:
-                fig.add_vrect(x0=start * dt, x1=end * dt, fillcolor=color, line_width=0, layer="below")
-    fig.add_vline(x=primary.clamp_step(step) * dt, line=dict(color="black", width=2), name="cursor")
+                shapes.append(dict(type="rect", xref="x", yref="paper", x0=start * dt, x1=end * dt, y0=0, y1=1,
+                                   fillcolor=color, line_width=0, layer="below"))
+    shapes.append(cursor_shape(primary.clamp_step(step) * dt))
+    fig.update_layout(shapes=shapes)
     fig.update_layout(height=620, margin=dict(l=40, r=10, t=30, b=30), legend=dict(font=dict(size=9)),
                       showlegend=True)
     fig.update_xaxes(title_text="time (s)", row=4, col=1)
@@ -175,8 +181,8 @@ class WebApp:
         self.primary: Optional[Recording] = None
         self.compare: Optional[Recording] = None
         self.playing = False
-        self.plot_due = 0.0
         self.plot_step = -1
+        self.figure: Optional[go.Figure] = None
         self.live_stop = threading.Event()
         self.live_thread: Optional[threading.Thread] = None
         self.closed = False
@@ -316,6 +322,7 @@ class WebApp:
             self.summary.content = self._summary(primary, compare)
             self.step.max = max(len(primary) - 1, 1)
             self.plot_step = -1
+            self.figure = None
             step = primary.clamp_step(step)
             if self.step.value != step:
                 self.step.value = step  # its callback shows the step
@@ -365,14 +372,19 @@ class WebApp:
             events = ", ".join(name for name, flags in r.events.items() if flags[t]) or "none"
             self.readout.content = (f"t = {r.time[t]:.2f} s (step {t} of {len(r) - 1}); {shown}; "
                                     f"error {r.trajectory_error[t]:.1f} mm; events: {events}")
-            self.plot_due = time.monotonic() if not self.playing else self.plot_due
             if not self.playing:
                 self._refresh_plot(t)
 
     def _refresh_plot(self, t: int) -> None:
-        if self.primary is not None and t != self.plot_step:
-            self.plot.figure = timeline_figure(self.primary, self.compare, t)
-            self.plot_step = t
+        if self.primary is None or t == self.plot_step:
+            return
+        if self.figure is None:
+            self.figure = timeline_figure(self.primary, self.compare, t)
+        else:
+            x = t * float(self.primary.meta.get("control_dt", 0.05))
+            self.figure.layout.shapes[-1].update(x0=x, x1=x)  # the cursor is the last shape
+        self.plot.figure = self.figure
+        self.plot_step = t
 
     # playback -------------------------------------------------------------------
     def _toggle_play(self) -> None:
