@@ -10,10 +10,13 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable
 
-from bvcf.model.policy import BVCFConfig, BVCFPolicy
+from bvcf.baselines.dvs import DVSConfig, DVSPolicy
+from bvcf.model.policy import BVCFConfig, BVCFPolicy, StaticAttentionConfig
 
 METHODS: dict[str, tuple[type, Callable[[Any], Any]]] = {
     "bvcf": (BVCFConfig, BVCFPolicy),
+    "static_attention": (StaticAttentionConfig, BVCFPolicy),
+    "dvs": (DVSConfig, DVSPolicy),
 }
 """name -> (config class, constructor)"""
 

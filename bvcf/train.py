@@ -151,6 +151,12 @@ def train(config: TrainConfig) -> dict:
     torch.manual_seed(config.seed + rank)
     policy_config = method_config(config.method, **policy_fields(config))
     policy = build_policy(config.method, policy_config).to(config.device)
+    if not hasattr(policy, "loss"):
+        raise SystemExit(f"{config.method} has nothing to train; evaluate it directly (bvcf.evaluate)")
+    missing = [k for k in getattr(policy, "required_keys", ()) if k not in steps["observation"].keys()]
+    if missing:
+        raise SystemExit(f"{config.method} needs the observation keys {', '.join(missing)}, which {path} lacks; "
+                         f"it has {', '.join(sorted(steps['observation'].keys()))}")
     loss_module = LossModule(policy)
     if world > 1:
         loss_module = nn.parallel.DistributedDataParallel(loss_module)

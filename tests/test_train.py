@@ -114,3 +114,21 @@ def test_the_final_evaluation_records_each_episode_and_the_checkpoint_reloads(de
     assert identity["task"] == "UR5eGrasp-v1"
     for (name, a), b in zip(result["policy"].state_dict().items(), policy.state_dict().values()):
         torch.testing.assert_close(a, b, msg=name)
+
+
+@pytest.mark.parametrize("method", ["dvs", "static_attention"])
+def test_baselines_train_and_checkpoint_through_the_same_loop(demos, tmp_path, method):
+    from bvcf.registry import load_policy
+
+    result = train(tiny(demos, tmp_path, method=method, epochs=1))
+    policy, identity = load_policy(tmp_path / "checkpoint.pt")
+    assert identity["method"] == method and result["steps"] > 0
+    assert type(policy) is type(result["policy"])
+
+
+def test_a_method_that_needs_keys_the_demonstrations_lack_is_refused(demos, tmp_path, monkeypatch):
+    from bvcf.baselines.dvs import DVSPolicy
+
+    monkeypatch.setattr(DVSPolicy, "required_keys", ("rgb", "tactile_image"))
+    with pytest.raises(SystemExit, match="tactile_image"):
+        train(tiny(demos, tmp_path, method="dvs"))

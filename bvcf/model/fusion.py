@@ -12,23 +12,34 @@ def uaaf_weights(sigma_v: torch.Tensor, sigma_c: torch.Tensor, beta: float) -> t
     return w_v, 1.0 - w_v
 
 
+FUSION_MODES = ("uncertainty", "equal", "learned")
+
+
 class UAAF(nn.Module):
     """Fuses the visual state x_v and the control state x_c, both projected to ``dim``:
-    x_f = w_v x_v + w_c x_c (eq. 2 / 14). ``adaptive=False`` fixes w_v = w_c = 1/2 (the no-UAAF ablation)."""
+    x_f = w_v x_v + w_c x_c (eq. 2 / 14).
 
-    def __init__(self, visual_dim: int, control_dim: int, dim: int, beta: float = 1.0, adaptive: bool = True):
+    ``mode``: ``uncertainty`` is UAAF (eq. 13); ``equal`` fixes w_v = w_c = 1/2 (the no-UAAF ablation);
+    ``learned`` makes w_v = sigmoid(a) with one learned scalar a, the same for every input (the static
+    attention fusion baseline)."""
+
+    def __init__(self, visual_dim: int, control_dim: int, dim: int, beta: float = 1.0, mode: str = "uncertainty"):
         super().__init__()
+        if mode not in FUSION_MODES:
+            raise ValueError(f"unknown fusion mode {mode!r}; valid: {', '.join(FUSION_MODES)}")
         self.visual = nn.Linear(visual_dim, dim)
         self.control = nn.Linear(control_dim, dim)
         self.beta = beta
-        self.adaptive = adaptive
+        self.mode = mode
+        self.static_logit = nn.Parameter(torch.zeros(())) if mode == "learned" else None
 
     def forward(self, f_v: torch.Tensor, control_state: torch.Tensor, sigma_v: torch.Tensor, sigma_c: torch.Tensor):
         x_v, x_c = self.visual(f_v), self.control(control_state)
-        if self.adaptive:
+        if self.mode == "uncertainty":
             w_v, w_c = uaaf_weights(sigma_v, sigma_c, self.beta)
         else:
-            w_v = torch.full_like(sigma_v, 0.5)
+            logit = self.static_logit if self.mode == "learned" else torch.zeros((), device=sigma_v.device)
+            w_v = torch.sigmoid(logit).expand_as(sigma_v)
             w_c = 1.0 - w_v
         x_f = w_v[:, None] * x_v + w_c[:, None] * x_c
         return x_f, x_v, x_c, w_v, w_c

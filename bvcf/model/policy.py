@@ -47,6 +47,14 @@ OBS_KEYS = ("rgb", "depth", "intrinsic", "extrinsic", "qpos", "qvel", "tcp_pose"
 ACTION_DIM = 7
 
 
+def weighted_action_error(action: torch.Tensor, target: torch.Tensor, translation_weight: float) -> torch.Tensor:
+    """Mean squared error of normalised actions, the three translation dimensions weighted (see
+    ``BVCFConfig.translation_weight``): the behaviour-cloning term every method trained on demonstrations uses."""
+    weight = torch.ones(action.shape[-1], device=action.device)
+    weight[:3] = translation_weight
+    return (weight * (action - target) ** 2).mean()
+
+
 @dataclass
 class BVCFConfig:
     num_keypoints: int = 16
@@ -64,6 +72,8 @@ class BVCFConfig:
     eta: float = 0.05
     """Lyapunov decrease rate of eq. 4 / 20"""
     uaaf: bool = True
+    static_fusion: bool = False
+    """a learned, input-independent w_v in place of UAAF (the static attention fusion baseline)"""
     gat_tf: bool = True
     e2e: bool = True
     control_dt: float = 0.05
@@ -77,7 +87,18 @@ class BVCFConfig:
     """steps the LSTM sees in ``act``, from a zero state, as in the training windows"""
 
 
+@dataclass
+class StaticAttentionConfig(BVCFConfig):
+    """The static attention fusion baseline: BVCF's encoders and control branch, one learned fusion weight
+    for every input (no uncertainty weighting), no temporal graph (a concatenation MLP, no LSTM)."""
+
+    static_fusion: bool = True
+    gat_tf: bool = False
+
+
 class BVCFPolicy(nn.Module):
+    required_keys = OBS_KEYS
+
     def __init__(self, config: Optional[BVCFConfig] = None):
         super().__init__()
         self.config = c = config or BVCFConfig()
@@ -89,7 +110,8 @@ class BVCFPolicy(nn.Module):
         self.desired_features = nn.Parameter(torch.zeros(c.num_keypoints, 2))  # s_v* of eq. 11
         self.control = SlidingModeImpedance(dt=c.control_dt, feature_dim=c.feature_dim)
         control_dim = 3 + 3 + 3 + 1  # u, s, e_f, V
-        self.uaaf = UAAF(c.feature_dim, control_dim, c.feature_dim, c.beta, adaptive=c.uaaf)
+        mode = "learned" if c.static_fusion else ("uncertainty" if c.uaaf else "equal")
+        self.uaaf = UAAF(c.feature_dim, control_dim, c.feature_dim, c.beta, mode=mode)
         self.joint_encoder = nn.Sequential(nn.Linear(16 + 7, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
         self.force_encoder = nn.Sequential(nn.Linear(6, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
         self.temporal = GATTemporalFusion(c.feature_dim, 4, c.heads, c.head_dim, c.hidden, enabled=c.gat_tf)
@@ -190,9 +212,7 @@ class BVCFPolicy(nn.Module):
         b, t = obs.batch_size[:2]
         action, step, _, _ = self.forward(obs)
         per, ctrl = step["per"], step["ctrl"]
-        weight = torch.ones(ACTION_DIM, device=action.device)
-        weight[:3] = c.translation_weight
-        action_error = (weight * (action - target_action) ** 2).mean()
+        action_error = weighted_action_error(action, target_action, c.translation_weight)
         demo_velocity = target_action[..., :3].reshape(b * t, 3) * c.pos_scale / c.control_dt
         nll = F.gaussian_nll_loss(ctrl.v_cmd, demo_velocity, ctrl.log_var.exp(), full=False)
         loss_task = action_error + 0.01 * nll
