@@ -17,6 +17,11 @@ policy: BVCF inference latency (median ms of ``act``, 64 x 64 RGB-D) at
 batch 1 and 64, against a 3-layer MLP on the same proprioceptive input as
 the floor, and training samples/s (16 windows x 8 steps per step).
 
+methods: inference latency of every registered method side by side (median
+ms at batch 1 and 64, 64 x 64 RGB-D), as ratios to BVCF. Diffusion Policy is
+measured per replanning (one DDIM sampling of a chunk, 10 and 100 steps) and
+per control step (a replanning every ``action_horizon`` steps).
+
 web_open: seconds for the web app to open a 3000-step recording (read it
 and put its first step in the scene, plots and images), next to reading the
 same file's arrays with h5py alone. Target: <= 3 s.
@@ -204,6 +209,52 @@ def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
     return results
 
 
+def bench_methods(resolution: int = 64, repeats: int = 20) -> dict[str, float]:
+    import torch
+
+    from bvcf.registry import METHODS, build_policy, method_config
+
+    torch.manual_seed(0)
+    rows: list[tuple[str, Callable[[int], Callable[[], object]], float]] = []
+
+    def stepper(policy, warmup_steps: int = 10):
+        def make(batch):
+            obs = _observation_batch(batch, resolution)
+            policy.reset()
+            for _ in range(warmup_steps):
+                policy.act(obs)
+            return lambda: policy.act(obs)
+        return make
+
+    for name in METHODS:
+        policy = build_policy(name, method_config(name)).eval()
+        if name == "diffusion_policy":
+            horizon = policy.config.action_horizon
+            for steps in (10, 100):
+                def make(batch, policy=policy, steps=steps):
+                    window = _observation_batch(batch * policy.config.obs_horizon, resolution).reshape(
+                        batch, policy.config.obs_horizon)
+                    return lambda: policy.sample(window, inference_steps=steps)
+                rows.append((f"{name} DDIM {steps}, per replanning", make, 1.0))
+                rows.append((f"{name} DDIM {steps}, per step", make, 1.0 / horizon))
+        else:
+            rows.append((name, stepper(policy), 1.0))
+    results = {}
+    print(f"\n== methods: inference, {resolution}x{resolution} RGB-D, median ms, {torch.get_num_threads()} threads ==")
+    print(f"{'method':<42}{'batch 1':>9}{'x BVCF':>8}{'batch 64':>10}{'x BVCF':>8}")
+    reference = {}
+    with torch.no_grad():
+        for label, make, share in rows:
+            cells = []
+            for batch in (1, 64):
+                ms = median_seconds(make(batch), repeats if batch == 1 else max(3, repeats // 4), warmup=1) * 1e3 * share
+                reference.setdefault(batch, ms)  # the first row is BVCF
+                results[f"{label} batch{batch}"] = ms
+                cells.append(f"{ms:>9.2f}{ms / reference[batch]:>8.2f}")
+            print(f"{label:<42}" + "".join(cells))
+    return results
+
+
 def long_recording(path, steps: int = 3000, recorded: int = 60):
     """A ``steps``-long recording: a real episode of ``recorded`` steps (DynamicOps, 64 x 64, a constant
     descending action) tiled in time."""
@@ -290,7 +341,7 @@ def bench_web_open(steps: int = 3000, repeats: int = 3) -> dict[str, float]:
 
 @dataclass
 class BenchConfig:
-    only: Optional[Literal["capture", "env_steps", "policy", "web_open"]] = None
+    only: Optional[Literal["capture", "env_steps", "policy", "methods", "web_open"]] = None
     """run one section only"""
     resolution: int = 128
     repeats: int = 100
@@ -304,6 +355,7 @@ def main(cfg: BenchConfig) -> None:
     sections = {"capture": lambda: bench_capture(cfg.resolution, cfg.repeats),
                 "env_steps": lambda: bench_env_steps(cfg.resolution, cfg.steps, cfg.num_envs, cfg.sim_backend),
                 "policy": lambda: bench_policy(64, cfg.repeats),
+                "methods": lambda: bench_methods(64),
                 "web_open": lambda: bench_web_open()}
     for name, run in sections.items():
         if cfg.only in (None, name):

@@ -10,13 +10,17 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Callable
 
+from bvcf.baselines.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from bvcf.baselines.dvs import DVSConfig, DVSPolicy
+from bvcf.baselines.vla_fusion import VLAFusionConfig, VLAFusionPolicy
 from bvcf.model.policy import BVCFConfig, BVCFPolicy, StaticAttentionConfig
 
 METHODS: dict[str, tuple[type, Callable[[Any], Any]]] = {
     "bvcf": (BVCFConfig, BVCFPolicy),
     "static_attention": (StaticAttentionConfig, BVCFPolicy),
     "dvs": (DVSConfig, DVSPolicy),
+    "diffusion_policy": (DiffusionPolicyConfig, DiffusionPolicy),
+    "vla_fusion": (VLAFusionConfig, VLAFusionPolicy),
 }
 """name -> (config class, constructor)"""
 

@@ -82,7 +82,10 @@ class TrainConfig:
 
 
 def policy_fields(config: TrainConfig) -> dict:
-    fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta, memory=config.window)
+    from bvcf.tasks import task_instruction
+
+    fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta, memory=config.window,
+                  instruction=task_instruction(config.task), image_size=config.camera_size)
     for switch, changes in ABLATIONS.items():
         if getattr(config, switch):
             fields.update(changes)
@@ -160,10 +163,13 @@ def train(config: TrainConfig) -> dict:
     loss_module = LossModule(policy)
     if world > 1:
         loss_module = nn.parallel.DistributedDataParallel(loss_module)
-    optimizer = torch.optim.Adam(policy.parameters(), lr=config.lr)
+    if hasattr(policy, "fit_to_data"):  # dataset statistics the method keeps (action ranges, bins)
+        policy.fit_to_data(steps)
+    optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=config.lr)
     augment_generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
-    buffer = window_buffer(steps, config.window, config.batch_size)
-    steps_per_epoch = max(1, len(steps) // (config.batch_size * config.window))
+    window = getattr(policy, "window", config.window)  # a method may need longer windows (action chunks)
+    buffer = window_buffer(steps, window, config.batch_size)
+    steps_per_epoch = max(1, len(steps) // (config.batch_size * window))
     total_steps = config.epochs * steps_per_epoch
     identity = dict(method=config.method, task=config.task, camera_size=config.camera_size,
                     policy=dataclasses.asdict(policy_config))
@@ -192,7 +198,7 @@ def train(config: TrainConfig) -> dict:
     last_good = step
     end = total_steps if config.stop_after_steps is None else min(total_steps, config.stop_after_steps)
     while step < end:
-        batch = buffer.sample().reshape(config.batch_size, config.window).to(config.device)
+        batch = buffer.sample().reshape(config.batch_size, window).to(config.device)
         batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator)
         terms = loss_module(batch)
         for name, value in terms.items():
@@ -202,6 +208,8 @@ def train(config: TrainConfig) -> dict:
         optimizer.zero_grad()
         terms["loss"].backward()
         optimizer.step()
+        if hasattr(policy, "after_optimizer_step"):  # e.g. an EMA of the weights
+            policy.after_optimizer_step()
         step += 1
         if main_rank:
             scalars = {k: float(v.detach()) for k, v in terms.items()}

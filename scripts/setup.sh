@@ -82,7 +82,7 @@ python_env() {
     fi
   fi
   # torch is already there, so the range in pyproject.toml installs nothing more.
-  $pip install -e ".[dev]"
+  $pip install -e ".[dev,vla]"
 }
 
 system_packages

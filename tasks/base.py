@@ -63,6 +63,8 @@ class UR5eTableEnv(BaseEnv):
     preset / success rate under none`` (see :mod:`bvcf.tasks.disturbances`).
     """
 
+    instruction = "move the gripper over the table"
+    """the task in one natural-language sentence (for language-conditioned policies)"""
     reference_waypoints = 1
     """number of points of the reference path after the start point"""
     visual_target_actor: Optional[str] = None

@@ -55,6 +55,8 @@ class UR5eDynamicOpsEnv(TabletopObjectEnv):
     above it.
     """
 
+    instruction = "pick up the object and place it on the marked spot, three times in a row"
+
     object_pool = DYNAMIC_OPS_OBJECTS
     default_disturbance = "moderate"
     reference_waypoints = 3 * (NUM_SUBGOALS + 1)

@@ -170,6 +170,8 @@ class UR5eGraspEnv(TabletopObjectEnv):
     grasp point, 10 cm above it again.
     """
 
+    instruction = "pick up the object on the table and hold it still above the table"
+
     reference_waypoints = 3
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):

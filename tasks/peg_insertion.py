@@ -54,6 +54,8 @@ class UR5ePegInsertionEnv(UR5eTableEnv):
     tip there, given where the peg is held).
     """
 
+    instruction = "insert the square peg into the hole of the block"
+
     reference_waypoints = 2
     visual_target_actor = "hole_fixture"
     hold_gripper = -1.0  # the peg starts in the closed gripper

@@ -6,7 +6,7 @@ from test_model import fake_batch
 
 from bvcf.registry import METHODS, build_policy, method_config
 
-LEARNED = ["static_attention", "dvs"]
+LEARNED = ["static_attention", "dvs", "diffusion_policy", "vla_fusion"]
 
 
 def overfit(policy, batch, steps=60, lr=1e-3):
@@ -25,9 +25,13 @@ def overfit(policy, batch, steps=60, lr=1e-3):
 def test_learned_baselines_fit_a_tiny_dataset_and_act_in_the_action_layout(method):
     torch.manual_seed(0)
     policy = build_policy(method, method_config(method))
-    batch = fake_batch(b=2, t=3)
-    losses = overfit(policy, batch)
-    assert losses[-1] < 0.7 * losses[0], losses[::10]
+    batch = fake_batch(b=2, t=getattr(policy, "window", 3))
+    batch["action"] = 0.5 * batch["action"][:, :1].expand_as(batch["action"]).clone()  # one chunk per sample
+    # the denoising loss is noisy (random noise and diffusion step per sample): more steps, longer means
+    steps, span = (300, 50) if method == "diffusion_policy" else (60, 5)
+    losses = overfit(policy, batch, steps=steps)
+    first, last = sum(losses[:span]) / span, sum(losses[-span:]) / span
+    assert last < 0.7 * first, losses[::10]
     policy.reset()
     out = policy.act(batch["observation"][:, 0])
     assert out["action"].shape == (2, 7)
@@ -50,3 +54,57 @@ def test_an_unknown_method_lists_the_registered_ones():
         method_config("openvla-7b")
     for name in METHODS:
         assert name in str(error.value)
+
+
+def test_diffusion_policy_samples_finite_actions_inside_the_bounds_and_replans_every_action_horizon():
+    from tensordict import TensorDict
+
+    torch.manual_seed(0)
+    policy = build_policy("diffusion_policy", method_config("diffusion_policy", inference_steps=5))
+    c = policy.config
+    steps = TensorDict(action=torch.rand(50, 7) * 0.4 - 0.2, batch_size=[50])
+    steps["action"][:, 3:5] = 0.0  # dimensions the demonstrations never move
+    policy.fit_to_data(steps)
+    obs = fake_batch(b=3, t=c.obs_horizon)["observation"]
+    chunk = policy.sample(obs, generator=torch.Generator().manual_seed(0))
+    assert chunk.shape == (3, c.pred_horizon, 7) and bool(torch.isfinite(chunk).all())
+    assert bool((chunk >= policy.action_low - 1e-6).all() and (chunk <= policy.action_high + 1e-6).all())
+    assert bool((chunk.abs() <= 1).all())
+
+    calls = []
+    original = policy.sample
+    policy.sample = lambda window, **kw: calls.append(window.batch_size[0]) or original(window, **kw)
+    policy.reset()
+    step_obs = fake_batch(b=3, t=1)["observation"][:, 0]
+    actions = [policy.act(step_obs)["action"] for _ in range(c.action_horizon + 1)]
+    assert calls == [3, 3] and all(a.shape == (3, 7) for a in actions)
+    policy.reset(torch.tensor([1]))  # one env starts over: only it samples at the next step
+    policy.act(step_obs)
+    assert calls == [3, 3, 1]
+
+
+def test_vla_action_tokenizer_round_trips_to_within_half_a_bin():
+    from bvcf.baselines.vla_fusion import ActionTokenizer
+
+    torch.manual_seed(0)
+    actions = torch.randn(2000, 7) * torch.tensor([0.05, 0.05, 0.2, 0.0, 0.0, 0.5, 1.0])
+    tokenizer = ActionTokenizer(7, 256)
+    tokenizer.fit(actions)
+    inside = actions.clamp(tokenizer.low, tokenizer.high)
+    tokens = tokenizer.encode(inside)
+    assert int(tokens.min()) >= 0 and int(tokens.max()) <= 255
+    error = (tokenizer.decode(tokens) - inside).abs()
+    assert bool((error <= tokenizer.width / 2 + 1e-6).all())
+    # the range is the 1st-99th percentile: 2% of the samples fall outside, into the end bins
+    outside = ((actions < tokenizer.low) | (actions > tokenizer.high)).float().mean(0)
+    assert float(outside[2]) == pytest.approx(0.02, abs=0.005)
+    assert set(tokenizer.encode(actions[actions[:, 2] > tokenizer.high[2]])[:, 2].tolist()) == {255}
+
+
+def test_vla_uses_the_task_instruction_embedding():
+    from bvcf.baselines.vla_fusion import encode_instruction
+
+    grasp, peg = encode_instruction("pick up the object"), encode_instruction("insert the peg into the hole")
+    assert grasp.shape == (384,) and not torch.allclose(grasp, peg)
+    policy = build_policy("vla_fusion", method_config("vla_fusion", instruction="insert the peg into the hole"))
+    torch.testing.assert_close(policy.instruction_embedding, peg)

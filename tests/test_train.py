@@ -116,7 +116,7 @@ def test_the_final_evaluation_records_each_episode_and_the_checkpoint_reloads(de
         torch.testing.assert_close(a, b, msg=name)
 
 
-@pytest.mark.parametrize("method", ["dvs", "static_attention"])
+@pytest.mark.parametrize("method", ["dvs", "static_attention", "diffusion_policy", "vla_fusion"])
 def test_baselines_train_and_checkpoint_through_the_same_loop(demos, tmp_path, method):
     from bvcf.registry import load_policy
 

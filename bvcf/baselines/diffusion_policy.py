@@ -1,0 +1,258 @@
+"""Diffusion Policy (Chi et al., RSS 2023): a conditional denoiser over action chunks.
+
+As in the reference implementation (real-stanford/diffusion_policy, the
+CNN-based variant):
+
+- observations: the last ``obs_horizon`` = 2 steps of the wrist RGB-D
+  (a convolutional encoder, the same for both steps) and the arm's state
+  (joint positions, TCP pose), concatenated into the global condition;
+- the denoiser: a 1-D temporal U-Net over the ``pred_horizon`` = 16 action
+  chunk (down dims 64-128-256, kernel 5, GroupNorm, Mish), each residual block
+  conditioned by FiLM (per-channel scale and bias) on the diffusion step's
+  sinusoidal embedding and the observation condition;
+- the noise schedule from ``diffusers``: DDPM with 100 steps and the
+  squared-cosine schedule to train (epsilon prediction), DDIM to sample
+  (``inference_steps``, 10 by default);
+- actions normalised to [-1, 1] per dimension by the demonstrations' range
+  (``fit_to_data``), samples clipped there, so every action stays inside
+  what was demonstrated and inside the controller's bounds;
+- receding horizon: of each sampled chunk, the ``action_horizon`` = 8
+  actions from the current step on are executed, then it samples again;
+- an exponential moving average of the weights (decay ``ema_decay``) is
+  what acts; training updates it after every optimizer step.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from torch import nn
+
+from bvcf.model.perception import VisualPerception
+from bvcf.model.policy import ACTION_DIM
+
+from .dvs import conv_encoder
+
+
+@dataclass
+class DiffusionPolicyConfig:
+    obs_horizon: int = 2
+    action_horizon: int = 8
+    pred_horizon: int = 16
+    channels: int = 32
+    """image encoder width (features: 2 x channels per step)"""
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    kernel_size: int = 5
+    step_embed_dim: int = 64
+    train_steps: int = 100
+    """DDPM diffusion steps"""
+    inference_steps: int = 10
+    """DDIM steps when acting"""
+    ema_decay: float = 0.995
+
+
+class SinusoidalStepEmbedding(nn.Module):
+    def __init__(self, dim: int):
+        super().__init__()
+        self.dim = dim
+
+    def forward(self, t: torch.Tensor) -> torch.Tensor:
+        half = self.dim // 2
+        scale = math.log(10000) / (half - 1)
+        freqs = torch.exp(torch.arange(half, device=t.device) * -scale)
+        angles = t.float()[:, None] * freqs[None]
+        return torch.cat([angles.sin(), angles.cos()], -1)
+
+
+class Conv1dBlock(nn.Sequential):
+    def __init__(self, cin: int, cout: int, kernel: int, groups: int = 8):
+        super().__init__(nn.Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(groups, cout), nn.Mish())
+
+
+class FiLMResidualBlock(nn.Module):
+    """Two conv blocks; the condition sets a per-channel scale and bias between them (FiLM)."""
+
+    def __init__(self, cin: int, cout: int, cond_dim: int, kernel: int):
+        super().__init__()
+        self.first, self.second = Conv1dBlock(cin, cout, kernel), Conv1dBlock(cout, cout, kernel)
+        self.film = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * cout))
+        self.skip = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        scale, bias = self.film(cond)[..., None].chunk(2, dim=1)
+        return self.second(scale * self.first(x) + bias) + self.skip(x)
+
+
+class ConditionalUnet1D(nn.Module):
+    """(B, horizon, action_dim) noisy actions, (B,) diffusion steps, (B, cond) -> (B, horizon, action_dim) noise."""
+
+    def __init__(self, action_dim: int, cond_dim: int, down_dims=(64, 128, 256), kernel: int = 5, step_dim: int = 64):
+        super().__init__()
+        self.step_encoder = nn.Sequential(SinusoidalStepEmbedding(step_dim), nn.Linear(step_dim, 4 * step_dim),
+                                          nn.Mish(), nn.Linear(4 * step_dim, step_dim))
+        cond = step_dim + cond_dim
+        dims = [action_dim, *down_dims]
+        self.down = nn.ModuleList()
+        for k, (cin, cout) in enumerate(zip(dims[:-1], dims[1:])):
+            last = k == len(down_dims) - 1
+            self.down.append(nn.ModuleList([FiLMResidualBlock(cin, cout, cond, kernel),
+                                            FiLMResidualBlock(cout, cout, cond, kernel),
+                                            nn.Identity() if last else nn.Conv1d(cout, cout, 3, 2, 1)]))
+        self.mid = nn.ModuleList([FiLMResidualBlock(down_dims[-1], down_dims[-1], cond, kernel) for _ in range(2)])
+        self.up = nn.ModuleList()
+        for cin, cout in reversed(list(zip(down_dims[:-1], down_dims[1:]))):
+            self.up.append(nn.ModuleList([FiLMResidualBlock(2 * cout, cin, cond, kernel),
+                                          FiLMResidualBlock(cin, cin, cond, kernel),
+                                          nn.ConvTranspose1d(cin, cin, 4, 2, 1)]))
+        self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel), nn.Conv1d(down_dims[0], action_dim, 1))
+
+    def forward(self, sample: torch.Tensor, step: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
+        cond = torch.cat([self.step_encoder(step), global_cond], -1)
+        x = sample.transpose(1, 2)
+        skips = []
+        for first, second, downsample in self.down:
+            x = second(first(x, cond), cond)
+            skips.append(x)
+            x = downsample(x)
+        for block in self.mid:
+            x = block(x, cond)
+        for first, second, upsample in self.up:
+            x = second(first(torch.cat([x, skips.pop()], 1), cond), cond)
+            x = upsample(x)
+        return self.final(x).transpose(1, 2)
+
+
+class ObservationEncoder(nn.Module):
+    """(B, obs_horizon) observations -> (B, cond_dim): per step, image features and the arm's state."""
+
+    def __init__(self, channels: int, obs_horizon: int):
+        super().__init__()
+        self.image = conv_encoder(channels)
+        self.dim = obs_horizon * (2 * channels + 8 + 7)
+
+    def forward(self, obs: TensorDict) -> torch.Tensor:
+        b, t = obs.batch_size[:2]
+        flat = obs.reshape(b * t)
+        features = self.image(VisualPerception.image_tensor(flat["rgb"], flat["depth"]))
+        state = torch.cat([flat["qpos"].float(), flat["tcp_pose"].float()], -1)
+        return torch.cat([features, state], -1).reshape(b, -1)
+
+
+class DiffusionPolicy(nn.Module):
+    required_keys = ("rgb", "depth", "qpos", "tcp_pose")
+
+    def __init__(self, config: Optional[DiffusionPolicyConfig] = None):
+        super().__init__()
+        from diffusers import DDIMScheduler, DDPMScheduler
+
+        self.config = c = config or DiffusionPolicyConfig()
+        if not 1 <= c.action_horizon <= c.pred_horizon - c.obs_horizon + 1:
+            raise ValueError(f"action_horizon must be in 1..pred_horizon - obs_horizon + 1, got {c.action_horizon}")
+        self.encoder = ObservationEncoder(c.channels, c.obs_horizon)
+        self.denoiser = ConditionalUnet1D(ACTION_DIM, self.encoder.dim, c.down_dims, c.kernel_size, c.step_embed_dim)
+        # the acting copy, an EMA of the trained weights; not trained itself
+        self.ema = nn.ModuleDict(dict(encoder=copy.deepcopy(self.encoder), denoiser=copy.deepcopy(self.denoiser)))
+        self.ema.requires_grad_(False)
+        schedule = dict(num_train_timesteps=c.train_steps, beta_schedule="squaredcos_cap_v2", clip_sample=True,
+                        prediction_type="epsilon")
+        self.train_scheduler = DDPMScheduler(**schedule)
+        self.sample_scheduler = DDIMScheduler(**schedule)
+        self.register_buffer("action_low", -torch.ones(ACTION_DIM))
+        self.register_buffer("action_high", torch.ones(ACTION_DIM))
+        self._queue: Optional[torch.Tensor] = None  # (B, action_horizon, 7)
+        self._queue_index: Optional[torch.Tensor] = None  # (B,) next action of the queue; horizon = empty
+        self._obs_history: Optional[TensorDict] = None
+
+    @property
+    def window(self) -> int:
+        """Consecutive steps each training sample needs: the observation history and the predicted chunk."""
+        return self.config.obs_horizon + self.config.pred_horizon - 1
+
+    def fit_to_data(self, steps: TensorDict) -> None:
+        """The demonstrations' action range, which the denoiser works in ([-1, 1] after normalising)."""
+        actions = steps["action"].float()
+        low, high = actions.min(0).values, actions.max(0).values
+        flat = (high - low) < 1e-4  # a dimension the demonstrations never move
+        self.action_low.copy_(torch.where(flat, low - 1e-2, low).clamp(min=-1))
+        self.action_high.copy_(torch.where(flat, high + 1e-2, high).clamp(max=1))
+
+    def normalize(self, action: torch.Tensor) -> torch.Tensor:
+        return 2 * (action - self.action_low) / (self.action_high - self.action_low) - 1
+
+    def unnormalize(self, x: torch.Tensor) -> torch.Tensor:
+        return (x.clamp(-1, 1) + 1) / 2 * (self.action_high - self.action_low) + self.action_low
+
+    def loss(self, batch: TensorDict) -> TensorDict:
+        c = self.config
+        obs = batch["observation"][:, : c.obs_horizon]
+        actions = self.normalize(batch["action"][:, c.obs_horizon - 1 : c.obs_horizon - 1 + c.pred_horizon].float())
+        cond = self.encoder(obs)
+        noise = torch.randn_like(actions)
+        steps = torch.randint(0, c.train_steps, (actions.shape[0],), device=actions.device)
+        noisy = self.train_scheduler.add_noise(actions, noise, steps)
+        loss = F.mse_loss(self.denoiser(noisy, steps, cond), noise)
+        return TensorDict(loss=loss, loss_task=loss.detach(), batch_size=[])
+
+    @torch.no_grad()
+    def after_optimizer_step(self) -> None:
+        decay = self.config.ema_decay
+        for name, module in (("encoder", self.encoder), ("denoiser", self.denoiser)):
+            for ema, live in zip(self.ema[name].parameters(), module.parameters()):
+                ema.lerp_(live, 1 - decay)
+            for ema, live in zip(self.ema[name].buffers(), module.buffers()):
+                ema.copy_(live)
+
+    @torch.no_grad()
+    def sample(self, obs_window: TensorDict, inference_steps: Optional[int] = None,
+               generator: Optional[torch.Generator] = None) -> torch.Tensor:
+        """(B, obs_horizon) observations -> (B, pred_horizon, 7) actions, DDIM with the EMA weights."""
+        c = self.config
+        cond = self.ema["encoder"](obs_window)
+        b = cond.shape[0]
+        x = torch.randn(b, c.pred_horizon, ACTION_DIM, generator=generator, device=cond.device)
+        scheduler = self.sample_scheduler
+        scheduler.set_timesteps(inference_steps or c.inference_steps)
+        for t in scheduler.timesteps:
+            eps = self.ema["denoiser"](x, t.expand(b).to(cond.device), cond)
+            x = scheduler.step(eps, t, x).prev_sample
+        return self.unnormalize(x)
+
+    def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
+        if self._queue_index is None or env_ids is None:
+            self._queue = self._queue_index = self._obs_history = None
+            return
+        self._queue_index[env_ids] = self.config.action_horizon
+        self._fresh[env_ids] = True
+
+    @torch.no_grad()
+    def act(self, obs: TensorDict) -> TensorDict:
+        c = self.config
+        b = obs.batch_size[0]
+        current = obs.select(*self.required_keys)[:, None]
+        if self._queue is None or self._queue.shape[0] != b:
+            self._obs_history = current.expand(b, c.obs_horizon).clone()  # the first step, repeated
+            self._queue = torch.zeros(b, c.action_horizon, ACTION_DIM, device=obs.device)
+            self._queue_index = torch.full((b,), c.action_horizon, dtype=torch.long, device=obs.device)
+            self._fresh = torch.zeros(b, dtype=torch.bool, device=obs.device)
+        else:
+            rolled = torch.cat([self._obs_history[:, 1:], current], 1)
+            # an env just reset starts its history from its first observation, repeated
+            fresh = self._fresh
+            if bool(fresh.any()):
+                rolled[fresh] = current[fresh].expand(-1, c.obs_horizon).clone()
+                self._fresh[:] = False
+            self._obs_history = rolled
+        need = (self._queue_index >= c.action_horizon).nonzero()[:, 0]
+        if len(need):
+            chunk = self.sample(self._obs_history[need])
+            self._queue[need] = chunk[:, c.obs_horizon - 1 : c.obs_horizon - 1 + c.action_horizon]
+            self._queue_index[need] = 0
+        action = self._queue[torch.arange(b), self._queue_index]
+        self._queue_index += 1
+        return TensorDict(action=action, batch_size=obs.batch_size)
