@@ -12,6 +12,7 @@ from typing import Any, Callable
 
 from bvcf.baselines.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from bvcf.baselines.dvs import DVSConfig, DVSPolicy
+from bvcf.baselines.ibvs import IBVSConfig, IBVSPolicy
 from bvcf.baselines.vla_fusion import VLAFusionConfig, VLAFusionPolicy
 from bvcf.model.policy import BVCFConfig, BVCFPolicy, StaticAttentionConfig
 
@@ -21,6 +22,7 @@ METHODS: dict[str, tuple[type, Callable[[Any], Any]]] = {
     "dvs": (DVSConfig, DVSPolicy),
     "diffusion_policy": (DiffusionPolicyConfig, DiffusionPolicy),
     "vla_fusion": (VLAFusionConfig, VLAFusionPolicy),
+    "ibvs": (IBVSConfig, IBVSPolicy),
 }
 """name -> (config class, constructor)"""
 
@@ -35,6 +37,12 @@ def method_config(method: str, **fields) -> Any:
     config_class, _ = METHODS[method]
     names = {f.name for f in dataclasses.fields(config_class)}
     return config_class(**{k: v for k, v in fields.items() if k in names})
+
+
+def is_trainable(method: str) -> bool:
+    """Whether the method learns (has a ``loss``); IBVS, for one, does not."""
+    method_config(method)  # the error for an unknown name
+    return hasattr(METHODS[method][1], "loss")
 
 
 def build_policy(method: str, config: Any):

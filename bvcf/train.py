@@ -35,7 +35,7 @@ from tqdm import tqdm
 from bvcf.data.collect import CollectConfig, collect, trajectory_stem
 from bvcf.data.dataset import augment, load_demonstrations, window_buffer
 from bvcf.evaluate import evaluate_policy
-from bvcf.registry import ABLATIONS, build_policy, method_config
+from bvcf.registry import ABLATIONS, build_policy, is_trainable, method_config
 
 
 @dataclass
@@ -140,6 +140,12 @@ def train(config: TrainConfig) -> dict:
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if config.device.startswith("cuda") else "gloo")
     main_rank = rank == 0
+    try:
+        trainable = is_trainable(config.method)
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
+    if not trainable:
+        raise SystemExit(f"{config.method} has nothing to train (no learned parameters); evaluate it directly")
     run_dir = Path(config.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint_path = run_dir / "checkpoint.pt"
@@ -154,8 +160,6 @@ def train(config: TrainConfig) -> dict:
     torch.manual_seed(config.seed + rank)
     policy_config = method_config(config.method, **policy_fields(config))
     policy = build_policy(config.method, policy_config).to(config.device)
-    if not hasattr(policy, "loss"):
-        raise SystemExit(f"{config.method} has nothing to train; evaluate it directly (bvcf.evaluate)")
     missing = [k for k in getattr(policy, "required_keys", ()) if k not in steps["observation"].keys()]
     if missing:
         raise SystemExit(f"{config.method} needs the observation keys {', '.join(missing)}, which {path} lacks; "

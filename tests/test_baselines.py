@@ -108,3 +108,47 @@ def test_vla_uses_the_task_instruction_embedding():
     assert grasp.shape == (384,) and not torch.allclose(grasp, peg)
     policy = build_policy("vla_fusion", method_config("vla_fusion", instruction="insert the peg into the hole"))
     torch.testing.assert_close(policy.instruction_embedding, peg)
+
+
+def test_ibvs_drives_point_features_exponentially_to_the_desired_ones():
+    import numpy as np
+
+    from bvcf.baselines.ibvs import ibvs_twist
+
+    points = np.array([[-0.05, -0.05, 0.0], [0.05, -0.05, 0.0], [0.05, 0.05, 0.0], [-0.05, 0.05, 0.0]])
+
+    def features(camera_position, camera_yaw):
+        c, s = np.cos(camera_yaw), np.sin(camera_yaw)
+        # camera looking down (its z along world -z), turned by camera_yaw about the vertical
+        rotation = np.array([[c, -s, 0], [-s, -c, 0], [0, 0, -1.0]])  # world -> camera
+        local = (points - camera_position) @ rotation.T
+        return local[:, :2] / local[:, 2:3], local[:, 2], rotation
+
+    desired, _, _ = features(np.array([0.0, 0.0, 0.3]), 0.0)
+    position, yaw, gain, dt = np.array([0.04, -0.03, 0.45]), 0.3, 2.0, 0.01
+    errors = []
+    for _ in range(300):
+        s, depth, rotation = features(position, yaw)
+        errors.append(np.abs(s - desired).mean())
+        twist = ibvs_twist(s, desired, depth, gain)
+        position = position + rotation.T @ twist[:3] * dt
+        yaw = yaw - (rotation.T @ twist[3:])[2] * dt  # the camera frame's z points down
+    errors = np.array(errors)
+    assert errors[-1] < 0.01 * errors[0]
+    assert np.all(np.diff(errors) < 0)  # monotone
+    rate = -np.polyfit(np.arange(100, 300) * dt, np.log(errors[100:]), 1)[0]
+    assert rate == pytest.approx(gain, rel=0.1)  # e(t) = e(0) exp(-lambda t) once close
+
+
+def test_ibvs_grasps_from_the_wrist_camera_and_has_nothing_to_train(tmp_path):
+    from bvcf.envs import ManiSkillTorchRLEnv
+    from bvcf.evaluate import run_episode
+    from bvcf.train import TrainConfig, train
+
+    env = ManiSkillTorchRLEnv("UR5eGrasp-v1", camera_size=64, seed=100_000)
+    policy = build_policy("ibvs", method_config("ibvs", task="UR5eGrasp-v1"))
+    success, _, _ = run_episode(env, policy, 100_000)
+    env.close()
+    assert success
+    with pytest.raises(SystemExit, match="nothing to train"):
+        train(TrainConfig(method="ibvs", run_dir=tmp_path))
