@@ -161,7 +161,8 @@ def _observation_batch(batch: int, size: int):
         depth=torch.randint(200, 600, (batch, size, size, 1), generator=g).to(torch.int16),
         intrinsic=intrinsic.expand(batch, 3, 3).clone(), extrinsic=extrinsic.expand(batch, 3, 4).clone(),
         qpos=torch.randn(batch, 8, generator=g), qvel=torch.randn(batch, 8, generator=g),
-        tcp_pose=torch.randn(batch, 7, generator=g), ft_wrench=torch.randn(batch, 6, generator=g), batch_size=[batch])
+        tcp_pose=torch.randn(batch, 7, generator=g), ft_wrench=torch.randn(batch, 6, generator=g),
+        object_estimate=torch.randn(batch, 7, generator=g), batch_size=[batch])
 
 
 def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
@@ -227,7 +228,11 @@ def bench_methods(resolution: int = 64, repeats: int = 20) -> dict[str, float]:
         return make
 
     for name in METHODS:
-        policy = build_policy(name, method_config(name)).eval()
+        try:
+            policy = build_policy(name, method_config(name)).eval()
+        except ImportError as error:  # an optional extra that is not installed
+            print(f"{name}: skipped ({error})")
+            continue
         if name == "diffusion_policy":
             horizon = policy.config.action_horizon
             for steps in (10, 100):

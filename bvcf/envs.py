@@ -32,14 +32,32 @@ def flatten_observation(obs: dict) -> dict[str, torch.Tensor]:
                 ft_wrench=obs["extra"]["ft_wrench"])
 
 
+def flatten_state(obs: dict) -> dict[str, torch.Tensor]:
+    """ManiSkill ``state_dict`` observation -> the proprioceptive and F/T keys of :func:`flatten_observation`."""
+    return dict(qpos=obs["agent"]["qpos"], qvel=obs["agent"]["qvel"], tcp_pose=obs["extra"]["tcp_pose"],
+                ft_wrench=obs["extra"]["ft_wrench"])
+
+
+ESTIMATE_NOISE_M = 0.005
+"""std of the noise on ``object_estimate``: a pose estimator of about 5 mm (per axis, fresh each step)"""
+
+
 class ManiSkillTorchRLEnv(EnvBase):
-    """One of our tasks as a torchrl env: observations per :func:`flatten_observation`,
-    ``action`` in [-1, 1]^7 (``pd_ee_delta_pose``), ``reward``, ``done``/``terminated``
+    """One of our tasks as a torchrl env: observations per :func:`flatten_observation`
+    (``obs_mode="rgbd"``) or :func:`flatten_state` (``"state"``: no cameras, no rendering), plus
+    ``object_estimate`` (the task's target pose with its position perturbed by ``ESTIMATE_NOISE_M``, the
+    input of state-based policies) and, where the task has one, ``goal_position``; ``action`` in [-1, 1]^7
+    (``pd_ee_delta_pose``), ``reward`` (the task's normalised dense reward), ``done``/``terminated``
     (success)/``truncated`` (time limit) and ``success``."""
 
     def __init__(self, task: str = "UR5eGrasp-v1", num_envs: int = 1, camera_size: int = 64,
-                 disturbance: Optional[str] = None, sim_backend: str = "physx_cpu", seed: int = 0, **kwargs):
-        kwargs = dict(kwargs, obs_mode="rgbd", control_mode="pd_ee_delta_pose", num_envs=num_envs,
+                 disturbance: Optional[str] = None, sim_backend: str = "physx_cpu", seed: int = 0,
+                 obs_mode: str = "rgbd", **kwargs):
+        if obs_mode not in ("rgbd", "state"):
+            raise ValueError(f"obs_mode must be 'rgbd' or 'state', got {obs_mode!r}")
+        self.obs_mode = obs_mode
+        kwargs = dict(kwargs, obs_mode="rgbd" if obs_mode == "rgbd" else "state_dict",
+                      control_mode="pd_ee_delta_pose", num_envs=num_envs,
                       camera_width=camera_size, camera_height=camera_size, sim_backend=sim_backend)
         if disturbance is not None:
             kwargs["disturbance"] = disturbance
@@ -48,8 +66,9 @@ class ManiSkillTorchRLEnv(EnvBase):
         device = self._env.unwrapped.device
         super().__init__(batch_size=torch.Size([num_envs]), device=device)
         self._next_seed = seed
+        self._estimate_noise = torch.Generator().manual_seed(seed)
         obs, _ = self._env.reset(seed=seed)
-        self._make_specs(flatten_observation(obs))
+        self._make_specs(self._flatten(obs))
 
     def _make_specs(self, sample: dict[str, torch.Tensor]) -> None:
         shape = self.batch_size
@@ -69,13 +88,26 @@ class ManiSkillTorchRLEnv(EnvBase):
         flag = lambda: Bounded(0, 1, shape=(*shape, 1), dtype=torch.bool, device=self.device)  # noqa: E731
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=shape)
 
+    def _flatten(self, obs: dict) -> dict[str, torch.Tensor]:
+        flat = flatten_observation(obs) if self.obs_mode == "rgbd" else flatten_state(obs)
+        base = self._env.unwrapped
+        if hasattr(base, "target_pose"):
+            pose = base.target_pose().clone()
+            noise = torch.randn(pose[:, :3].shape, generator=self._estimate_noise) * ESTIMATE_NOISE_M
+            pose[:, :3] += noise.to(pose.device)
+            flat["object_estimate"] = pose
+        if hasattr(base, "goal_position"):
+            flat["goal_position"] = base.goal_position.clone()
+        return flat
+
     def _observation_td(self, obs: dict, success: torch.Tensor) -> TensorDict:
-        flat = flatten_observation(obs)
+        flat = self._flatten(obs)
         return TensorDict({**flat, "success": success.reshape(*self.batch_size, 1).to(torch.bool)},
                           batch_size=self.batch_size, device=self.device)
 
     def _reset(self, tensordict: Optional[TensorDictBase] = None, **kwargs) -> TensorDict:
         obs, info = self._env.reset(seed=self._next_seed)
+        self._estimate_noise.manual_seed(self._next_seed)
         self._next_seed += 1
         td = self._observation_td(obs, info["success"])
         done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)

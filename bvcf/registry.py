@@ -13,6 +13,7 @@ from typing import Any, Callable
 from bvcf.baselines.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from bvcf.baselines.dvs import DVSConfig, DVSPolicy
 from bvcf.baselines.ibvs import IBVSConfig, IBVSPolicy
+from bvcf.baselines.rl_ppo import RLPPOConfig, RLPPOPolicy
 from bvcf.baselines.vla_fusion import VLAFusionConfig, VLAFusionPolicy
 from bvcf.model.policy import BVCFConfig, BVCFPolicy, StaticAttentionConfig
 
@@ -23,6 +24,7 @@ METHODS: dict[str, tuple[type, Callable[[Any], Any]]] = {
     "diffusion_policy": (DiffusionPolicyConfig, DiffusionPolicy),
     "vla_fusion": (VLAFusionConfig, VLAFusionPolicy),
     "ibvs": (IBVSConfig, IBVSPolicy),
+    "rl_ppo": (RLPPOConfig, RLPPOPolicy),
 }
 """name -> (config class, constructor)"""
 
@@ -40,9 +42,14 @@ def method_config(method: str, **fields) -> Any:
 
 
 def is_trainable(method: str) -> bool:
-    """Whether the method learns (has a ``loss``); IBVS, for one, does not."""
+    """Whether the method learns (from demonstrations through a ``loss``, or online); IBVS, for one, does not."""
     method_config(method)  # the error for an unknown name
-    return hasattr(METHODS[method][1], "loss")
+    return hasattr(METHODS[method][1], "loss") or learns_online(method)
+
+
+def learns_online(method: str) -> bool:
+    """Whether the method trains in the simulator (RL) rather than on demonstrations."""
+    return bool(getattr(METHODS[method][1], "learns_online", False))
 
 
 def build_policy(method: str, config: Any):

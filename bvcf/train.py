@@ -35,7 +35,7 @@ from tqdm import tqdm
 from bvcf.data.collect import CollectConfig, collect, trajectory_stem
 from bvcf.data.dataset import augment, load_demonstrations, window_buffer
 from bvcf.evaluate import evaluate_policy
-from bvcf.registry import ABLATIONS, build_policy, is_trainable, method_config
+from bvcf.registry import ABLATIONS, build_policy, is_trainable, learns_online, method_config
 
 
 @dataclass
@@ -77,15 +77,23 @@ class TrainConfig:
     eval_seed_start: int = 100_000
     """held-out evaluation seeds start here (demonstrations use 0, 1, ...)"""
     resume: bool = False
+    rl_frames: int = 100_000
+    """rl_ppo: the sample budget, simulator steps"""
+    rl_frames_per_batch: int = 2_000
+    """rl_ppo: steps collected per PPO update"""
     stop_after_steps: Optional[int] = None
     """end this invocation (checkpointed) once this many steps are done; --resume goes on"""
 
 
 def policy_fields(config: TrainConfig) -> dict:
-    from bvcf.tasks import task_instruction
+    from bvcf.tasks import task_class
 
+    task = task_class(config.task)
+    # each method keeps the fields it has: the task's sentence (VLA), its goal input (RL), image size, ...
     fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta, memory=config.window,
-                  instruction=task_instruction(config.task), image_size=config.camera_size)
+                  instruction=task.instruction, image_size=config.camera_size, task=config.task,
+                  goal=hasattr(task, "goal_position"), total_frames=config.rl_frames,
+                  frames_per_batch=config.rl_frames_per_batch, minibatch=min(250, config.rl_frames_per_batch))
     for switch, changes in ABLATIONS.items():
         if getattr(config, switch):
             fields.update(changes)
@@ -149,6 +157,13 @@ def train(config: TrainConfig) -> dict:
     run_dir = Path(config.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint_path = run_dir / "checkpoint.pt"
+    if learns_online(config.method):  # from the simulator, not from demonstrations
+        from bvcf.baselines.rl_ppo import train_ppo
+
+        policy_config = method_config(config.method, **policy_fields(config))
+        identity = dict(method=config.method, task=config.task, camera_size=config.camera_size,
+                        policy=dataclasses.asdict(policy_config))
+        return train_ppo(config, run_dir, identity, policy_config)
 
     path = demo_file(config)
     if main_rank:

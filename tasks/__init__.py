@@ -18,13 +18,13 @@ def make_task(task_id: str, **kwargs):
     return gym.make(task_id, **kwargs)
 
 
-def task_instruction(task_id: str) -> str:
-    """The task's ``instruction``: one natural-language sentence, for language-conditioned policies."""
+def task_class(task_id: str) -> type:
+    """The env class registered under ``task_id`` (its ``instruction``, ``goal_position``, ...)."""
     from mani_skill.utils.registration import REGISTERED_ENVS
 
     if task_id not in REGISTERED_ENVS:
         raise ValueError(f"unknown task id {task_id!r}; our tasks: {', '.join(TASK_IDS)}")
-    return REGISTERED_ENVS[task_id].cls.instruction
+    return REGISTERED_ENVS[task_id].cls
 
 
-__all__ = ["TASK_IDS", "make_task", "task_instruction", "UR5eTableEnv", "UR5eTableSandboxEnv", "UR5eGraspEnv", "UR5ePegInsertionEnv", "UR5eDynamicOpsEnv"]
+__all__ = ["TASK_IDS", "make_task", "task_class", "UR5eTableEnv", "UR5eTableSandboxEnv", "UR5eGraspEnv", "UR5ePegInsertionEnv", "UR5eDynamicOpsEnv"]

@@ -212,6 +212,14 @@ class UR5eTableEnv(BaseEnv):
                     peak_contact_force=self._peak_force.clone())
         return info
 
+    def target_pose(self) -> torch.Tensor:
+        """(N, 7) pose (position, wxyz) of the body the task is about, the ``visual_target_actor``: privileged
+        state, from which :mod:`bvcf.envs` derives the noisy object-pose estimate of state-based policies."""
+        return getattr(self, self.visual_target_attribute).pose.raw_pose
+
+    visual_target_attribute = "obj"
+    """the attribute holding the ``visual_target_actor``"""
+
     def _evaluate_task(self, fresh: torch.Tensor) -> dict[str, torch.Tensor]:
         """The task's own info; ``fresh`` marks the envs whose state is new since the last call."""
         return {}

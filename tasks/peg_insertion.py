@@ -58,6 +58,7 @@ class UR5ePegInsertionEnv(UR5eTableEnv):
 
     reference_waypoints = 2
     visual_target_actor = "hole_fixture"
+    visual_target_attribute = "fixture"
     hold_gripper = -1.0  # the peg starts in the closed gripper
 
     def _load_scene(self, options: dict):

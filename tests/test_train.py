@@ -132,3 +132,22 @@ def test_a_method_that_needs_keys_the_demonstrations_lack_is_refused(demos, tmp_
     monkeypatch.setattr(DVSPolicy, "required_keys", ("rgb", "tactile_image"))
     with pytest.raises(SystemExit, match="tactile_image"):
         train(tiny(demos, tmp_path, method="dvs"))
+
+
+def test_rl_ppo_trains_in_the_simulator_checkpoints_resumes_and_acts_without_images(tmp_path):
+    from bvcf.envs import ManiSkillTorchRLEnv
+    from bvcf.registry import load_policy
+
+    config = TrainConfig(method="rl_ppo", rl_frames=400, rl_frames_per_batch=200, run_dir=tmp_path, eval_episodes=0)
+    first = train(dataclasses.replace(config, stop_after_steps=200))
+    assert first["steps"] == 200
+    resumed = train(dataclasses.replace(config, resume=True))
+    assert resumed["steps"] == 400
+    assert list((tmp_path / "tb").iterdir())  # the training curve
+    policy, identity = load_policy(tmp_path / "checkpoint.pt")
+    assert identity["method"] == "rl_ppo" and "rgb" not in policy.required_keys
+    env = ManiSkillTorchRLEnv("UR5eGrasp-v1", camera_size=32)
+    obs = env.reset()
+    action = policy.act(obs)["action"]
+    env.close()
+    assert action.shape == (1, 7) and bool((action.abs() <= 1).all())
