@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.bvcf-setup-done
 RUN_DIR ?= runs/train
 
-.PHONY: run first-run test bench web setup clean
+.PHONY: run first-run test bench web evaluate setup clean
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
@@ -15,6 +15,7 @@ setup: $(STAMP)
 
 run: $(STAMP)
 	$(PY) -m bvcf.train --run-dir $(RUN_DIR)
+	$(PY) -m bvcf.evaluate --quick --methods bvcf ibvs --runs $(RUN_DIR) --out $(RUN_DIR)/evaluation
 
 first-run: $(STAMP)
 	$(PY) -m bvcf.first_run --run-dir runs/first_run
@@ -24,6 +25,9 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bvcf.bench
+
+evaluate: $(STAMP)
+	$(PY) -m bvcf.evaluate --runs runs --out runs/evaluation
 
 web: $(STAMP)
 	$(PY) -m bvcf.web --runs runs

@@ -1,15 +1,35 @@
-"""Closed-loop evaluation of a policy on our tasks, with episode recordings.
+"""Closed-loop evaluation: ``python -m bvcf.evaluate`` measures the paper's Tables 1-2 and Figures 2-5.
 
-:func:`run_episode` is the one rollout loop (training's evaluation and the
-web app's live mode use it): reset with a seed, ``policy.act`` on each
-observation, step, until the episode ends; it can feed an
-:class:`bvcf.data.recording.EpisodeRecorder` as it goes.
+:func:`run_episode` is the one rollout loop (training's evaluation, this
+harness and the web app's live mode use it): reset with a seed,
+``policy.act`` on each observation, step, until the episode ends; it can
+feed an :class:`bvcf.data.recording.EpisodeRecorder` as it goes.
 :func:`evaluate_policy` runs held-out seeds and reports the success rate.
+
+The harness runs methods x tasks x disturbance levels x trials. Every
+method sees the same seeds (``seed_start`` on, disjoint from every training
+seed: demonstrations use 0, 1, ..., RL training episodes start at
+:data:`bvcf.baselines.rl_ppo.RL_SEED_BASE`), and the disturbances draw from
+per-episode generators seeded by the seed, so two methods meet the same
+lighting, noise and pushes. Trained methods are found by their checkpoint's
+identity under ``--runs`` (or named with ``--checkpoint label=path``); a
+method without one is reported with the command that trains it and the
+others still run. Each finished trial is appended to
+``<out>/trials/<method>__<task>__<level>.jsonl`` at once, so an interrupted
+run loses no finished trial and a rerun skips them. At the end
+``results.json`` (every trial, the command, versions, checkpoint hashes) and
+the report (:mod:`bvcf.report`) are written.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
+import os
+import sys
+import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -17,6 +37,11 @@ import torch
 from tqdm import tqdm
 
 from bvcf.data.recording import EpisodeRecorder, Recording, recording_name
+from bvcf.tasks import TASK_IDS
+
+TABLE1_METHODS = ("bvcf", "ibvs", "dvs", "rl_ppo", "static_attention", "diffusion_policy", "vla_fusion")
+TABLE2_METHODS = ("bvcf", "bvcf-no_uaaf", "bvcf-no_gat_tf", "bvcf-no_e2e", "static_attention")
+EVAL_SEED_START = 100_000
 
 
 def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[EpisodeRecorder] = None,
@@ -81,3 +106,236 @@ def evaluate_policy(policy, task: str, episodes: int, seed_start: int, camera_si
     rate = sum(successes) / len(successes)
     return dict(success_rate=rate, successes=sum(successes), episodes=len(successes),
                 mean_steps_to_success=(sum(times) / len(times)) if times else math.nan)
+
+
+# the harness --------------------------------------------------------------------------------------------------
+
+@dataclass
+class EvaluateConfig:
+    methods: tuple[str, ...] = TABLE1_METHODS + TABLE2_METHODS[1:4]
+    """method labels: registry names, and bvcf-no_uaaf / bvcf-no_gat_tf / bvcf-no_e2e for the ablations"""
+    tasks: tuple[str, ...] = TASK_IDS
+    levels: tuple[str, ...] = ("default",)
+    """disturbance levels: default (each task's own), none, moderate, strong; none and strong give robustness"""
+    trials: int = 100
+    seed_start: int = EVAL_SEED_START
+    runs: Path = Path("runs")
+    """searched for checkpoint.pt files of trained methods"""
+    checkpoint: tuple[str, ...] = ()
+    """explicit checkpoints, label=path (for every task it was trained on)"""
+    out: Path = Path("runs/evaluation")
+    camera_size: int = 64
+    image_stride: int = 10
+    """every this many steps an image goes into the episode recordings"""
+    record: bool = True
+    quick: bool = False
+    """a <= 10-minute preset: 5 trials of UR5eGrasp-v1 at its default level"""
+    workers: int = 1
+    """processes running (method, task, level) cells side by side"""
+
+
+def resolved(config: EvaluateConfig) -> EvaluateConfig:
+    import dataclasses
+
+    if config.quick:
+        return dataclasses.replace(config, tasks=("UR5eGrasp-v1",), levels=("default",), trials=min(config.trials, 5))
+    return config
+
+
+def checkpoint_identity(path: Path) -> Optional[dict]:
+    try:
+        return torch.load(path, map_location="cpu", weights_only=False).get("identity")
+    except Exception:  # an unreadable file is not a checkpoint of ours
+        return None
+
+
+def discover_checkpoints(root: Path, explicit: tuple[str, ...] = ()) -> dict[tuple[str, str], Path]:
+    """(method label, task) -> checkpoint: the newest under ``root`` for each, then the explicit ones."""
+    from bvcf.registry import method_label
+
+    found: dict[tuple[str, str], Path] = {}
+    paths = sorted(Path(root).rglob("checkpoint.pt"), key=lambda p: p.stat().st_mtime) if Path(root).is_dir() else []
+    for path in [*paths, *(Path(item.split("=", 1)[1]) for item in explicit)]:
+        identity = checkpoint_identity(path)
+        if identity:
+            found[(method_label(identity["method"], identity.get("policy", {})), identity["task"])] = path
+    for item in explicit:
+        if "=" not in item:
+            raise SystemExit(f"--checkpoint takes label=path, got {item!r}")
+    return found
+
+
+def train_command(label: str, task: str) -> str:
+    method, *switches = label.split("-")
+    flags = "".join(f" --{s.replace('_', '-')}" for s in switches)
+    return f"python -m bvcf.train --method {method}{flags} --task {task} --run-dir runs/{label}-{task}"
+
+
+def sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _cell_file(out: Path, label: str, task: str, level: str) -> Path:
+    return out / "trials" / f"{label}__{task}__{level}.jsonl"
+
+
+def read_trials(out: Path) -> list[dict]:
+    """Every finished trial under ``out`` (a torn last line of a killed run is skipped)."""
+    trials = []
+    for path in sorted((Path(out) / "trials").glob("*.jsonl")):
+        for line in path.read_text().splitlines():
+            try:
+                trials.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    return trials
+
+
+def make_policy(label: str, task: str, checkpoints: dict):
+    """The policy evaluated as ``label`` on ``task``; raises LookupError naming how to train it."""
+    from bvcf.registry import build_policy, is_trainable, load_policy, method_config
+
+    method = label.split("-")[0]
+    if not is_trainable(method):
+        return build_policy(method, method_config(method, task=task)), None
+    path = checkpoints.get((label, task))
+    if path is None:
+        raise LookupError(f"no checkpoint of {label} on {task} under the runs folder; train it with: "
+                          f"{train_command(label, task)}")
+    policy, _ = load_policy(path)
+    return policy, path
+
+
+def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoints: dict,
+             progress: Optional[tqdm] = None) -> dict:
+    """The trials of one (method, task, level) not yet on disk; returns what happened to the cell."""
+    from bvcf.envs import ManiSkillTorchRLEnv
+
+    out = Path(config.out)
+    cell_file = _cell_file(out, label, task, level)
+    done = {t["seed"] for t in read_trials(out) if (t["method"], t["task"], t["level"]) == (label, task, level)}
+    seeds = [config.seed_start + k for k in range(config.trials)]
+    todo = [s for s in seeds if s not in done]
+    if progress is not None:
+        progress.update(len(seeds) - len(todo))
+    if not todo:
+        return dict(label=label, task=task, level=level, ran=0)
+    try:
+        policy, checkpoint = make_policy(label, task, checkpoints)
+    except (LookupError, ImportError) as error:
+        if progress is not None:
+            progress.update(len(todo))
+        return dict(label=label, task=task, level=level, ran=0, missing=str(error))
+    disturbance = None if level == "default" else level
+    env = ManiSkillTorchRLEnv(task, camera_size=config.camera_size, seed=todo[0], disturbance=disturbance)
+    level_name = level if level != "default" else env.maniskill_env.unwrapped.default_disturbance
+    cell_file.parent.mkdir(parents=True, exist_ok=True)
+    policy.eval()
+    for seed in todo:
+        recorder = None
+        if config.record:
+            recorder = EpisodeRecorder(env, dict(method=label, task=task, disturbance=level_name, seed=seed,
+                                                 checkpoint=str(checkpoint) if checkpoint else None),
+                                       image_stride=config.image_stride)
+        start = time.perf_counter()
+        success, first, steps = run_episode(env, policy, seed, recorder=recorder)
+        wall = time.perf_counter() - start
+        info = env.maniskill_env.unwrapped.get_info()
+        metric = lambda key: float(info[key].reshape(-1)[0]) if key in info else math.nan  # noqa: E731
+        record = dict(method=label, task=task, level=level, disturbance=level_name, seed=seed,
+                      trial=seed - config.seed_start, success=success, steps=steps,
+                      completion_time=metric("completion_time"), trajectory_error=metric("trajectory_error"),
+                      peak_contact_force=metric("peak_contact_force"), wall_s=wall, steps_per_s=steps / wall)
+        if recorder is not None:
+            path = out / "recordings" / recording_name(label, task, level_name, seed)
+            recorder.finish(info).save(path)
+            record["recording"] = str(path.relative_to(out))
+        with open(cell_file, "a") as f:  # one line per finished trial, on disk before the next starts
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        if progress is not None:
+            progress.update(1)
+            progress.set_postfix(method=label, task=task, success=success)
+    env.close()
+    return dict(label=label, task=task, level=level, ran=len(todo))
+
+
+def _run_cell_job(args):
+    config, label, task, level, checkpoints = args
+    torch.set_num_threads(1)
+    return run_cell(config, label, task, level, checkpoints)
+
+
+def versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    found = {}
+    for name in ("bvcf", "torch", "torchrl", "mani-skill", "sapien", "numpy", "scipy"):
+        try:
+            found[name] = version(name)
+        except PackageNotFoundError:
+            found[name] = None
+    return found
+
+
+def evaluate(config: EvaluateConfig) -> dict:
+    """Run (or finish) the evaluation and write ``results.json`` and the report; returns the results."""
+    from bvcf.registry import METHODS
+    from bvcf.report import write_report
+
+    config = resolved(config)
+    for label in config.methods:
+        if label.split("-")[0] not in METHODS:
+            raise SystemExit(f"unknown method {label!r}; valid: {', '.join(METHODS)} (and bvcf-no_uaaf, "
+                             f"bvcf-no_gat_tf, bvcf-no_e2e)")
+    for task in config.tasks:
+        if task not in TASK_IDS:
+            raise SystemExit(f"unknown task {task!r}; our tasks: {', '.join(TASK_IDS)}")
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    checkpoints = discover_checkpoints(config.runs, config.checkpoint)
+    cells = [(label, task, level) for task in config.tasks for level in config.levels for label in config.methods]
+    outcomes = []
+    with tqdm(total=len(cells) * config.trials, desc="evaluate", unit="trial") as progress:
+        if config.workers > 1:
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(config.workers) as pool:
+                jobs = [(config, *cell, checkpoints) for cell in cells]
+                for outcome in pool.map(_run_cell_job, jobs):
+                    progress.update(config.trials)
+                    outcomes.append(outcome)
+        else:
+            for cell in cells:
+                outcomes.append(run_cell(config, *cell, checkpoints, progress))
+    missing = {(o["label"], o["task"]): o["missing"] for o in outcomes if "missing" in o}
+    for message in dict.fromkeys(missing.values()):
+        print(f"skipped: {message}")
+    trials = [t for t in read_trials(out) if t["method"] in config.methods and t["task"] in config.tasks
+              and t["level"] in config.levels and t["trial"] < config.trials]
+    used = {(t["method"], t["task"]) for t in trials}
+    results = dict(command=" ".join(["python -m bvcf.evaluate", *sys.argv[1:]]), versions=versions(),
+                   config={k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()},
+                   checkpoints={f"{label}/{task}": dict(path=str(path), sha256=sha256(path))
+                                for (label, task), path in sorted(checkpoints.items()) if (label, task) in used},
+                   missing=[dict(method=m, task=t, message=msg) for (m, t), msg in missing.items()],
+                   trials=trials)
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+    report = write_report(out, results)
+    print(f"report: {report}")
+    return results
+
+
+def main(config: EvaluateConfig) -> None:
+    evaluate(config)
+
+
+if __name__ == "__main__":
+    import tyro
+
+    main(tyro.cli(EvaluateConfig))

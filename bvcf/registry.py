@@ -73,3 +73,12 @@ def load_policy(checkpoint_path, device: str = "cpu"):
     policy = build_policy(identity["method"], method_config(identity["method"], **identity.get("policy", {})))
     policy.load_state_dict(checkpoint["model"])
     return policy.to(device).eval(), identity
+
+
+def method_label(method: str, policy_fields: dict) -> str:
+    """The name a trained policy goes by in evaluation: the method, plus the ablation switches its config
+    has on (``bvcf-no_uaaf``)."""
+    config = method_config(method, **policy_fields)
+    switched = [name for name, changes in ABLATIONS.items()
+                if method == "bvcf" and all(getattr(config, k, None) == v for k, v in changes.items())]
+    return "-".join([method, *switched])

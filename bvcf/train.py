@@ -35,7 +35,7 @@ from tqdm import tqdm
 from bvcf.data.collect import CollectConfig, collect, trajectory_stem
 from bvcf.data.dataset import augment, load_demonstrations, window_buffer
 from bvcf.evaluate import evaluate_policy
-from bvcf.registry import ABLATIONS, build_policy, is_trainable, learns_online, method_config
+from bvcf.registry import ABLATIONS, build_policy, is_trainable, learns_online, method_config, method_label
 
 
 @dataclass
@@ -55,7 +55,7 @@ class TrainConfig:
     """default: demos/<task>-<camera_size>[-noise<n>]/trajectory.rgbd.pd_ee_delta_pose.physx_cpu.h5"""
     demo_action_noise: float = 0.05
     """noise on the expert's commands while collecting (see bvcf.collect --action-noise)"""
-    epochs: int = 120
+    epochs: int = 100
     """passes over the demonstration steps"""
     batch_size: int = 16
     """windows per gradient step"""
@@ -259,7 +259,8 @@ def train(config: TrainConfig) -> dict:
     if main_rank and config.eval_episodes > 0 and step == total_steps:
         evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,
                                      config.camera_size, config.device, record_dir=run_dir / "recordings",
-                                     meta=dict(method=config.method, checkpoint=str(checkpoint_path)))
+                                     meta=dict(method=method_label(config.method, identity["policy"]),
+                                               checkpoint=str(checkpoint_path)))
         writer.add_scalar("eval/success_rate", evaluation["success_rate"], step)
         result.update(evaluation)
         print(f"{config.method} on {config.task}: success {evaluation['successes']}/{evaluation['episodes']} "

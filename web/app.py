@@ -26,12 +26,12 @@ from viser.extras import ViserUrdf
 
 from bvcf.agents.ur5e.urdf import urdf_path
 from bvcf.data.recording import Recording, RecordingError, recording_name
+from bvcf.model.gat_tf import NODE_NAMES
 from bvcf.tasks.disturbances import PRESETS
 
 from .catalog import Catalog, Entry
 from .colors import attention_strip, depth_image, upscale, weight_colors
 
-NODE_NAMES = ("visual", "joint", "force", "control")  # GAT-TF's graph nodes, in order
 SLOT_OFFSET = np.array([0.0, 1.4, 0.0])  # m between the two episodes of a side-by-side view
 PLOT_POINTS = 1500  # at most this many points per plotted series
 IMAGE_PIXELS = 192  # camera images are shown at least this wide, pixels kept sharp

@@ -33,6 +33,16 @@ from tqdm import tqdm
 
 from bvcf.model.policy import ACTION_DIM
 
+RL_SEED_BASE = 1_000_000
+"""training episodes' seeds start here (x the run's seed + 1), far from the evaluation's"""
+
+
+def rl_training_seed(run_seed: int, frames: int) -> int:
+    """Seed of the first training episode of a (resumed) run: one episode is at least one frame, so the
+    episodes of a run stay below the next run seed's range for any budget under RL_SEED_BASE frames."""
+    return RL_SEED_BASE * (run_seed + 1) + frames
+
+
 STATE_KEYS = ("qpos", "qvel", "tcp_pose", "ft_wrench", "object_estimate")
 FORCE_SCALE = 0.1  # N -> the order of the other inputs
 
@@ -133,7 +143,7 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
         frames = checkpoint["step"]
     elif checkpoint_path.exists():
         checkpoint_path.unlink()
-    env = ManiSkillTorchRLEnv(config.task, obs_mode="state", seed=config.seed * 1_000_003 + frames)
+    env = ManiSkillTorchRLEnv(config.task, obs_mode="state", seed=rl_training_seed(config.seed, frames))
     remaining = c.total_frames - frames
     if config.stop_after_steps is not None:
         remaining = min(remaining, config.stop_after_steps - frames)

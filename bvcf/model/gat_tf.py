@@ -18,6 +18,10 @@ import torch.nn.functional as F
 from torch import nn
 
 
+
+NODE_NAMES = ("visual", "joint", "force", "control")
+"""the graph's nodes, in the order of the attention matrices' rows and columns"""
+
 class GraphAttention(nn.Module):
     """Multi-head graph attention over a complete graph of ``num_nodes`` nodes (eq. 15-16)."""
 

@@ -5,13 +5,12 @@ Observations are a TensorDict with the keys of :data:`OBS_KEYS` (what
 for ``loss``. The action is the task controller's normalised
 ``pd_ee_delta_pose`` command (3 translation, 3 rotation, gripper): the
 translation is the control branch's velocity command ``v_cmd`` (servoing to
-the visual target) over one control step, scaled by a servo gain in (0, 1),
-plus a correction; gain and correction come from the head on the fused
-GAT-TF state, and so do rotation and gripper.
+the visual target) over one control step, plus the head's correction from
+the fused GAT-TF state; rotation and gripper come from the head.
 
 Loss (eq. 18): L = L_task + lambda_1 L_stab + lambda_2 L_recon, where
 - L_task (eq. 19) compares what the fused state decodes to with the
-  demonstrated motion x_d: the absolute error of the action, plus the
+  demonstrated motion x_d: the squared error of the action, plus the
   Gaussian negative log-likelihood of the demonstrated TCP velocity under the
   control branch's command v_cmd and its covariance Sigma_c (which is how
   Sigma_c of eq. 12 is learned), plus, where the demonstrations record the
@@ -49,13 +48,11 @@ ACTION_DIM = 7
 
 
 def weighted_action_error(action: torch.Tensor, target: torch.Tensor, translation_weight: float) -> torch.Tensor:
-    """Mean absolute error of normalised actions, the three translation dimensions weighted (see
-    ``BVCFConfig.translation_weight``): the behaviour-cloning term every method trained on demonstrations uses.
-    Absolute, not squared: it fits the demonstrations' median, so where they stand still (holding a lifted
-    object) the policy does too, instead of drifting by a millimetre a step."""
+    """Mean squared error of normalised actions, the three translation dimensions weighted (see
+    ``BVCFConfig.translation_weight``): the behaviour-cloning term every method trained on demonstrations uses."""
     weight = torch.ones(action.shape[-1], device=action.device)
     weight[:3] = translation_weight
-    return (weight * (action - target).abs()).mean()
+    return (weight * (action - target) ** 2).mean()
 
 
 @dataclass
@@ -84,8 +81,8 @@ class BVCFConfig:
     pos_scale: float = 0.1
     """m per unit of the normalised translation action"""
     translation_weight: float = 10.0
-    """weight of the translation dimensions in L_task's action error: a 1 mm step error (0.01) then
-    costs what a 0.1 error of the gripper command does"""
+    """weight of the translation dimensions in L_task's action error: a 1 cm step error (0.1) then
+    costs about what a 0.3 error of the gripper command does"""
     memory: int = 8
     """steps the LSTM sees in ``act``, from a zero state, as in the training windows"""
 
@@ -118,7 +115,7 @@ class BVCFPolicy(nn.Module):
         self.joint_encoder = nn.Sequential(nn.Linear(16 + 7, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
         self.force_encoder = nn.Sequential(nn.Linear(6, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
         self.temporal = GATTemporalFusion(c.feature_dim, 4, c.heads, c.head_dim, c.hidden, enabled=c.gat_tf)
-        self.head = nn.Sequential(nn.Linear(c.hidden + c.feature_dim, c.hidden), nn.ReLU(), nn.Linear(c.hidden, ACTION_DIM + 1))
+        self.head = nn.Sequential(nn.Linear(c.hidden + c.feature_dim, c.hidden), nn.ReLU(), nn.Linear(c.hidden, ACTION_DIM))
         self.decoder = nn.Sequential(nn.Conv2d(c.channels, c.channels, 3, padding=1), nn.ReLU(), nn.Conv2d(c.channels, 4, 1))
         self._history: Optional[torch.Tensor] = None  # (B, memory, nodes, dim) of the last steps
         self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset
@@ -163,14 +160,11 @@ class BVCFPolicy(nn.Module):
         return self._action(raw, step["ctrl"].v_cmd.view(b, t, 3)), step, attention, state
 
     def _action(self, head: torch.Tensor, v_cmd: torch.Tensor) -> torch.Tensor:
-        """The control branch's velocity command as the translation step, scaled by a servo gain in (0, 1)
-        that the head sets from the fused state (how far to follow the servo now: fully while approaching, not
-        at all while holding still), plus the head's correction; rotation and gripper from the head.
-        Normalised to the controller's [-1, 1]."""
+        """The control branch's velocity command as the translation step, plus the head's correction;
+        rotation and gripper from the head. Normalised to the controller's [-1, 1]."""
         c = self.config
-        gain = torch.sigmoid(head[..., ACTION_DIM:])
-        translation = gain * v_cmd * c.control_dt / c.pos_scale + torch.tanh(head[..., :3])
-        return torch.cat([translation.clamp(-1, 1), torch.tanh(head[..., 3:ACTION_DIM])], -1)
+        translation = v_cmd * c.control_dt / c.pos_scale + torch.tanh(head[..., :3])
+        return torch.cat([translation.clamp(-1, 1), torch.tanh(head[..., 3:])], -1)
 
     # the policy interface -------------------------------------------------------
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:

@@ -1,0 +1,278 @@
+"""The evaluation's report: Tables 1-2 (Markdown and CSV), Figures 2-5 (PNG) and ``report.md``.
+
+Table 1: every method by task: success rate with its 95% percentile
+bootstrap interval; then, over the tasks, the trajectory error's IQM (mm)
+with a task-stratified bootstrap interval, the mean completion time of the
+successful trials, the closed-loop real-time rate (median policy + env
+steps per second), the robustness score (success under ``strong`` /
+success under ``none``, where both levels were run), and the comparison
+with BVCF on per-trial success: the Mann-Whitney U p-value, Bonferroni
+corrected over the methods compared, and Cliff's delta with its magnitude.
+Table 2: the same for the ablations. Figure 2: success rate against the
+number of trials; Figure 3: trajectory error over time with the disturbance
+events marked; Figure 4: BVCF's fusion weights over time with the events;
+Figure 5: GAT-TF's attention at key moments (the first step and the first
+steps after disturbance events), from the episode recordings.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+from typing import Optional
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from bvcf.data.recording import Recording, RecordingError, load_recording  # noqa: E402
+from bvcf.stats import (bonferroni, bootstrap_ci, cliffs_delta, cliffs_magnitude, iqm, rank_sum_p,  # noqa: E402
+                        stratified_bootstrap_ci)
+
+TABLE1 = ("bvcf", "ibvs", "dvs", "rl_ppo", "static_attention", "diffusion_policy", "vla_fusion")
+TABLE2 = ("bvcf", "bvcf-no_uaaf", "bvcf-no_gat_tf", "bvcf-no_e2e", "static_attention")
+REFERENCE = "bvcf"
+EVENT_COLORS = {"object_push": "tab:red", "arm_push": "tab:orange", "occluded": "0.6"}
+
+
+def _trials(trials: list[dict], method: str, task: Optional[str] = None, level: Optional[str] = None) -> list[dict]:
+    return [t for t in trials if t["method"] == method and (task is None or t["task"] == task)
+            and (level is None or t["level"] == level)]
+
+
+def _fmt(value: float, digits: int = 1) -> str:
+    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+
+
+def method_rows(trials: list[dict], methods: tuple[str, ...], tasks: list[str], level: str) -> list[dict]:
+    """One row per method present: the columns of Tables 1-2 at ``level``."""
+    present = [m for m in methods if _trials(trials, m, level=level)]
+    reference = [float(t["success"]) for t in _trials(trials, REFERENCE, level=level)]
+    others = [m for m in present if m != REFERENCE]
+    raw_p = [rank_sum_p([float(t["success"]) for t in _trials(trials, m, level=level)], reference) for m in others]
+    corrected = dict(zip(others, bonferroni(raw_p))) if reference else {}
+    rows = []
+    for method in present:
+        row: dict = dict(method=method)
+        for task in tasks:
+            cell = _trials(trials, method, task, level)
+            success = [float(t["success"]) for t in cell]
+            if success:
+                low, high = bootstrap_ci(success)
+                row[task] = dict(n=len(success), rate=float(np.mean(success)), low=low, high=high)
+        per_task_errors = [[t["trajectory_error"] for t in _trials(trials, method, task, level)] for task in tasks]
+        errors = [e for group in per_task_errors for e in group if not math.isnan(e)]
+        row["trajectory_error_iqm"] = float(iqm(errors)) if errors else math.nan
+        row["trajectory_error_ci"] = stratified_bootstrap_ci(per_task_errors)
+        times = [t["completion_time"] for t in _trials(trials, method, level=level) if t["success"]]
+        row["completion_time"] = float(np.mean(times)) if times else math.nan
+        rates = [t["steps_per_s"] for t in _trials(trials, method, level=level)]
+        row["steps_per_s"] = float(np.median(rates)) if rates else math.nan
+        none = [float(t["success"]) for t in _trials(trials, method) if t["disturbance"] == "none"]
+        strong = [float(t["success"]) for t in _trials(trials, method) if t["disturbance"] == "strong"]
+        row["robustness"] = (np.mean(strong) / np.mean(none)) if none and strong and np.mean(none) > 0 else math.nan
+        if method != REFERENCE and reference:
+            mine = [float(t["success"]) for t in _trials(trials, method, level=level)]
+            delta = cliffs_delta(mine, reference)
+            row.update(p=corrected[method], delta=delta, magnitude=cliffs_magnitude(delta))
+        rows.append(row)
+    return rows
+
+
+def _table(rows: list[dict], tasks: list[str]) -> tuple[list[str], list[list[str]]]:
+    header = ["method", *[f"{t} success % [95% CI]" for t in tasks], "traj. error IQM mm [95% CI]",
+              "completion s", "steps/s", "robustness", "p vs BVCF (Bonferroni)", "Cliff's delta"]
+    body = []
+    for row in rows:
+        cells = [row["method"]]
+        for task in tasks:
+            c = row.get(task)
+            cells.append(f"{100 * c['rate']:.0f} [{100 * c['low']:.0f}, {100 * c['high']:.0f}] (n={c['n']})"
+                         if c else "-")
+        low, high = row["trajectory_error_ci"]
+        cells.append(f"{_fmt(row['trajectory_error_iqm'])} [{_fmt(low)}, {_fmt(high)}]")
+        cells += [_fmt(row["completion_time"], 2), _fmt(row["steps_per_s"], 0), _fmt(row["robustness"], 2)]
+        if "p" in row:
+            cells += [f"{row['p']:.3g}", f"{row['delta']:+.2f} ({row['magnitude']})"]
+        else:
+            cells += ["(reference)", "-"]
+        body.append(cells)
+    return header, body
+
+
+def _write_table(out: Path, name: str, header: list[str], body: list[list[str]]) -> str:
+    with open(out / f"{name}.csv", "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(header)
+        writer.writerows(body)
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in body]
+    text = "\n".join(lines) + "\n"
+    (out / f"{name}.md").write_text(text)
+    return text
+
+
+def _load(out: Path, trial: dict) -> Optional[Recording]:
+    if "recording" not in trial:
+        return None
+    try:
+        return load_recording(out / trial["recording"])
+    except RecordingError:
+        return None
+
+
+def _mark_events(ax, recording: Recording) -> None:
+    dt = float(recording.meta.get("control_dt", 0.05))
+    for name, color in EVENT_COLORS.items():
+        flags = recording.events.get(name)
+        if flags is None:
+            continue
+        starts = recording.event_steps(name)
+        for k, start in enumerate(starts):
+            if name == "object_push":
+                ax.axvline(start * dt, color=color, lw=0.8, ls="--", label=name if k == 0 else None)
+            else:
+                end = start + int(np.argmin(flags[start:])) if not flags[start:].all() else len(flags)
+                ax.axvspan(start * dt, end * dt, color=color, alpha=0.2, lw=0, label=name if k == 0 else None)
+
+
+def figure_success_vs_trials(trials: list[dict], methods, tasks, level, path: Path) -> None:
+    fig, axes = plt.subplots(1, len(tasks), figsize=(4.5 * len(tasks), 3.4), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        for method in methods:
+            cell = sorted(_trials(trials, method, task, level), key=lambda t: t["trial"])
+            if cell:
+                success = np.array([float(t["success"]) for t in cell])
+                ax.plot(np.arange(1, len(cell) + 1), 100 * np.cumsum(success) / np.arange(1, len(cell) + 1),
+                        label=method, lw=2.5 if method == REFERENCE else 1.2)
+        ax.set(title=task, xlabel="trial", ylabel="success rate so far (%)", ylim=(-3, 103))
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle("Figure 2: success rate over trials")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _first_recordings(out: Path, trials: list[dict], methods, task: str, level: str) -> dict[str, Recording]:
+    found = {}
+    for method in methods:
+        cell = sorted(_trials(trials, method, task, level), key=lambda t: t["trial"])
+        recording = _load(out, cell[0]) if cell else None
+        if recording is not None:
+            found[method] = recording
+    return found
+
+
+def figure_trajectory_error(out: Path, trials, methods, task: str, level: str, path: Path) -> None:
+    recordings = _first_recordings(out, trials, methods, task, level)
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    for method, r in recordings.items():
+        ax.plot(r.time, r.trajectory_error, label=method, lw=2.5 if method == REFERENCE else 1.2)
+    if recordings:
+        _mark_events(ax, next(iter(recordings.values())))
+        seed = next(iter(recordings.values())).meta.get("seed")
+        ax.set_title(f"Figure 3: trajectory error over time, {task}, seed {seed} (events marked)")
+    ax.set(xlabel="time (s)", ylabel="distance to the reference path (mm)")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def figure_fusion_weights(out: Path, trials, methods, task: str, level: str, path: Path) -> None:
+    recordings = {m: r for m, r in _first_recordings(out, trials, methods, task, level).items()
+                  if "w_v" in r.diagnostics}
+    fig, ax = plt.subplots(figsize=(8, 3.6))
+    for method, r in recordings.items():
+        line, = ax.plot(r.time, r.diagnostics["w_v"], label=f"w_v {method}", lw=2 if method == REFERENCE else 1)
+        if "w_c" in r.diagnostics:
+            ax.plot(r.time, r.diagnostics["w_c"], ls="--", color=line.get_color(), label=f"w_c {method}",
+                    lw=2 if method == REFERENCE else 1)
+    if recordings:
+        _mark_events(ax, next(iter(recordings.values())))
+    ax.set(title=f"Figure 4: fusion weights over time, {task} ({level})", xlabel="time (s)", ylabel="weight",
+           ylim=(-0.02, 1.02))
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def key_moments(recording: Recording, count: int = 4) -> list[int]:
+    """The first step, then the step after each disturbance event in order, then evenly spread steps."""
+    moments = [0]
+    events = sorted({int(s) + 1 for name in recording.events for s in recording.event_steps(name)})
+    moments += [s for s in events if s < len(recording)]
+    moments += list(np.linspace(0, len(recording) - 1, count + 2).astype(int)[1:-1])
+    unique = list(dict.fromkeys(moments))
+    return sorted(unique[:count])
+
+
+def figure_attention(out: Path, trials, task: str, level: str, path: Path) -> None:
+    from bvcf.model.gat_tf import NODE_NAMES
+
+    recording = _first_recordings(out, trials, (REFERENCE,), task, level).get(REFERENCE)
+    attention = None if recording is None else recording.diagnostics.get("attention")
+    if attention is None:
+        fig, ax = plt.subplots(figsize=(6, 2))
+        ax.text(0.5, 0.5, "no BVCF recording with attention in this evaluation", ha="center", va="center")
+        ax.axis("off")
+    else:
+        moments = key_moments(recording)
+        heads = attention.shape[1]
+        fig, axes = plt.subplots(len(moments), heads, figsize=(2.2 * heads, 2.2 * len(moments)), squeeze=False)
+        for row, step in enumerate(moments):
+            active = [name for name, flags in recording.events.items() if flags[step]]
+            for head in range(heads):
+                ax = axes[row][head]
+                ax.imshow(attention[step, head], vmin=0, vmax=1, cmap="magma")
+                ax.set_xticks(range(len(NODE_NAMES)), NODE_NAMES, fontsize=6, rotation=45)
+                ax.set_yticks(range(len(NODE_NAMES)), NODE_NAMES, fontsize=6)
+                ax.set_title(f"t={recording.time[step]:.2f}s head {head}" + (f" ({', '.join(active)})" if active and
+                             head == 0 else ""), fontsize=7)
+        fig.suptitle(f"Figure 5: GAT-TF attention at key moments, {task}, seed {recording.meta.get('seed')}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_report(out: Path, results: dict) -> Path:
+    """Tables, figures and ``report.md`` under ``out``; returns the report's path."""
+    out = Path(out)
+    trials = results["trials"]
+    tasks = list(dict.fromkeys(t["task"] for t in trials)) or list(results["config"].get("tasks", []))
+    levels = list(dict.fromkeys(t["level"] for t in trials)) or ["default"]
+    level = "default" if "default" in levels else levels[0]
+    sections = [f"# Evaluation report\n\n`{results['command']}`\n",
+                f"Trials per cell: up to {results['config'].get('trials')}; seeds from "
+                f"{results['config'].get('seed_start')} (held out from training); level `{level}` in the tables. "
+                "Success intervals: 95% percentile bootstrap of the mean (10,000 resamples); trajectory error: "
+                "IQM with a task-stratified bootstrap interval; p: two-sided Mann-Whitney U of per-trial success "
+                "against BVCF, Bonferroni-corrected over the methods in the table; Cliff's delta of success "
+                "against BVCF (negligible < 0.147 <= small < 0.33 <= medium < 0.474 <= large).\n"]
+    for name, methods, title in (("table1", TABLE1, "Table 1: methods"), ("table2", TABLE2, "Table 2: ablations")):
+        header, body = _table(method_rows(trials, methods, tasks, level), tasks)
+        sections.append(f"## {title}\n\n" + (_write_table(out, name, header, body) if body else "no trials\n"))
+    all_methods = tuple(dict.fromkeys(TABLE1 + TABLE2))
+    figure_success_vs_trials(trials, all_methods, tasks, level, out / "figure2_success_vs_trials.png")
+    precise = "UR5ePegInsertion-v1" if "UR5ePegInsertion-v1" in tasks else tasks[0] if tasks else ""
+    dynamic = "UR5eDynamicOps-v1" if "UR5eDynamicOps-v1" in tasks else tasks[0] if tasks else ""
+    figure_trajectory_error(out, trials, all_methods, precise, level, out / "figure3_trajectory_error.png")
+    figure_fusion_weights(out, trials, all_methods, dynamic, level, out / "figure4_fusion_weights.png")
+    figure_attention(out, trials, dynamic, level, out / "figure5_attention.png")
+    sections.append("## Figures\n\n" + "\n\n".join(
+        f"![{name}]({name}.png)" for name in ("figure2_success_vs_trials", "figure3_trajectory_error",
+                                               "figure4_fusion_weights", "figure5_attention")) + "\n")
+    if results.get("missing"):
+        sections.append("## Not evaluated\n\n" + "\n".join(f"- {m['message']}" for m in results["missing"]) + "\n")
+    sections.append("## Versions and checkpoints\n\n" + "\n".join(
+        [f"- {k} {v}" for k, v in results["versions"].items()] +
+        [f"- {k}: `{v['path']}` sha256 {v['sha256'][:16]}" for k, v in results["checkpoints"].items()]) + "\n")
+    path = out / "report.md"
+    path.write_text("\n".join(sections))
+    return path

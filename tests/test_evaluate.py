@@ -1,0 +1,112 @@
+"""python -m bvcf.evaluate: statistics, seeds, resume, missing checkpoints, and the report of a tiny run."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+from scipy import stats as sps
+
+from bvcf.baselines.rl_ppo import RL_SEED_BASE, rl_training_seed
+from bvcf.evaluate import EVAL_SEED_START, EvaluateConfig, evaluate, read_trials
+from bvcf.stats import bonferroni, bootstrap_ci, cliffs_delta, cliffs_magnitude, iqm, rank_sum_p
+
+
+def test_cliffs_delta_and_its_magnitude():
+    assert cliffs_delta([5, 6, 7], [1, 2, 3]) == 1.0
+    assert cliffs_delta([1, 2, 3], [5, 6, 7]) == -1.0
+    assert cliffs_delta([1, 2, 3], [1, 2, 3]) == 0.0
+    assert [cliffs_magnitude(d) for d in (0.1, -0.2, 0.4, 0.9)] == ["negligible", "small", "medium", "large"]
+
+
+def test_rank_sum_matches_scipy_and_bonferroni_caps_at_one():
+    a, b = [1.2, 3.4, 2.2, 5.1, 4.4, 0.3], [2.9, 6.1, 7.7, 5.5, 8.0, 6.6]
+    assert rank_sum_p(a, b) == pytest.approx(sps.mannwhitneyu(a, b, alternative="two-sided").pvalue)
+    assert bonferroni([0.01, 0.2, 0.6]) == pytest.approx([0.03, 0.6, 1.0])
+    low, high = bootstrap_ci([0, 1] * 50)
+    assert low < 0.5 < high and high - low < 0.25
+    assert iqm([1, 2, 3, 4, 100, -100, 2.5, 3.5]) == pytest.approx(np.mean([2, 2.5, 3, 3.5]))
+
+
+def test_evaluation_seeds_are_disjoint_from_training_seeds():
+    evaluation = set(range(EVAL_SEED_START, EVAL_SEED_START + 10_000))
+    demonstrations = set(range(0, 10_000))  # bvcf.collect's seeds 0, 1, ... (tried ones included)
+    rl = {rl_training_seed(run_seed, frames) for run_seed in range(3) for frames in (0, 50_000, 99_999)}
+    assert not evaluation & demonstrations
+    assert min(rl) >= RL_SEED_BASE > max(evaluation)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    """A runs folder with a tiny BVCF checkpoint on UR5eGrasp-v1 at 32 x 32."""
+    from bvcf.data.collect import CollectConfig, collect
+    from bvcf.train import TrainConfig, train
+
+    root = tmp_path_factory.mktemp("runs")
+    demos = collect(CollectConfig(task="UR5eGrasp-v1", episodes=1, obs_mode="rgbd", camera_size=32,
+                                  out=root / "demos")).trajectory_path
+    train(dataclasses.replace(TrainConfig(), demo_path=demos, camera_size=32, epochs=1, batch_size=2, window=4,
+                              run_dir=root / "bvcf-UR5eGrasp-v1", eval_episodes=0))
+    return root
+
+
+def tiny(runs, out, **changes):
+    config = EvaluateConfig(methods=("bvcf", "ibvs", "dvs"), tasks=("UR5eGrasp-v1",), levels=("moderate",),
+                            trials=2, runs=runs, out=out, camera_size=32)
+    return dataclasses.replace(config, **changes)
+
+
+def test_a_tiny_run_writes_tables_figures_report_and_reports_the_missing_method(runs, tmp_path, capsys):
+    results = evaluate(tiny(runs, tmp_path))
+    for name in ("table1.md", "table1.csv", "table2.md", "table2.csv", "figure2_success_vs_trials.png",
+                 "figure3_trajectory_error.png", "figure4_fusion_weights.png", "figure5_attention.png",
+                 "report.md", "results.json"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    # dvs has no checkpoint: named with the command that trains it; bvcf and ibvs ran
+    assert {t["method"] for t in results["trials"]} == {"bvcf", "ibvs"}
+    (missing,) = results["missing"]
+    assert missing["method"] == "dvs" and "python -m bvcf.train --method dvs" in missing["message"]
+    assert "dvs" in capsys.readouterr().out
+    table = (tmp_path / "table1.md").read_text()
+    assert "| bvcf |" in table and "| ibvs |" in table and "(reference)" in table
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["checkpoints"]["bvcf/UR5eGrasp-v1"]["sha256"] and saved["versions"]["torch"]
+    # both methods met the same seeds and the same disturbance draws
+    seeds = {m: sorted(t["seed"] for t in results["trials"] if t["method"] == m) for m in ("bvcf", "ibvs")}
+    assert seeds["bvcf"] == seeds["ibvs"] == [EVAL_SEED_START, EVAL_SEED_START + 1]
+    from bvcf.data.recording import load_recording
+
+    for seed in seeds["bvcf"]:
+        a, b = (load_recording(tmp_path / next(t["recording"] for t in results["trials"]
+                                               if t["method"] == m and t["seed"] == seed)) for m in ("bvcf", "ibvs"))
+        n = min(len(a), len(b))
+        for name in a.events:
+            np.testing.assert_array_equal(a.events[name][:n], b.events[name][:n], err_msg=name)
+        np.testing.assert_array_equal(a.images["scene_camera"].rgb[0].shape, b.images["scene_camera"].rgb[0].shape)
+
+
+def test_resume_reruns_nothing_and_an_interrupted_run_keeps_its_finished_trials(runs, tmp_path, monkeypatch):
+    import bvcf.evaluate as module
+
+    calls = []
+    original = module.run_episode
+
+    def counting(env, policy, seed, *args, **kwargs):
+        calls.append(seed)
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # killed during the second trial
+        return original(env, policy, seed, *args, **kwargs)
+
+    monkeypatch.setattr(module, "run_episode", counting)
+    config = tiny(runs, tmp_path, methods=("ibvs",))
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(config)
+    assert [t["seed"] for t in read_trials(tmp_path)] == [EVAL_SEED_START]  # the finished one is on disk
+    calls.clear()
+    monkeypatch.setattr(module, "run_episode", lambda *a, **k: (calls.append(a[2]), original(*a, **k))[1])
+    evaluate(config)
+    assert calls == [EVAL_SEED_START + 1]  # only what was missing
+    calls.clear()
+    evaluate(config)
+    assert calls == []  # nothing reruns
+    assert sorted(t["seed"] for t in read_trials(tmp_path)) == [EVAL_SEED_START, EVAL_SEED_START + 1]
