@@ -112,8 +112,9 @@ def evaluate_policy(policy, task: str, episodes: int, seed_start: int, camera_si
 
 @dataclass
 class EvaluateConfig:
-    methods: tuple[str, ...] = TABLE1_METHODS + TABLE2_METHODS[1:4]
-    """method labels: registry names, and bvcf-no_uaaf / bvcf-no_gat_tf / bvcf-no_e2e for the ablations"""
+    methods: tuple[str, ...] = TABLE1_METHODS
+    """method labels: registry names, and bvcf-no_uaaf / bvcf-no_gat_tf / bvcf-no_e2e for the ablations
+    (Table 2: --methods bvcf bvcf-no_uaaf bvcf-no_gat_tf bvcf-no_e2e static_attention)"""
     tasks: tuple[str, ...] = TASK_IDS
     levels: tuple[str, ...] = ("default",)
     """disturbance levels: default (each task's own), none, moderate, strong; none and strong give robustness"""

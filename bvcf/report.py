@@ -32,8 +32,7 @@ from bvcf.data.recording import Recording, RecordingError, load_recording  # noq
 from bvcf.stats import (bonferroni, bootstrap_ci, cliffs_delta, cliffs_magnitude, iqm, rank_sum_p,  # noqa: E402
                         stratified_bootstrap_ci)
 
-TABLE1 = ("bvcf", "ibvs", "dvs", "rl_ppo", "static_attention", "diffusion_policy", "vla_fusion")
-TABLE2 = ("bvcf", "bvcf-no_uaaf", "bvcf-no_gat_tf", "bvcf-no_e2e", "static_attention")
+from bvcf.evaluate import TABLE1_METHODS as TABLE1, TABLE2_METHODS as TABLE2  # noqa: E402
 REFERENCE = "bvcf"
 EVENT_COLORS = {"object_push": "tab:red", "arm_push": "tab:orange", "occluded": "0.6"}
 
