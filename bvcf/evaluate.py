@@ -145,7 +145,8 @@ def resolved(config: EvaluateConfig) -> EvaluateConfig:
 
 def checkpoint_identity(path: Path) -> Optional[dict]:
     try:
-        return torch.load(path, map_location="cpu", weights_only=False).get("identity")
+        # memory-mapped: only the identity is read, not the weights and optimizer state
+        return torch.load(path, map_location="cpu", weights_only=False, mmap=True).get("identity")
     except Exception:  # an unreadable file is not a checkpoint of ours
         return None
 
@@ -184,16 +185,19 @@ def _cell_file(out: Path, label: str, task: str, level: str) -> Path:
     return out / "trials" / f"{label}__{task}__{level}.jsonl"
 
 
-def read_trials(out: Path) -> list[dict]:
-    """Every finished trial under ``out`` (a torn last line of a killed run is skipped)."""
+def _read_lines(path: Path) -> list[dict]:
     trials = []
-    for path in sorted((Path(out) / "trials").glob("*.jsonl")):
-        for line in path.read_text().splitlines():
-            try:
-                trials.append(json.loads(line))
-            except json.JSONDecodeError:
-                continue
+    for line in path.read_text().splitlines() if path.is_file() else []:
+        try:
+            trials.append(json.loads(line))
+        except json.JSONDecodeError:  # the torn last line of a killed run
+            continue
     return trials
+
+
+def read_trials(out: Path) -> list[dict]:
+    """Every finished trial under ``out``."""
+    return [t for path in sorted((Path(out) / "trials").glob("*.jsonl")) for t in _read_lines(path)]
 
 
 def make_policy(label: str, task: str, checkpoints: dict):
@@ -218,7 +222,7 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
 
     out = Path(config.out)
     cell_file = _cell_file(out, label, task, level)
-    done = {t["seed"] for t in read_trials(out) if (t["method"], t["task"], t["level"]) == (label, task, level)}
+    done = {t["seed"] for t in _read_lines(cell_file)}
     seeds = [config.seed_start + k for k in range(config.trials)]
     todo = [s for s in seeds if s not in done]
     if progress is not None:

@@ -18,6 +18,7 @@ steps after disturbance events), from the episode recordings.
 from __future__ import annotations
 
 import csv
+import functools
 import math
 from pathlib import Path
 from typing import Optional
@@ -114,28 +115,31 @@ def _write_table(out: Path, name: str, header: list[str], body: list[list[str]])
     return text
 
 
-def _load(out: Path, trial: dict) -> Optional[Recording]:
-    if "recording" not in trial:
-        return None
+@functools.lru_cache(maxsize=32)
+def _read(path: str, modified_ns: int) -> Optional[Recording]:
+    """A recording, read once per version of the file: Figures 3-5 draw on the same episodes."""
     try:
-        return load_recording(out / trial["recording"])
+        return load_recording(Path(path))
     except RecordingError:
         return None
+
+
+def _load(out: Path, trial: dict) -> Optional[Recording]:
+    path = out / trial["recording"] if "recording" in trial else None
+    if path is None or not path.is_file():
+        return None
+    return _read(str(path), path.stat().st_mtime_ns)
 
 
 def _mark_events(ax, recording: Recording) -> None:
     dt = float(recording.meta.get("control_dt", 0.05))
     for name, color in EVENT_COLORS.items():
-        flags = recording.events.get(name)
-        if flags is None:
-            continue
-        starts = recording.event_steps(name)
-        for k, start in enumerate(starts):
+        for k, (start, end) in enumerate(recording.event_intervals(name)):
+            label = name if k == 0 else None
             if name == "object_push":
-                ax.axvline(start * dt, color=color, lw=0.8, ls="--", label=name if k == 0 else None)
+                ax.axvline(start * dt, color=color, lw=0.8, ls="--", label=label)
             else:
-                end = start + int(np.argmin(flags[start:])) if not flags[start:].all() else len(flags)
-                ax.axvspan(start * dt, end * dt, color=color, alpha=0.2, lw=0, label=name if k == 0 else None)
+                ax.axvspan(start * dt, end * dt, color=color, alpha=0.2, lw=0, label=label)
 
 
 def figure_success_vs_trials(trials: list[dict], methods, tasks, level, path: Path) -> None:

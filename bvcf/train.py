@@ -142,6 +142,15 @@ def _describe_difference(saved: dict, current: dict) -> str:
                      for k in keys if saved.get(k) != current.get(k))
 
 
+def resume_checkpoint(path: Path, identity: dict) -> dict:
+    """The checkpoint to go on from; one of another method or config is refused, saying what differs."""
+    checkpoint = torch.load(path, weights_only=False)
+    if checkpoint["identity"] != identity:
+        raise SystemExit(f"{path} is from a different run ({_describe_difference(checkpoint['identity'], identity)}); "
+                         f"use another --run-dir or drop --resume")
+    return checkpoint
+
+
 def train(config: TrainConfig) -> dict:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -157,12 +166,12 @@ def train(config: TrainConfig) -> dict:
     run_dir = Path(config.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     checkpoint_path = run_dir / "checkpoint.pt"
+    policy_config = method_config(config.method, **policy_fields(config))
+    identity = dict(method=config.method, task=config.task, camera_size=config.camera_size,
+                    policy=dataclasses.asdict(policy_config))
     if learns_online(config.method):  # from the simulator, not from demonstrations
         from bvcf.baselines.rl_ppo import train_ppo
 
-        policy_config = method_config(config.method, **policy_fields(config))
-        identity = dict(method=config.method, task=config.task, camera_size=config.camera_size,
-                        policy=dataclasses.asdict(policy_config))
         return train_ppo(config, run_dir, identity, policy_config)
 
     path = demo_file(config)
@@ -173,7 +182,6 @@ def train(config: TrainConfig) -> dict:
     steps = load_demonstrations(path, config.task)
 
     torch.manual_seed(config.seed + rank)
-    policy_config = method_config(config.method, **policy_fields(config))
     policy = build_policy(config.method, policy_config).to(config.device)
     missing = [k for k in getattr(policy, "required_keys", ()) if k not in steps["observation"].keys()]
     if missing:
@@ -190,15 +198,9 @@ def train(config: TrainConfig) -> dict:
     buffer = window_buffer(steps, window, config.batch_size)
     steps_per_epoch = max(1, len(steps) // (config.batch_size * window))
     total_steps = config.epochs * steps_per_epoch
-    identity = dict(method=config.method, task=config.task, camera_size=config.camera_size,
-                    policy=dataclasses.asdict(policy_config))
     step = 0
     if config.resume and checkpoint_path.exists():
-        checkpoint = torch.load(checkpoint_path, weights_only=False)
-        if checkpoint["identity"] != identity:
-            raise SystemExit(f"{checkpoint_path} is from a different run ("
-                             f"{_describe_difference(checkpoint['identity'], identity)}); "
-                             f"use another --run-dir or drop --resume")
+        checkpoint = resume_checkpoint(checkpoint_path, identity)
         policy.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         torch.set_rng_state(checkpoint["rng"][rank] if rank < len(checkpoint["rng"]) else checkpoint["rng"][0])

@@ -42,13 +42,6 @@ EVENT_STYLE = {"object_push": "rgba(214,39,40,0.9)", "arm_push": "rgba(255,127,1
 NO_COMPARISON = "(none)"
 
 
-def _intervals(flags: np.ndarray) -> list[tuple[int, int]]:
-    """[start, end) runs of True in a boolean array."""
-    flags = np.asarray(flags, dtype=bool)
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], flags.astype(np.int8), [0]])))
-    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
-
-
 def _series(recording: Recording, name: str) -> Optional[np.ndarray]:
     values = recording.diagnostics.get(name)
     return None if values is None else np.asarray(values, dtype=np.float64).reshape(len(recording), -1)[:, 0]
@@ -83,7 +76,7 @@ def timeline_figure(primary: Recording, compare: Optional[Recording], step: int)
     dt = float(primary.meta.get("control_dt", 0.05))
     shapes = []  # laid out at once: plotly's add_vrect/add_vline cost ~0.5 s each on stacked subplots
     for name, color in EVENT_STYLE.items():
-        for start, end in _intervals(primary.events.get(name, np.zeros(0, bool))):
+        for start, end in primary.event_intervals(name):
             if name == "object_push":
                 shapes.append(dict(type="line", xref="x", yref="paper", x0=start * dt, x1=start * dt, y0=0, y1=1,
                                    line=dict(color=color, width=1, dash="dash")))
@@ -103,6 +96,10 @@ class EpisodeView:
 
     def __init__(self, server: viser.ViserServer, slot: int, offset: np.ndarray):
         self.server, self.root, self.offset = server, f"/slot{slot}", offset
+        self._forget()
+
+    def _forget(self) -> None:
+        """No scene nodes: the state before the first ``show`` and after ``clear``."""
         self.recording: Optional[Recording] = None
         self.robot: Optional[ViserUrdf] = None
         self.base = None
@@ -168,7 +165,7 @@ class EpisodeView:
         if self.robot is not None:
             self.robot.remove()
             self.base.remove()
-        self.__init__(self.server, int(self.root[5:]), self.offset)
+        self._forget()
 
 
 class WebApp:

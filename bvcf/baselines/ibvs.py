@@ -49,7 +49,10 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from bvcf.model.control import normalize_pixels, point_interaction_matrix
+from bvcf.model.perception import back_project, camera_to_world, pixel_grid
 from bvcf.model.policy import ACTION_DIM
+from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 
 SERVO, DESCEND, CLOSE, LIFT, CARRY, LOWER, OPEN, RISE, INSERTED = range(9)
 
@@ -80,23 +83,22 @@ class IBVSConfig:
     """N at the wrist that ends the insertion"""
 
 
-def interaction_matrix(points: np.ndarray, depth: np.ndarray) -> np.ndarray:
-    """(K, 2) normalised points, (K,) depths -> (2K, 6) interaction matrix of point features."""
-    rows = []
-    for (x, y), z in zip(points, depth):
-        rows.append([-1 / z, 0, x / z, x * y, -(1 + x * x), y])
-        rows.append([0, -1 / z, y / z, 1 + y * y, -x * y, -x])
-    return np.asarray(rows)
-
-
 def ibvs_twist(points: np.ndarray, desired: np.ndarray, depth: np.ndarray, gain: float) -> np.ndarray:
-    """v_c = -lambda L^+ (s - s*): (6,) camera twist (v, omega) in the camera frame."""
+    """v_c = -lambda L^+ (s - s*): (6,) camera twist (v, omega) in the camera frame, for (K, 2) normalised
+    points, their desired values and (K,) depths."""
+    jacobian = point_interaction_matrix(torch.from_numpy(points)[None], torch.from_numpy(depth)[None], rotation=True)
     error = (points - desired).reshape(-1)
-    return -gain * np.linalg.pinv(interaction_matrix(points, depth)) @ error
+    return -gain * np.linalg.pinv(jacobian[0].numpy()) @ error
 
 
 def _normalise(pixels: np.ndarray, k: np.ndarray) -> np.ndarray:
-    return np.stack([(pixels[:, 0] - k[0, 2]) / k[0, 0], (pixels[:, 1] - k[1, 2]) / k[1, 1]], -1)
+    return normalize_pixels(torch.from_numpy(pixels)[None], torch.from_numpy(k)[None])[0].numpy()
+
+
+def _to_world(pixels: np.ndarray, depth: np.ndarray, k: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
+    """(P, 2) pixels with (P,) depths in m -> (P, 3) world points (eq. 6, then the extrinsics)."""
+    camera = back_project(torch.from_numpy(pixels)[None], torch.from_numpy(depth)[None], torch.from_numpy(k)[None])
+    return camera_to_world(camera, torch.from_numpy(extrinsic)[None])[0].numpy()
 
 
 def _pose_matrix(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
@@ -106,10 +108,7 @@ def _pose_matrix(position: np.ndarray, rotation: np.ndarray) -> np.ndarray:
 
 
 def _quat_matrix(wxyz: np.ndarray) -> np.ndarray:
-    w, x, y, z = wxyz
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    return quaternion_to_matrix(torch.from_numpy(wxyz)).numpy()
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -124,18 +123,14 @@ class Target:
     top: float  # world height of the target's top, m
     centre: np.ndarray  # (3,) world
     yaw: float  # of the rectangle's long side, world, rad
-    short_side: float  # m
 
 
 def segment(rgb: np.ndarray, depth_mm: np.ndarray, k: np.ndarray, extrinsic: np.ndarray, kind: str) -> Optional[Target]:
     """The target region of one wrist image: ``object``, ``fixture`` or ``marker``."""
     depth = depth_mm.astype(np.float64) / 1000.0
     h, w = depth.shape
-    u, v = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-    rays = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], -1)
-    camera_points = rays * depth[..., None]
-    rotation, translation = extrinsic[:, :3], extrinsic[:, 3]
-    world = (camera_points - translation) @ rotation  # R^T (p - t)
+    pixels = pixel_grid(h, w, h, w).double().numpy()
+    world = _to_world(pixels, depth.reshape(-1), k, extrinsic).reshape(h, w, 3)
     valid = depth > 0
     hsv = cv2.cvtColor(rgb, cv2.COLOR_RGB2HSV)
     if kind == "marker":
@@ -166,24 +161,19 @@ def _rectangle_target(region: np.ndarray, z: float, top: float, k, extrinsic) ->
     points = np.argwhere(region)[:, ::-1].astype(np.float32)  # (u, v)
     rect = cv2.minAreaRect(points)
     corners = cv2.boxPoints(rect).astype(np.float64) + 0.5
-    world_corners = _back_project(corners, np.full(4, z), k, extrinsic)
+    world_corners = _to_world(corners, np.full(4, z), k, extrinsic)
     centre = world_corners.mean(0)
     sides = world_corners[[1, 3]] - world_corners[0]  # the two edges at corner 0
     lengths = np.linalg.norm(sides[:, :2], axis=1)
     longer = sides[int(np.argmax(lengths))]
-    return Target(corners, z, top, centre, math.atan2(longer[1], longer[0]), float(lengths.min()))
-
-
-def _back_project(pixels: np.ndarray, depth: np.ndarray, k: np.ndarray, extrinsic: np.ndarray) -> np.ndarray:
-    rays = np.concatenate([_normalise(pixels, k), np.ones((len(pixels), 1))], 1)
-    return (rays * depth[:, None] - extrinsic[:, 3]) @ extrinsic[:, :3]
+    return Target(corners, z, top, centre, math.atan2(longer[1], longer[0]))
 
 
 def desired_features(target: Target, k: np.ndarray, extrinsic: np.ndarray, tcp_pose: np.ndarray,
                      goal_position: np.ndarray, goal_yaw: float) -> tuple[np.ndarray, np.ndarray]:
     """(4, 2) normalised s* and (4,) their depths: the target's corners seen with the TCP at ``goal_position``
     turned to ``goal_yaw`` (the camera's mount on the TCP read from the current poses)."""
-    world_corners = _back_project(target.corners_px, np.full(4, target.depth), k, extrinsic)
+    world_corners = _to_world(target.corners_px, np.full(4, target.depth), k, extrinsic)
     world_to_camera = np.vstack([extrinsic, [0, 0, 0, 1]])
     tcp_rotation = _quat_matrix(tcp_pose[3:7])
     world_tcp = _pose_matrix(tcp_pose[:3], tcp_rotation)
@@ -203,7 +193,6 @@ class IBVSPolicy(nn.Module):
     """Batched over envs by a loop; per env a phase machine around the IBVS law."""
 
     required_keys = ("rgb", "depth", "intrinsic", "extrinsic", "tcp_pose", "ft_wrench")
-    trainable = False
 
     def __init__(self, config: Optional[IBVSConfig] = None):
         super().__init__()
@@ -222,7 +211,7 @@ class IBVSPolicy(nn.Module):
                     self.state[i] = self._fresh()
 
     def _fresh(self) -> dict:
-        return dict(phase=SERVO, timer=0, goal=None, grasp_z=None, jaw_yaw=None, lost=0)
+        return dict(phase=SERVO, timer=0, goal=None, grasp_z=None, jaw_yaw=None)
 
     def _servo(self, st: dict, target: Target, k, extrinsic, tcp, yaw_period: float, clearance: float,
                offset: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -269,7 +258,6 @@ class IBVSPolicy(nn.Module):
                 target = segment(rgb, depth, k, extrinsic, kind)
                 if target is None:  # nothing seen: rise to see more of the table
                     velocity[2] = c.max_speed / 2
-                    st["lost"] += 1
                 else:
                     clearance = (c.insert_servo_height if self.inserts else c.servo_height) if phase == SERVO else c.lift
                     period = math.pi / 2 if self.inserts else math.pi

@@ -121,22 +121,19 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
 
     from bvcf.envs import ManiSkillTorchRLEnv
     from bvcf.evaluate import evaluate_policy
-    from bvcf.train import atomic_save
+    from bvcf.train import atomic_save, resume_checkpoint
 
     c = policy_config
     torch.manual_seed(config.seed)
     checkpoint_path = run_dir / "checkpoint.pt"
     policy = RLPPOPolicy(c)
-    run_dir.mkdir(parents=True, exist_ok=True)
     loss_module = ClipPPOLoss(policy.actor, policy.value, clip_epsilon=c.clip, entropy_coeff=c.entropy,
                               critic_coeff=1.0, loss_critic_type="smooth_l1", normalize_advantage=True)
     advantage = GAE(gamma=c.gamma, lmbda=c.gae_lambda, value_network=policy.value, average_gae=False)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=c.lr)
     frames = 0
     if config.resume and checkpoint_path.exists():
-        checkpoint = torch.load(checkpoint_path, weights_only=False)
-        if checkpoint["identity"] != identity:
-            raise SystemExit(f"{checkpoint_path} is from a different run; use another --run-dir or drop --resume")
+        checkpoint = resume_checkpoint(checkpoint_path, identity)
         policy.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         torch.set_rng_state(checkpoint["rng"][0])

@@ -97,13 +97,15 @@ class Recording:
     def clamp_step(self, step: int) -> int:
         return int(min(max(step, 0), max(len(self) - 1, 0)))
 
+    def event_intervals(self, name: str) -> list[tuple[int, int]]:
+        """[start, end) step ranges during which an event lasts (none for an unknown event)."""
+        flags = np.asarray(self.events.get(name, np.zeros(0, bool)), dtype=bool)
+        edges = np.flatnonzero(np.diff(np.concatenate([[0], flags.astype(np.int8), [0]])))
+        return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
+
     def event_steps(self, name: str) -> np.ndarray:
         """Steps at which an event begins (rising edges)."""
-        flags = self.events.get(name)
-        if flags is None or not len(flags):
-            return np.zeros(0, dtype=np.int64)
-        flags = flags.astype(bool)
-        return np.flatnonzero(flags & ~np.concatenate([[False], flags[:-1]]))
+        return np.array([start for start, _ in self.event_intervals(name)], dtype=np.int64)
 
     def save(self, path: Path) -> Path:
         path = Path(path)

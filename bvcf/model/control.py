@@ -54,18 +54,22 @@ def saturate(x: torch.Tensor) -> torch.Tensor:
     return x.clamp(-1.0, 1.0)
 
 
-def point_interaction_matrix(normalized: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
-    """Translation part of the image Jacobian of point features.
+def point_interaction_matrix(normalized: torch.Tensor, depth: torch.Tensor, rotation: bool = False) -> torch.Tensor:
+    """Image Jacobian of point features (Chaumette and Hutchinson 2006, eq. 11).
 
     normalized: (B, K, 2) coordinates x = (u - c_x) / f_x, y = (v - c_y) / f_y; depth (B, K) m.
     Returns (B, 2K, 3): d(x, y)/dt = L v_camera for a camera translating with v_camera
-    (rows [-1/Z, 0, x/Z] and [0, -1/Z, y/Z])."""
+    (rows [-1/Z, 0, x/Z] and [0, -1/Z, y/Z]); with ``rotation``, (B, 2K, 6) for the twist
+    (v, omega), the rows continuing [x y, -(1 + x^2), y] and [1 + y^2, -x y, -x]."""
     z = depth.clamp(min=1e-3)
     x, y = normalized[..., 0], normalized[..., 1]
     zero = torch.zeros_like(z)
-    row_x = torch.stack([-1 / z, zero, x / z], -1)
-    row_y = torch.stack([zero, -1 / z, y / z], -1)
-    return torch.stack([row_x, row_y], 2).flatten(1, 2)
+    row_x = [-1 / z, zero, x / z]
+    row_y = [zero, -1 / z, y / z]
+    if rotation:
+        row_x += [x * y, -(1 + x * x), y]
+        row_y += [1 + y * y, -x * y, -x]
+    return torch.stack([torch.stack(row_x, -1), torch.stack(row_y, -1)], 2).flatten(1, 2)
 
 
 def normalize_pixels(pixels: torch.Tensor, intrinsic: torch.Tensor) -> torch.Tensor:
