@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml scripts/setup.sh
 setup: $(STAMP)
 
 run: $(STAMP)
-	$(PY) -m bvcf.train --run-dir $(RUN_DIR)
+	$(PY) -m bvcf.train --resume --run-dir $(RUN_DIR)
 	$(PY) -m bvcf.evaluate --quick --methods bvcf ibvs --runs $(RUN_DIR) --out $(RUN_DIR)/evaluation
 
 first-run: $(STAMP)

@@ -36,7 +36,6 @@ from typing import Callable, Literal, Optional
 import gymnasium as gym
 import numpy as np
 import sapien
-import tyro
 
 import bvcf  # noqa: F401
 from bvcf.tasks.base import SCENE_CAMERA_EYE, SCENE_CAMERA_FOVY, SCENE_CAMERA_TARGET, SCENE_CAMERA_UID
@@ -368,4 +367,6 @@ def main(cfg: BenchConfig) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(BenchConfig))
+    from bvcf.cli import run_command
+
+    run_command(main, BenchConfig)

@@ -26,7 +26,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -37,6 +36,8 @@ import torch
 from tqdm import tqdm
 
 from bvcf.data.recording import EpisodeRecorder, Recording, recording_name
+from bvcf.files import append_jsonl, atomic_write_json, read_jsonl
+from bvcf.registry import is_trainable
 from bvcf.tasks import TASK_IDS
 
 TABLE1_METHODS = ("bvcf", "ibvs", "dvs", "rl_ppo", "static_attention", "diffusion_policy", "vla_fusion")
@@ -133,43 +134,87 @@ class EvaluateConfig:
     """a <= 10-minute preset: 5 trials of UR5eGrasp-v1 at its default level"""
     workers: int = 1
     """processes running (method, task, level) cells side by side"""
+    overwrite: bool = False
+    """discard the trials already in --out (needed when the settings or a checkpoint differ)"""
 
 
 def resolved(config: EvaluateConfig) -> EvaluateConfig:
+    """The config with every method, task and level checked (ValueError naming the bad one), and
+    ``--quick`` applied: 5 trials at the default level, of UR5eGrasp-v1 unless tasks were named."""
     import dataclasses
 
+    from bvcf.registry import parse_label
+    from bvcf.tasks.disturbances import PRESETS
+
+    for label in config.methods:
+        parse_label(label)
+    for task in config.tasks:
+        if task not in TASK_IDS:
+            raise ValueError(f"--tasks: unknown task {task!r}; our tasks: {', '.join(TASK_IDS)}")
+    for level in config.levels:
+        if level not in ("default", *PRESETS):
+            raise ValueError(f"--levels: unknown level {level!r}; valid: default, {', '.join(PRESETS)}")
+    for name, low in (("trials", 1), ("camera_size", 8), ("image_stride", 1), ("workers", 1)):
+        if getattr(config, name) < low:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(config, name)}")
+    if config.seed_start < 0:
+        raise ValueError(f"--seed-start must be >= 0, got {config.seed_start}")
+    if not Path(config.runs).is_dir() and not config.checkpoint:
+        trained = [label for label in config.methods if is_trainable(parse_label(label)[0])]
+        if trained:
+            raise ValueError(f"--runs {config.runs}: no such folder (it is searched for the checkpoints of "
+                             f"{', '.join(trained)}; python -m bvcf.train writes them under runs/)")
     if config.quick:
-        return dataclasses.replace(config, tasks=("UR5eGrasp-v1",), levels=("default",), trials=min(config.trials, 5))
+        tasks = ("UR5eGrasp-v1",) if tuple(config.tasks) == TASK_IDS else config.tasks
+        return dataclasses.replace(config, tasks=tasks, levels=("default",), trials=min(config.trials, 5))
     return config
 
 
-def checkpoint_identity(path: Path) -> Optional[dict]:
-    try:
-        # memory-mapped: only the identity is read, not the weights and optimizer state
-        return torch.load(path, map_location="cpu", weights_only=False, mmap=True).get("identity")
-    except Exception:  # an unreadable file is not a checkpoint of ours
-        return None
+SETTINGS_FILE = "settings.json"
+SHARED_SETTINGS = ("seed_start", "trials", "camera_size", "image_stride", "record")
+"""what every trial in one output folder must share"""
 
 
-def discover_checkpoints(root: Path, explicit: tuple[str, ...] = ()) -> dict[tuple[str, str], Path]:
-    """(method label, task) -> checkpoint: the newest under ``root`` for each, then the explicit ones."""
-    from bvcf.registry import method_label
+def check_settings(config: EvaluateConfig, checkpoint_hashes: dict[str, str]) -> None:
+    """Record the folder's settings on its first run; on later runs refuse other settings (or another
+    checkpoint for a method and task already evaluated there) unless ``--overwrite``, which starts afresh."""
+    import shutil
 
-    found: dict[tuple[str, str], Path] = {}
-    paths = sorted(Path(root).rglob("checkpoint.pt"), key=lambda p: p.stat().st_mtime) if Path(root).is_dir() else []
-    for path in [*paths, *(Path(item.split("=", 1)[1]) for item in explicit)]:
-        identity = checkpoint_identity(path)
-        if identity:
-            found[(method_label(identity["method"], identity.get("policy", {})), identity["task"])] = path
-    for item in explicit:
-        if "=" not in item:
-            raise SystemExit(f"--checkpoint takes label=path, got {item!r}")
-    return found
+    out = Path(config.out)
+    path = out / SETTINGS_FILE
+    current = {name: getattr(config, name) for name in SHARED_SETTINGS}
+    saved = None
+    if path.is_file():
+        try:
+            saved = json.loads(path.read_text())
+        except json.JSONDecodeError:
+            saved = None
+    has_trials = any((out / "trials").glob("*.jsonl"))
+    if config.overwrite:
+        for name in ("trials", "recordings"):
+            shutil.rmtree(out / name, ignore_errors=True)
+        saved, has_trials = None, False
+    if has_trials and not isinstance(saved, dict):
+        raise ValueError(f"{out} holds trials of an evaluation whose settings are not recorded; "
+                         f"pass --overwrite to start afresh, or another --out")
+    if isinstance(saved, dict):
+        differ = [f"{k}: folder {saved.get(k)!r} vs now {current[k]!r}" for k in SHARED_SETTINGS
+                  if saved.get(k) != current[k]]
+        differ += [f"checkpoint of {cell}: folder sha256 {saved['checkpoints'][cell][:12]} vs now {digest[:12]}"
+                   for cell, digest in checkpoint_hashes.items()
+                   if saved.get("checkpoints", {}).get(cell, digest) != digest]
+        if differ:
+            raise ValueError(f"{out} holds an evaluation made with other settings ({'; '.join(differ)}); "
+                             f"pass --overwrite to replace it, or another --out")
+    merged = dict((saved or {}).get("checkpoints", {}), **checkpoint_hashes)
+    atomic_write_json(path, dict(current, checkpoints=merged))
 
 
 def train_command(label: str, task: str) -> str:
-    method, *switches = label.split("-")
-    flags = "".join(f" --{s.replace('_', '-')}" for s in switches)
+    from bvcf.registry import ablation_flag, parse_label
+
+    method, switches = parse_label(label)
+    flags = "".join(f" {ablation_flag(s)}" for s in switches)
     return f"python -m bvcf.train --method {method}{flags} --task {task} --run-dir runs/{label}-{task}"
 
 
@@ -185,26 +230,17 @@ def _cell_file(out: Path, label: str, task: str, level: str) -> Path:
     return out / "trials" / f"{label}__{task}__{level}.jsonl"
 
 
-def _read_lines(path: Path) -> list[dict]:
-    trials = []
-    for line in path.read_text().splitlines() if path.is_file() else []:
-        try:
-            trials.append(json.loads(line))
-        except json.JSONDecodeError:  # the torn last line of a killed run
-            continue
-    return trials
-
-
 def read_trials(out: Path) -> list[dict]:
     """Every finished trial under ``out``."""
-    return [t for path in sorted((Path(out) / "trials").glob("*.jsonl")) for t in _read_lines(path)]
+    return [t for path in sorted((Path(out) / "trials").glob("*.jsonl")) for t in read_jsonl(path)]
 
 
 def make_policy(label: str, task: str, checkpoints: dict):
     """The policy evaluated as ``label`` on ``task``; raises LookupError naming how to train it."""
-    from bvcf.registry import build_policy, is_trainable, load_policy, method_config
+    from bvcf.checkpoint import load_policy
+    from bvcf.registry import build_policy, is_trainable, method_config, parse_label
 
-    method = label.split("-")[0]
+    method, _ = parse_label(label)
     if not is_trainable(method):
         return build_policy(method, method_config(method, task=task)), None
     path = checkpoints.get((label, task))
@@ -222,7 +258,7 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
 
     out = Path(config.out)
     cell_file = _cell_file(out, label, task, level)
-    done = {t["seed"] for t in _read_lines(cell_file)}
+    done = {t["seed"] for t in read_jsonl(cell_file)}
     seeds = [config.seed_start + k for k in range(config.trials)]
     todo = [s for s in seeds if s not in done]
     if progress is not None:
@@ -259,10 +295,7 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
             path = out / "recordings" / recording_name(label, task, level_name, seed)
             recorder.finish(info).save(path)
             record["recording"] = str(path.relative_to(out))
-        with open(cell_file, "a") as f:  # one line per finished trial, on disk before the next starts
-            f.write(json.dumps(record) + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        append_jsonl(cell_file, record)  # on disk before the next trial starts
         if progress is not None:
             progress.update(1)
             progress.set_postfix(method=label, task=task, success=success)
@@ -290,20 +323,18 @@ def versions() -> dict:
 
 def evaluate(config: EvaluateConfig) -> dict:
     """Run (or finish) the evaluation and write ``results.json`` and the report; returns the results."""
-    from bvcf.registry import METHODS
+    from bvcf.checkpoint import discover_checkpoints
     from bvcf.report import write_report
 
     config = resolved(config)
-    for label in config.methods:
-        if label.split("-")[0] not in METHODS:
-            raise SystemExit(f"unknown method {label!r}; valid: {', '.join(METHODS)} (and bvcf-no_uaaf, "
-                             f"bvcf-no_gat_tf, bvcf-no_e2e)")
-    for task in config.tasks:
-        if task not in TASK_IDS:
-            raise SystemExit(f"unknown task {task!r}; our tasks: {', '.join(TASK_IDS)}")
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    checkpoints = discover_checkpoints(config.runs, config.checkpoint)
+    checkpoints, unreadable = discover_checkpoints(config.runs, config.checkpoint)
+    for path, message in unreadable.items():
+        print(f"ignored: {message}", file=sys.stderr)
+    hashes = {f"{label}/{task}": sha256(path) for (label, task), path in checkpoints.items()
+              if label in config.methods and task in config.tasks}
+    check_settings(config, hashes)
     cells = [(label, task, level) for task in config.tasks for level in config.levels for label in config.methods]
     outcomes = []
     with tqdm(total=len(cells) * config.trials, desc="evaluate", unit="trial") as progress:
@@ -326,11 +357,11 @@ def evaluate(config: EvaluateConfig) -> dict:
     used = {(t["method"], t["task"]) for t in trials}
     results = dict(command=" ".join(["python -m bvcf.evaluate", *sys.argv[1:]]), versions=versions(),
                    config={k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()},
-                   checkpoints={f"{label}/{task}": dict(path=str(path), sha256=sha256(path))
+                   checkpoints={f"{label}/{task}": dict(path=str(path), sha256=hashes[f"{label}/{task}"])
                                 for (label, task), path in sorted(checkpoints.items()) if (label, task) in used},
                    missing=[dict(method=m, task=t, message=msg) for (m, t), msg in missing.items()],
                    trials=trials)
-    (out / "results.json").write_text(json.dumps(results, indent=1))
+    atomic_write_json(out / "results.json", results, indent=1)
     report = write_report(out, results)
     print(f"report: {report}")
     return results
@@ -341,6 +372,6 @@ def main(config: EvaluateConfig) -> None:
 
 
 if __name__ == "__main__":
-    import tyro
+    from bvcf.cli import run_command
 
-    main(tyro.cli(EvaluateConfig))
+    run_command(main, EvaluateConfig)

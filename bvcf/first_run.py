@@ -22,7 +22,6 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
-import tyro
 from tqdm import tqdm
 
 import bvcf  # noqa: F401  (registers the agent and tasks)
@@ -123,4 +122,6 @@ def main(cfg: FirstRunConfig) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(FirstRunConfig))
+    from bvcf.cli import run_command
+
+    run_command(main, FirstRunConfig)

@@ -8,6 +8,7 @@ with ``reset(env_ids)``, ``act(obs) -> TensorDict`` and, if trainable,
 from __future__ import annotations
 
 import dataclasses
+import difflib
 from typing import Any, Callable
 
 from bvcf.baselines.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
@@ -56,25 +57,6 @@ def build_policy(method: str, config: Any):
     return METHODS[method][1](config)
 
 
-def load_policy(checkpoint_path, device: str = "cpu"):
-    """(policy in eval mode, the checkpoint's identity: method, task, camera_size, policy config) from a
-    checkpoint written by :mod:`bvcf.train`."""
-    from pathlib import Path
-
-    import torch
-
-    path = Path(checkpoint_path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such checkpoint (python -m bvcf.train --run-dir {path.parent} writes one)")
-    checkpoint = torch.load(path, map_location=device, weights_only=False)
-    identity = checkpoint.get("identity") if isinstance(checkpoint, dict) else None
-    if not identity or "method" not in identity:
-        raise ValueError(f"{path} is not a bvcf.train checkpoint (no identity)")
-    policy = build_policy(identity["method"], method_config(identity["method"], **identity.get("policy", {})))
-    policy.load_state_dict(checkpoint["model"])
-    return policy.to(device).eval(), identity
-
-
 def method_label(method: str, policy_fields: dict) -> str:
     """The name a trained policy goes by in evaluation: the method, plus the ablation switches its config
     has on (``bvcf-no_uaaf``)."""
@@ -82,3 +64,29 @@ def method_label(method: str, policy_fields: dict) -> str:
     switched = [name for name, changes in ABLATIONS.items()
                 if method == "bvcf" and all(getattr(config, k, None) == v for k, v in changes.items())]
     return "-".join([method, *switched])
+
+
+def ablation_flag(switch: str) -> str:
+    """The ``bvcf.train`` flag of an ablation switch (``no_uaaf`` -> ``--no-uaaf``)."""
+    return "--" + switch.replace("_", "-")
+
+
+def parse_label(label: str) -> tuple[str, tuple[str, ...]]:
+    """(method, ablation switches) of an evaluation label such as ``bvcf-no_uaaf``; the whole label is
+    checked, so a misspelled switch or anything else after the method is a ValueError naming it."""
+    method, *switches = str(label).split("-")
+    if method not in METHODS:
+        close = difflib.get_close_matches(method, METHODS, n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ValueError(f"unknown method {label!r}{hint}; valid: {', '.join(METHODS)}, and "
+                         f"{', '.join('bvcf-' + s for s in ABLATIONS)} for the ablations")
+    for switch in switches:
+        if method != "bvcf" or switch not in ABLATIONS:
+            close = difflib.get_close_matches(switch, ABLATIONS, n=1) if method == "bvcf" else []
+            hint = f" (did you mean bvcf-{close[0]}?)" if close else ""
+            raise ValueError(f"{label!r}: {switch!r} is not an ablation of {method}{hint}; valid labels: "
+                             f"{', '.join(METHODS)}, {', '.join('bvcf-' + s for s in ABLATIONS)}")
+    if len(set(switches)) != len(switches) or list(switches) != [s for s in ABLATIONS if s in switches]:
+        canonical = "-".join([method, *[s for s in ABLATIONS if s in switches]])
+        raise ValueError(f"{label!r}: write it as {canonical!r}")
+    return method, tuple(switches)

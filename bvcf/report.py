@@ -19,7 +19,9 @@ from __future__ import annotations
 
 import csv
 import functools
+import io
 import math
+import os
 from pathlib import Path
 from typing import Optional
 
@@ -30,12 +32,20 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from bvcf.data.recording import Recording, RecordingError, load_recording  # noqa: E402
+from bvcf.files import atomic_write_text, temporary_path  # noqa: E402
 from bvcf.stats import (bonferroni, bootstrap_ci, cliffs_delta, cliffs_magnitude, iqm, rank_sum_p,  # noqa: E402
                         stratified_bootstrap_ci)
 
 from bvcf.evaluate import TABLE1_METHODS as TABLE1, TABLE2_METHODS as TABLE2  # noqa: E402
 REFERENCE = "bvcf"
 EVENT_COLORS = {"object_push": "tab:red", "arm_push": "tab:orange", "occluded": "0.6"}
+
+
+def save_figure(fig, path: Path) -> None:
+    """A PNG written beside its place and renamed into it, like every file the report writes."""
+    tmp = temporary_path(path)
+    fig.savefig(tmp, dpi=110, format="png")
+    os.replace(tmp, path)
 
 
 def _trials(trials: list[dict], method: str, task: Optional[str] = None, level: Optional[str] = None) -> list[dict]:
@@ -104,14 +114,15 @@ def _table(rows: list[dict], tasks: list[str]) -> tuple[list[str], list[list[str
 
 
 def _write_table(out: Path, name: str, header: list[str], body: list[list[str]]) -> str:
-    with open(out / f"{name}.csv", "w", newline="") as f:
-        writer = csv.writer(f)
-        writer.writerow(header)
-        writer.writerows(body)
+    rows = io.StringIO(newline="")
+    writer = csv.writer(rows)
+    writer.writerow(header)
+    writer.writerows(body)
+    atomic_write_text(out / f"{name}.csv", rows.getvalue())
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(row) + " |" for row in body]
     text = "\n".join(lines) + "\n"
-    (out / f"{name}.md").write_text(text)
+    atomic_write_text(out / f"{name}.md", text)
     return text
 
 
@@ -155,7 +166,7 @@ def figure_success_vs_trials(trials: list[dict], methods, tasks, level, path: Pa
     axes[0][0].legend(fontsize=7)
     fig.suptitle("Figure 2: success rate over trials")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -182,7 +193,7 @@ def figure_trajectory_error(out: Path, trials, methods, task: str, level: str, p
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -202,7 +213,7 @@ def figure_fusion_weights(out: Path, trials, methods, task: str, level: str, pat
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -240,7 +251,7 @@ def figure_attention(out: Path, trials, task: str, level: str, path: Path) -> No
                              head == 0 else ""), fontsize=7)
         fig.suptitle(f"Figure 5: GAT-TF attention at key moments, {task}, seed {recording.meta.get('seed')}")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
+    save_figure(fig, path)
     plt.close(fig)
 
 
@@ -277,5 +288,5 @@ def write_report(out: Path, results: dict) -> Path:
         [f"- {k} {v}" for k, v in results["versions"].items()] +
         [f"- {k}: `{v['path']}` sha256 {v['sha256'][:16]}" for k, v in results["checkpoints"].items()]) + "\n")
     path = out / "report.md"
-    path.write_text("\n".join(sections))
+    atomic_write_text(path, "\n".join(sections))
     return path

@@ -20,7 +20,7 @@ averaged, rank 0 writes and evaluates.
 from __future__ import annotations
 
 import dataclasses
-import json
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,13 +28,15 @@ from typing import Optional
 
 import torch
 import torch.distributed as dist
-import tyro
 from torch import nn
 from tqdm import tqdm
 
 from bvcf.data.collect import CollectConfig, collect, trajectory_stem
 from bvcf.data.dataset import augment, load_demonstrations, window_buffer
+from bvcf.checkpoint import atomic_save, clean_run_folder, resume_checkpoint
+from bvcf.cli import run_command
 from bvcf.evaluate import evaluate_policy
+from bvcf.files import atomic_write_json
 from bvcf.registry import ABLATIONS, build_policy, is_trainable, learns_online, method_config, method_label
 
 
@@ -77,6 +79,9 @@ class TrainConfig:
     eval_seed_start: int = 100_000
     """held-out evaluation seeds start here (demonstrations use 0, 1, ...)"""
     resume: bool = False
+    """go on with the run in --run-dir"""
+    overwrite: bool = False
+    """replace the run in --run-dir (without it, a folder holding a run is refused)"""
     rl_frames: int = 100_000
     """rl_ppo: the sample budget, simulator steps"""
     rl_frames_per_batch: int = 2_000
@@ -98,12 +103,6 @@ def policy_fields(config: TrainConfig) -> dict:
         if getattr(config, switch):
             fields.update(changes)
     return fields
-
-
-def atomic_save(obj, path: Path) -> None:
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 class LossModule(nn.Module):
@@ -136,19 +135,56 @@ def ensure_demonstrations(config: TrainConfig) -> Path:
     return path
 
 
-def _describe_difference(saved: dict, current: dict) -> str:
-    keys = sorted(set(saved) | set(current))
-    return ", ".join(f"{k}: checkpoint {saved.get(k)!r} vs now {current.get(k)!r}"
-                     for k in keys if saved.get(k) != current.get(k))
+RUN_OUTPUTS = ("checkpoint.pt", "result.json", "tb", "recordings")
+"""what a run leaves in its folder"""
 
 
-def resume_checkpoint(path: Path, identity: dict) -> dict:
-    """The checkpoint to go on from; one of another method or config is refused, saying what differs."""
-    checkpoint = torch.load(path, weights_only=False)
-    if checkpoint["identity"] != identity:
-        raise SystemExit(f"{path} is from a different run ({_describe_difference(checkpoint['identity'], identity)}); "
-                         f"use another --run-dir or drop --resume")
-    return checkpoint
+def prepare_run_folder(config: TrainConfig) -> Path:
+    """The run folder, made ready: a folder that holds a run is refused unless ``--resume`` (go on with
+    it) or ``--overwrite`` (its outputs are deleted); temporary files of a killed run are removed."""
+    import shutil
+
+    run_dir = Path(config.run_dir)
+    if config.resume and config.overwrite:
+        raise ValueError("--resume and --overwrite exclude each other")
+    held = [name for name in RUN_OUTPUTS if (run_dir / name).exists()]
+    if held and not (config.resume or config.overwrite):
+        raise FileExistsError(f"{run_dir} holds a run ({', '.join(held)}); pass --resume to go on with it, "
+                              f"--overwrite to replace it, or choose another --run-dir")
+    if held and config.overwrite:
+        for name in held:
+            target = run_dir / name
+            shutil.rmtree(target) if target.is_dir() else target.unlink()
+    run_dir.mkdir(parents=True, exist_ok=True)
+    clean_run_folder(run_dir)
+    return run_dir
+
+
+def plain_config(config) -> dict:
+    """The config's fields as plain data (paths as strings), as a checkpoint stores them."""
+    return {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(config).items()}
+
+
+def check_config(config: TrainConfig) -> None:
+    """Every field in its valid range (ValueError naming it), before anything runs."""
+    from bvcf.tasks import task_class
+
+    task_class(config.task)
+    if not is_trainable(config.method):
+        raise ValueError(f"{config.method} has nothing to train (no learned parameters); evaluate it directly")
+    for name, low in (("camera_size", 8), ("demos", 1), ("epochs", 1), ("batch_size", 1), ("window", 1),
+                      ("checkpoint_every", 1), ("rl_frames", 1), ("rl_frames_per_batch", 1)):
+        if getattr(config, name) < low:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(config, name)}")
+    for name in ("eval_episodes", "eval_every", "augment_shift", "seed", "lambda_1", "lambda_2", "beta"):
+        if not getattr(config, name) >= 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(config, name)}")
+    if not (config.lr > 0 and math.isfinite(config.lr)):
+        raise ValueError(f"--lr must be a finite number > 0, got {config.lr}")
+    if not 0 <= config.demo_action_noise <= 1:
+        raise ValueError(f"--demo-action-noise must be in [0, 1], got {config.demo_action_noise}")
+    if config.demo_path is not None and not Path(config.demo_path).is_file():
+        raise FileNotFoundError(f"--demo-path {config.demo_path}: no such file")
 
 
 def train(config: TrainConfig) -> dict:
@@ -157,14 +193,8 @@ def train(config: TrainConfig) -> dict:
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if config.device.startswith("cuda") else "gloo")
     main_rank = rank == 0
-    try:
-        trainable = is_trainable(config.method)
-    except ValueError as error:
-        raise SystemExit(str(error)) from None
-    if not trainable:
-        raise SystemExit(f"{config.method} has nothing to train (no learned parameters); evaluate it directly")
-    run_dir = Path(config.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    check_config(config)
+    run_dir = prepare_run_folder(config) if main_rank else Path(config.run_dir)
     checkpoint_path = run_dir / "checkpoint.pt"
     policy_config = method_config(config.method, **policy_fields(config))
     identity = dict(method=config.method, task=config.task, camera_size=config.camera_size,
@@ -185,7 +215,7 @@ def train(config: TrainConfig) -> dict:
     policy = build_policy(config.method, policy_config).to(config.device)
     missing = [k for k in getattr(policy, "required_keys", ()) if k not in steps["observation"].keys()]
     if missing:
-        raise SystemExit(f"{config.method} needs the observation keys {', '.join(missing)}, which {path} lacks; "
+        raise ValueError(f"{config.method} needs the observation keys {', '.join(missing)}, which {path} lacks; "
                          f"it has {', '.join(sorted(steps['observation'].keys()))}")
     loss_module = LossModule(policy)
     if world > 1:
@@ -206,8 +236,6 @@ def train(config: TrainConfig) -> dict:
         torch.set_rng_state(checkpoint["rng"][rank] if rank < len(checkpoint["rng"]) else checkpoint["rng"][0])
         augment_generator.set_state(checkpoint["augment_rng"])
         step = checkpoint["step"]
-    elif checkpoint_path.exists() and main_rank and not config.resume:
-        checkpoint_path.unlink()
 
     writer = None
     if main_rank:
@@ -224,7 +252,7 @@ def train(config: TrainConfig) -> dict:
         terms = loss_module(batch)
         for name, value in terms.items():
             if not torch.isfinite(value):
-                raise SystemExit(f"{name} is {float(value.detach())} at step {step}; stopped. The last good checkpoint "
+                raise FloatingPointError(f"{name} is {float(value.detach())} at step {step}; stopped. The last good checkpoint "
                                  f"is {checkpoint_path} (step {last_good})")
         optimizer.zero_grad()
         terms["loss"].backward()
@@ -247,8 +275,7 @@ def train(config: TrainConfig) -> dict:
             if main_rank:
                 atomic_save(dict(identity=identity, model=policy.state_dict(), optimizer=optimizer.state_dict(),
                                  step=step, rng=rng, augment_rng=augment_generator.get_state(),
-                                 train_config=dataclasses.asdict(config) | dict(run_dir=str(config.run_dir),
-                                                                               demo_path=str(path))),
+                                 train_config=plain_config(config) | dict(demo_path=str(path))),
                             checkpoint_path)
                 last_good = step
         if main_rank and config.eval_every and step % (config.eval_every * steps_per_epoch) == 0 and step < total_steps:
@@ -269,7 +296,7 @@ def train(config: TrainConfig) -> dict:
               f"({evaluation['success_rate']:.0%}) on held-out seeds {config.eval_seed_start}.."
               f"{config.eval_seed_start + config.eval_episodes - 1}")
     if main_rank:
-        (run_dir / "result.json").write_text(json.dumps(result, indent=2))
+        atomic_write_json(run_dir / "result.json", result)
         writer.close()
     if world > 1:
         dist.destroy_process_group()
@@ -281,4 +308,4 @@ def main(config: TrainConfig) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(TrainConfig))
+    run_command(main, TrainConfig)

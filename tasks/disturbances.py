@@ -98,8 +98,10 @@ class DisturbanceConfig:
         for f in fields(self):
             low, high = FIELD_RANGES.get(f.name, (0.0, math.inf))
             value = getattr(self, f.name)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not low <= value <= high:
-                raise ValueError(f"DisturbanceConfig.{f.name} = {value!r} is out of range; valid: [{low}, {high}]")
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) \
+                    or not low <= value <= high:
+                upper = f"{high}]" if math.isfinite(high) else "inf), finite"
+                raise ValueError(f"DisturbanceConfig.{f.name} = {value!r} is out of range; valid: [{low}, {upper}")
         if not float(self.action_delay_steps).is_integer():
             raise ValueError(f"DisturbanceConfig.action_delay_steps must be an integer, got {self.action_delay_steps!r}")
 

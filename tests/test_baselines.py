@@ -150,5 +150,5 @@ def test_ibvs_grasps_from_the_wrist_camera_and_has_nothing_to_train(tmp_path):
     success, _, _ = run_episode(env, policy, 100_000)
     env.close()
     assert success
-    with pytest.raises(SystemExit, match="nothing to train"):
+    with pytest.raises(ValueError, match="nothing to train"):
         train(TrainConfig(method="ibvs", run_dir=tmp_path))

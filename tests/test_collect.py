@@ -78,10 +78,10 @@ def _batched(tree):
 
 def test_refuses_an_incompatible_folder_unless_overwrite(rgbd_collection, tmp_path):
     folder = rgbd_collection.trajectory_path.parent
-    with pytest.raises(SystemExit, match="--overwrite"):
+    with pytest.raises(FileExistsError, match="--overwrite"):
         collect(CollectConfig(task=TASK, episodes=1, obs_mode="state", out=folder))
     (tmp_path / "trajectory.other.h5").write_text("not ours")
-    with pytest.raises(SystemExit, match="different collection"):
+    with pytest.raises(FileExistsError, match="different collection"):
         collect(CollectConfig(task=TASK, episodes=1, out=tmp_path))
     result = collect(CollectConfig(task=TASK, episodes=1, out=tmp_path, overwrite=True))
     assert result.kept == 1 and not (tmp_path / "trajectory.other.h5").exists()

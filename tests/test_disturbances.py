@@ -18,7 +18,7 @@ def test_presets_grow_in_strength():
 def test_overrides_and_bad_values():
     config = resolve_disturbance("strong", rgb_noise_std=1.5)
     assert config.rgb_noise_std == 1.5 and config.push_force_n == PRESETS["strong"].push_force_n
-    with pytest.raises(ValueError, match=r"rgb_noise_std.*\[0.0, inf\]"):
+    with pytest.raises(ValueError, match=r"rgb_noise_std.*\[0.0, inf\), finite"):
         DisturbanceConfig(rgb_noise_std=-1)
     with pytest.raises(ValueError, match=r"depth_dropout_prob.*\[0.0, 1.0\]"):
         DisturbanceConfig(depth_dropout_prob=1.5)

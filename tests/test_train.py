@@ -8,6 +8,7 @@ import sys
 import pytest
 import torch
 
+from bvcf.checkpoint import CheckpointError
 from bvcf.data.collect import CollectConfig, collect
 from bvcf.data.dataset import DemonstrationError, load_demonstrations, window_buffer
 from bvcf.model.policy import BVCFPolicy
@@ -50,14 +51,14 @@ def test_resume_after_a_stop_reproduces_the_uninterrupted_run(demos, tmp_path):
     assert resumed["steps"] == whole["steps"]
     for (name, a), b in zip(whole["policy"].state_dict().items(), resumed["policy"].state_dict().values()):
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
-    saved = [torch.load(tmp_path / run / "checkpoint.pt", weights_only=False)["optimizer"] for run in ("whole", "split")]
+    saved = [torch.load(tmp_path / run / "checkpoint.pt", weights_only=True)["optimizer"] for run in ("whole", "split")]
     for a, b in zip(saved[0]["state"].values(), saved[1]["state"].values()):
         torch.testing.assert_close(a["exp_avg"], b["exp_avg"], rtol=0, atol=0)
 
 
 def test_a_checkpoint_of_another_config_is_refused(demos, tmp_path):
     train(tiny(demos, tmp_path, stop_after_steps=3))
-    with pytest.raises(SystemExit, match="uaaf"):
+    with pytest.raises(CheckpointError, match="uaaf"):
         train(tiny(demos, tmp_path, no_uaaf=True, resume=True))
 
 
@@ -85,9 +86,9 @@ def test_a_nan_loss_stops_naming_the_step_and_term(demos, tmp_path, monkeypatch)
         return terms
 
     monkeypatch.setattr(BVCFPolicy, "loss", poisoned)
-    with pytest.raises(SystemExit, match=r"loss.* at step 4.*step 3"):
+    with pytest.raises(FloatingPointError, match=r"loss.* at step 4.*step 3"):
         train(tiny(demos, tmp_path))
-    assert torch.load(tmp_path / "checkpoint.pt", weights_only=False)["step"] == 3
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["step"] == 3
 
 
 def test_ddp_with_torchrun_on_two_processes(demos, tmp_path):
@@ -101,7 +102,7 @@ def test_ddp_with_torchrun_on_two_processes(demos, tmp_path):
 
 def test_the_final_evaluation_records_each_episode_and_the_checkpoint_reloads(demos, tmp_path):
     from bvcf.data.recording import find_recordings, load_recording
-    from bvcf.registry import load_policy
+    from bvcf.checkpoint import load_policy
 
     result = train(tiny(demos, tmp_path, epochs=1, eval_episodes=1))
     assert result["episodes"] == 1
@@ -118,7 +119,7 @@ def test_the_final_evaluation_records_each_episode_and_the_checkpoint_reloads(de
 
 @pytest.mark.parametrize("method", ["dvs", "static_attention", "diffusion_policy", "vla_fusion"])
 def test_baselines_train_and_checkpoint_through_the_same_loop(demos, tmp_path, method):
-    from bvcf.registry import load_policy
+    from bvcf.checkpoint import load_policy
 
     result = train(tiny(demos, tmp_path, method=method, epochs=1))
     policy, identity = load_policy(tmp_path / "checkpoint.pt")
@@ -130,13 +131,13 @@ def test_a_method_that_needs_keys_the_demonstrations_lack_is_refused(demos, tmp_
     from bvcf.baselines.dvs import DVSPolicy
 
     monkeypatch.setattr(DVSPolicy, "required_keys", ("rgb", "tactile_image"))
-    with pytest.raises(SystemExit, match="tactile_image"):
+    with pytest.raises(ValueError, match="tactile_image"):
         train(tiny(demos, tmp_path, method="dvs"))
 
 
 def test_rl_ppo_trains_in_the_simulator_checkpoints_resumes_and_acts_without_images(tmp_path):
     from bvcf.envs import ManiSkillTorchRLEnv
-    from bvcf.registry import load_policy
+    from bvcf.checkpoint import load_policy
 
     config = TrainConfig(method="rl_ppo", rl_frames=400, rl_frames_per_batch=200, run_dir=tmp_path, eval_episodes=0)
     first = train(dataclasses.replace(config, stop_after_steps=200))

@@ -130,11 +130,12 @@ def test_a_port_in_use_is_refused_naming_it(tmp_path):
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         port = taken.getsockname()[1]
-        with pytest.raises(SystemExit, match=f"port {port}"):
+        with pytest.raises(OSError, match=f"port {port}"):
             serve(WebConfig(runs=tmp_path, port=port))
 
 
 CHROMIUM = Path("/usr/bin/chromium")
+MARKUP_METHOD = '<iframe srcdoc="<script>parent.window.__xss = 1</script>"></iframe>'
 
 
 @pytest.mark.skipif(not CHROMIUM.exists(), reason="needs Debian's chromium (scripts/setup.sh installs it)")
@@ -147,6 +148,10 @@ def test_page_shows_the_scene_and_follows_the_timeline(tmp_path):
     for method in ("bvcf", "dvs"):
         synthetic_recording(method).save(folder / recording_name(method, "UR5eGrasp-v1", "moderate", 7))
     (folder / "corrupt.h5").write_bytes(b"garbage")
+    # stored XSS: markup in a recording's metadata must reach the page as text
+    hostile = synthetic_recording(MARKUP_METHOD, seed=8)
+    hostile.meta["task"] = '<img src=x onerror="window.__xss = 2">'
+    hostile.save(folder / "hostile.h5")
     port = _free_port()
     started = time.monotonic()
     server, app = serve(WebConfig(runs=tmp_path / "runs", port=port))
@@ -162,6 +167,13 @@ def test_page_shows_the_scene_and_follows_the_timeline(tmp_path):
                 page.get_by_text(text, exact=True).first.wait_for(timeout=30_000)
             page.get_by_text("Run live", exact=True).first.wait_for(state="attached")  # in the folded Live folder
             page.get_by_text("corrupt.h5").first.wait_for(timeout=30_000)  # the error is in the page
+            page.wait_for_selector(".js-plotly-plot .shapelayer path", timeout=30_000)
+            app.method.value = MARKUP_METHOD  # show the hostile recording, then come back
+            page.get_by_text("window.__xss = 1", exact=False).first.wait_for(timeout=30_000)
+            time.sleep(1.0)
+            assert page.evaluate("window.__xss") is None, "markup from a recording ran in the page"
+            assert page.eval_on_selector_all("iframe, img[onerror]", "els => els.length") == 0
+            app.method.value = "bvcf"
             page.wait_for_selector(".js-plotly-plot .shapelayer path", timeout=30_000)
 
             def images() -> list[str]:

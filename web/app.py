@@ -31,6 +31,7 @@ from bvcf.tasks.disturbances import PRESETS
 
 from .catalog import Catalog, Entry
 from .colors import attention_strip, depth_image, upscale, weight_colors
+from .markup import html_text, plain
 
 SLOT_OFFSET = np.array([0.0, 1.4, 0.0])  # m between the two episodes of a side-by-side view
 PLOT_POINTS = 1500  # at most this many points per plotted series
@@ -40,11 +41,16 @@ PLOT_REFRESH_S = 0.3  # the plots' cursor follows playback at most this often
 EVENT_STYLE = {"object_push": "rgba(214,39,40,0.9)", "arm_push": "rgba(255,127,14,0.25)",
                "occluded": "rgba(120,120,120,0.18)"}
 NO_COMPARISON = "(none)"
+LIVE_LEVELS = ("task default", *PRESETS)
 
 
 def _series(recording: Recording, name: str) -> Optional[np.ndarray]:
     values = recording.diagnostics.get(name)
     return None if values is None else np.asarray(values, dtype=np.float64).reshape(len(recording), -1)[:, 0]
+
+
+def _number(value) -> float:
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else float("nan")
 
 
 def cursor_shape(x: float) -> dict:
@@ -61,7 +67,7 @@ def timeline_figure(primary: Recording, compare: Optional[Recording], step: int)
             continue
         stride = max(1, len(recording) // PLOT_POINTS)
         t = recording.time[::stride]
-        label = recording.meta.get("method", "?") + tag
+        label = html_text(recording.meta.get("method", "?")) + tag
         for row, names in ((1, ("w_v", "w_c")), (2, ("sigma_v", "sigma_c"))):
             for name in names:
                 values = _series(recording, name)
@@ -223,7 +229,7 @@ class WebApp:
             self.plot = gui.add_plotly(go.Figure(), aspect=0.7)
         with gui.add_folder("Live", expand_by_default=False):
             self.checkpoint = gui.add_dropdown("Checkpoint", self._checkpoints() or ["(none found)"])
-            self.live_level = gui.add_dropdown("Disturbance", ["task default", *PRESETS])
+            self.live_level = gui.add_dropdown("Disturbance", LIVE_LEVELS)
             self.live_seed = gui.add_number("Seed", initial_value=200_000, step=1)
             self.live_run = gui.add_button("Run live")
             self.live_stop_button = gui.add_button("Stop")
@@ -238,7 +244,11 @@ class WebApp:
         self.live_stop_button.on_click(lambda _: self.live_stop.set())
 
     def _checkpoints(self) -> list[str]:
-        return sorted(str(p) for p in self.runs.rglob("checkpoint.pt")) if self.runs.is_dir() else []
+        """The checkpoints under ``--runs``; the live mode runs only one of these (a client can send any
+        value for the dropdown)."""
+        found = sorted(str(p) for p in self.runs.rglob("checkpoint.pt")) if self.runs.is_dir() else []
+        self.listed_checkpoints = set(found)
+        return found
 
     def _rescan(self) -> None:
         self.catalog.refresh()
@@ -278,16 +288,17 @@ class WebApp:
         return self.catalog.find(method, self.task.value, self.level.value, int(self.seed.value))
 
     def _show_errors(self, extra: str = "") -> None:
-        lines = ([f"**Could not open** {extra}"] if extra else []) + [
-            f"- unreadable: `{Path(p).name}` ({message.split(': ', 1)[-1]})" for p, message in self.catalog.errors.items()]
+        lines = ([f"**Could not open** {plain(extra)}"] if extra else []) + [
+            f"- unreadable: {plain(Path(p).name)} ({plain(message.split(': ', 1)[-1])})"
+            for p, message in self.catalog.errors.items()]
         self.error.content = "\n".join(lines)
 
     def _load_selection(self) -> None:
         with self.lock:
             entry = self._entry(self.method.value)
             if entry is None:
-                self.summary.content = (f"No recordings under `{self.runs}`. `python -m bvcf.train` writes them to "
-                                        f"`<run-dir>/recordings/`; the Live folder runs a checkpoint.")
+                self.summary.content = (f"No recordings under {plain(self.runs)}. `python -m bvcf.train` writes "
+                                        f"them to `<run-dir>/recordings/`; the Live folder runs a checkpoint.")
                 self._show_errors()
                 return
             try:
@@ -331,11 +342,11 @@ class WebApp:
         def line(r: Recording) -> str:
             m = r.meta
             outcome = "success" if m.get("success") else "failure"
-            return (f"**{m.get('method', '?')}** on {m.get('task', '?')} ({m.get('disturbance', '?')}, seed "
-                    f"{m.get('seed', '?')}): {outcome}, {len(r)} steps, completion "
-                    f"{m.get('completion_time', float('nan')):.2f} s, trajectory error "
-                    f"{m.get('trajectory_error', float('nan')):.1f} mm, peak force "
-                    f"{m.get('peak_contact_force', float('nan')):.1f} N")
+            return (f"**{plain(m.get('method', '?'))}** on {plain(m.get('task', '?'))} "
+                    f"({plain(m.get('disturbance', '?'))}, seed {plain(m.get('seed', '?'))}): {outcome}, "
+                    f"{len(r)} steps, completion {_number(m.get('completion_time')):.2f} s, trajectory error "
+                    f"{_number(m.get('trajectory_error')):.1f} mm, peak force "
+                    f"{_number(m.get('peak_contact_force')):.1f} N")
         text = line(primary)
         if compare is not None:
             text += "\n\nbeside it (+y): " + line(compare)
@@ -363,10 +374,10 @@ class WebApp:
                 self.attention_note.content = (f"{attention.shape[1]} heads, step {t}; rows attend to columns, "
                                                f"nodes: {', '.join(NODE_NAMES)}")
             else:
-                self.attention_note.content = f"{r.meta.get('method', 'this method')} has no graph attention"
+                self.attention_note.content = f"{plain(r.meta.get('method', 'this method'))} has no graph attention"
             values = {name: _series(r, name) for name in ("w_v", "w_c", "sigma_v", "sigma_c", "V")}
             shown = ", ".join(f"{k} {v[t]:.3f}" for k, v in values.items() if v is not None)
-            events = ", ".join(name for name, flags in r.events.items() if flags[t]) or "none"
+            events = ", ".join(plain(name) for name, flags in r.events.items() if flags[t]) or "none"
             self.readout.content = (f"t = {r.time[t]:.2f} s (step {t} of {len(r) - 1}); {shown}; "
                                     f"error {r.trajectory_error[t]:.1f} mm; events: {events}")
             if not self.playing:
@@ -422,10 +433,17 @@ class WebApp:
             self.live_status.content = "a live run is going; Stop it first"
             return
         checkpoint = self.checkpoint.value
-        if not Path(checkpoint).is_file():
-            self.live_status.content = f"no checkpoint to run (`python -m bvcf.train` writes one under `{self.runs}`)"
+        if checkpoint not in self.listed_checkpoints:
+            self.live_status.content = "refused: that is not one of the checkpoints listed here"
             return
-        level = None if self.live_level.value == "task default" else self.live_level.value
+        if not Path(checkpoint).is_file():
+            self.live_status.content = (f"no checkpoint to run (`python -m bvcf.train` writes one under "
+                                        f"{plain(self.runs)}); Rescan recordings")
+            return
+        if self.live_level.value not in LIVE_LEVELS:
+            self.live_status.content = "refused: unknown disturbance level"
+            return
+        level = None if self.live_level.value == LIVE_LEVELS[0] else self.live_level.value
         self.live_stop.clear()
         self.live_thread = threading.Thread(target=self._live, args=(Path(checkpoint), level, int(self.live_seed.value)),
                                             daemon=True, name="live")
@@ -434,11 +452,11 @@ class WebApp:
     def _live(self, checkpoint: Path, level: Optional[str], seed: int) -> None:
         from bvcf.data.recording import EpisodeRecorder
         from bvcf.envs import ManiSkillTorchRLEnv
+        from bvcf.checkpoint import load_policy
         from bvcf.evaluate import run_episode
-        from bvcf.registry import load_policy
 
         try:
-            self.live_status.content = f"loading `{checkpoint}` ..."
+            self.live_status.content = f"loading {plain(checkpoint)} ..."
             policy, identity = load_policy(checkpoint)
             task = identity["task"]
             env = ManiSkillTorchRLEnv(task, camera_size=int(identity.get("camera_size", 64)), seed=seed,
@@ -456,7 +474,8 @@ class WebApp:
                 with self.lock:
                     self.playing = False
                     self.show(recorder.finish(), None, step=t)
-                    self.live_status.content = f"live: {identity['method']} on {task}, seed {seed}, step {t + 1}"
+                    self.live_status.content = (f"live: {plain(identity['method'])} on {plain(task)}, seed {seed}, "
+                                                f"step {t + 1}")
 
             success, _, steps = run_episode(env, policy, seed, recorder=recorder, on_step=on_step,
                                             should_stop=self.live_stop.is_set)
@@ -468,9 +487,9 @@ class WebApp:
                 self.show(recording, None, step=len(recording) - 1)
                 self.catalog.refresh()
             self.live_status.content = (f"live run done: {'success' if success else 'failure'} after {steps} steps; "
-                                        f"saved to `{out}`")
+                                        f"saved to {plain(out)}")
         except Exception as error:  # shown in the page; the server keeps serving
-            self.live_status.content = f"live run failed: {type(error).__name__}: {error}"
+            self.live_status.content = f"live run failed: {plain(type(error).__name__)}: {plain(error)}"
 
     def close(self) -> None:
         self.closed = True

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -10,9 +9,8 @@ from typing import Optional
 
 import h5py
 
-from bvcf.data.recording import Recording, RecordingError, find_recordings, load_recording
+from bvcf.data.recording import Recording, RecordingError, find_recordings, load_recording, read_meta
 
-KEY_FIELDS = ("method", "task", "disturbance", "seed")
 
 
 @dataclass(frozen=True)
@@ -41,12 +39,16 @@ class Catalog:
         for path in find_recordings(self.root):
             try:
                 with h5py.File(path, "r") as f:
-                    meta = json.loads(f.attrs["meta"])
-                self.entries.append(Entry(path, str(meta.get("method", "?")), str(meta.get("task", "?")),
-                                          str(meta.get("disturbance", "?")), int(meta.get("seed", -1)),
-                                          meta.get("success")))
-            except (OSError, KeyError, ValueError) as error:
+                    meta = read_meta(f, path)
+            except RecordingError as error:
+                self.errors[path] = str(error)
+                continue
+            except (OSError, KeyError, ValueError, TypeError) as error:
                 self.errors[path] = f"{path}: not a readable episode recording ({error})"
+                continue
+            success = meta.get("success")
+            self.entries.append(Entry(path, meta["method"], meta["task"], meta["disturbance"], meta["seed"],
+                                      success if isinstance(success, bool) else None))
 
     def values(self, field: str, **fixed) -> list:
         """Sorted distinct values of ``field`` among the entries matching ``fixed``."""

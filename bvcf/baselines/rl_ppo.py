@@ -19,8 +19,6 @@ way); ``--resume`` goes on from the frames done, in a freshly reset env.
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -121,7 +119,9 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
 
     from bvcf.envs import ManiSkillTorchRLEnv
     from bvcf.evaluate import evaluate_policy
-    from bvcf.train import atomic_save, resume_checkpoint
+    from bvcf.checkpoint import atomic_save, resume_checkpoint
+    from bvcf.files import atomic_write_json
+    from bvcf.train import plain_config
 
     c = policy_config
     torch.manual_seed(config.seed)
@@ -138,8 +138,6 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
         optimizer.load_state_dict(checkpoint["optimizer"])
         torch.set_rng_state(checkpoint["rng"][0])
         frames = checkpoint["step"]
-    elif checkpoint_path.exists():
-        checkpoint_path.unlink()
     env = ManiSkillTorchRLEnv(config.task, obs_mode="state", seed=rl_training_seed(config.seed, frames))
     remaining = c.total_frames - frames
     if config.stop_after_steps is not None:
@@ -178,7 +176,7 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
             progress.set_postfix(reward=f"{reward:.3f}", episodes=episodes, successes=successes)
             atomic_save(dict(identity=identity, model=policy.state_dict(), optimizer=optimizer.state_dict(),
                              step=frames, rng=[torch.get_rng_state()],
-                             train_config=dataclasses.asdict(config) | dict(run_dir=str(run_dir))), checkpoint_path)
+                             train_config=plain_config(config)), checkpoint_path)
             if frames >= c.total_frames or (config.stop_after_steps is not None and frames >= config.stop_after_steps):
                 break
         collector.shutdown()
@@ -193,6 +191,6 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
         result.update(evaluation)
         print(f"rl_ppo on {config.task}: success {evaluation['successes']}/{evaluation['episodes']} "
               f"({evaluation['success_rate']:.0%}) after {frames} frames")
-    (run_dir / "result.json").write_text(json.dumps(result, indent=2))
+    atomic_write_json(run_dir / "result.json", result)
     writer.close()
     return dict(result, policy=policy)

@@ -24,10 +24,11 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import h5py
-import tyro
 from tqdm import tqdm
 
 import bvcf  # noqa: F401  registers the tasks
+from bvcf.cli import run_command
+from bvcf.files import atomic_write_json
 from bvcf.tasks import make_task
 from bvcf.tasks.experts import EXPERTS, run_expert_episode
 
@@ -50,10 +51,10 @@ class CollectConfig:
     """width and height of both cameras"""
     seed_start: int = 0
     keep_failures: bool = False
+    """keep failed episodes too"""
     action_noise: float = 0.0
     """std of noise on the expert's translation command (normalised units), so demonstrations
     include the expert recovering from off-path states"""
-    """keep failed episodes too"""
     overwrite: bool = False
     """replace an existing, different collection in the output folder"""
     max_attempts: Optional[int] = None
@@ -78,12 +79,6 @@ def trajectory_stem(config: CollectConfig) -> str:
     return f"trajectory.{config.obs_mode}.{CONTROL_MODE}.physx_cpu"
 
 
-def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    os.replace(tmp, path)
-
-
 def _valid_episodes(h5_path: Path) -> list[dict]:
     """The episodes of one file that are listed in its json and complete in its h5."""
     json_path = h5_path.with_suffix(".json")
@@ -102,7 +97,7 @@ def _repair(h5_path: Path, episodes: list[dict]) -> None:
     data = json.loads(json_path.read_text())
     if len(data["episodes"]) != len(episodes):
         data["episodes"] = episodes
-        _write_json(json_path, data)
+        atomic_write_json(json_path, data)
 
 
 class Collection:
@@ -126,14 +121,15 @@ class Collection:
             or (manifest is None and bool(self.files()))
         if incompatible and not self.config.overwrite:
             found = manifest["settings"] if manifest else [p.name for p in foreign or self.files()]
-            raise SystemExit(f"{self.folder} holds a different collection ({found}); "
-                             f"pick another --out or pass --overwrite to replace it")
+            raise FileExistsError(f"{self.folder} holds a different collection ({found}); "
+                                  f"pick another --out or pass --overwrite to replace it")
         if incompatible or (self.config.overwrite and self.folder.exists()):
             for path in list(self.folder.glob("trajectory.*")) + [self.manifest_path]:
                 path.unlink(missing_ok=True)
             manifest = None
         self.folder.mkdir(parents=True, exist_ok=True)
         done: dict[int, bool] = {int(k): v for k, v in (manifest or {}).get("attempts", {}).items()}
+        self.drop_merged_parts()
         on_disk = set()
         for path in self.files():
             episodes = _valid_episodes(path)
@@ -153,14 +149,34 @@ class Collection:
         return self.folder / f"{self.stem}.part{max(numbers, default=-1) + 1:03d}"
 
     def save_manifest(self, done: dict[int, bool]) -> None:
-        _write_json(self.manifest_path, dict(settings=_settings(self.config),
+        atomic_write_json(self.manifest_path, dict(settings=_settings(self.config),
                                              attempts={str(k): v for k, v in sorted(done.items())}))
 
+    def final(self) -> Path:
+        return self.folder / f"{self.stem}.h5"
+
+    def drop_merged_parts(self) -> None:
+        """Remove the part files whose episodes the merged file already holds (a merge that died after
+        renaming the merged file into place, before removing every part)."""
+        final = self.final()
+        if not final.is_file():
+            return
+        merged = {int(ep["reset_kwargs"]["seed"]) for ep in _valid_episodes(final)}
+        for path in self.files():
+            if path == final:
+                continue
+            seeds = {int(ep["reset_kwargs"]["seed"]) for ep in _valid_episodes(path)}
+            if seeds <= merged:
+                path.unlink()
+                path.with_suffix(".json").unlink(missing_ok=True)
+
     def merge(self) -> Path:
-        """Merge every file into ``<stem>.h5`` (atomically) and remove the parts."""
+        """Merge every file into ``<stem>.h5`` (atomically) and remove the parts, once the merged file is in
+        place. Idempotent: parts the merged file already holds are dropped, not merged again."""
         from mani_skill.trajectory.merge_trajectory import merge_trajectories
 
-        final = self.folder / f"{self.stem}.h5"
+        self.drop_merged_parts()
+        final = self.final()
         files = self.files()
         if files == [final]:
             return final
@@ -168,7 +184,7 @@ class Collection:
         merge_trajectories(str(tmp), [str(p) for p in files])
         data = json.loads(tmp.with_suffix(".json").read_text())
         data["episodes"].sort(key=lambda ep: ep["episode_id"])
-        _write_json(tmp.with_suffix(".json"), data)
+        atomic_write_json(tmp.with_suffix(".json"), data)
         os.replace(tmp, final)
         os.replace(tmp.with_suffix(".json"), final.with_suffix(".json"))
         for path in files:
@@ -178,13 +194,33 @@ class Collection:
         return final
 
 
+def check_config(config: CollectConfig) -> None:
+    """Every field in its valid range (ValueError naming it), before anything runs."""
+    from bvcf.tasks import TASK_IDS
+    from bvcf.tasks.disturbances import PRESETS
+
+    if config.task not in TASK_IDS:
+        raise ValueError(f"--task: unknown task id {config.task!r}; our tasks: {', '.join(TASK_IDS)}")
+    if config.task not in EXPERTS:
+        raise ValueError(f"--task {config.task} has no scripted expert; experts: {', '.join(EXPERTS)}")
+    if config.disturbance is not None and config.disturbance not in PRESETS:
+        raise ValueError(f"--disturbance: unknown level {config.disturbance!r}; valid: {', '.join(PRESETS)}")
+    if config.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {config.episodes}")
+    if config.max_attempts is not None and config.max_attempts < 1:
+        raise ValueError(f"--max-attempts must be >= 1, got {config.max_attempts}")
+    if not 0 <= config.action_noise <= 1:
+        raise ValueError(f"--action-noise must be in [0, 1], got {config.action_noise}")
+    if config.camera_size < 8:
+        raise ValueError(f"--camera-size must be >= 8, got {config.camera_size}")
+    if config.seed_start < 0:
+        raise ValueError(f"--seed-start must be >= 0, got {config.seed_start}")
+
+
 def collect(config: CollectConfig) -> CollectResult:
     from mani_skill.utils.wrappers.record import RecordEpisode
 
-    if config.task not in EXPERTS:
-        make_task(config.task)  # raises with the list of our ids
-    if config.episodes < 1:
-        raise SystemExit("--episodes must be at least 1")
+    check_config(config)
     collection = Collection(config)
     done = collection.prepare()
     kept = sum(done.values())
@@ -224,7 +260,7 @@ def collect(config: CollectConfig) -> CollectResult:
         progress.close()
         env.close()
     if kept < config.episodes:
-        raise SystemExit(f"only {kept} of {config.episodes} episodes succeeded in {len(done)} tries; "
+        raise ValueError(f"only {kept} of {config.episodes} episodes succeeded in {len(done)} tries; "
                          f"run again to go on or raise --max-attempts")
     return CollectResult(collection.merge(), kept, len(done))
 
@@ -235,4 +271,4 @@ def main(config: CollectConfig) -> None:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(CollectConfig))
+    run_command(main, CollectConfig)

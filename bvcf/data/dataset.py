@@ -21,10 +21,11 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 
 from bvcf.envs import flatten_observation
+from bvcf.files import hdf5_external_reference
 
 
-class DemonstrationError(RuntimeError):
-    pass
+class DemonstrationError(ValueError):
+    """Demonstrations that are missing, unsafe or unreadable; the message names the file."""
 
 
 def collect_command(task: str, obs_mode: str = "rgbd") -> str:
@@ -54,6 +55,9 @@ def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
         meta = json.loads(json_path.read_text())
         target_actor = visual_target_actor(meta["env_info"]["env_id"])
         with h5py.File(path, "r") as h5:
+            unsafe = hdf5_external_reference(h5)
+            if unsafe is not None:
+                raise DemonstrationError(f"{path}: refused, {unsafe} (a demonstration file must hold its own data)")
             episodes = []
             for index, episode in enumerate(meta["episodes"]):
                 group = h5[f"traj_{episode['episode_id']}"]

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
+from bvcf.files import hdf5_external_reference
 from bvcf.tasks.base import distance_to_polyline
 from bvcf.tasks.disturbances import EVENTS
 
@@ -46,7 +47,7 @@ SKIPPED_ACTORS = ("floor",)  # the web app draws its own ground grid
 CAMERAS = {"wrist_camera": ("rgb", "depth"), "scene_camera": ("scene_rgb", "scene_depth")}
 
 
-class RecordingError(Exception):
+class RecordingError(ValueError):
     """A recording that is missing, corrupt or of another schema; the message names the file."""
 
 
@@ -136,32 +137,119 @@ class Recording:
         return path
 
 
+KEY_FIELDS = {"method": str, "task": str, "disturbance": str, "seed": int}
+"""the meta fields that index a recording, and their types"""
+MISSING_KEY_FIELDS = {"method": "?", "task": "?", "disturbance": "?", "seed": -1}
+"""what an absent key field reads as (one present with another type makes the file unreadable)"""
+
+
+def read_meta(f: h5py.File, path: Path) -> dict:
+    """The ``meta`` attribute of an open recording, checked: a JSON object whose key fields have their
+    types; :class:`RecordingError` naming the file otherwise."""
+    unsafe = hdf5_external_reference(f)
+    if unsafe is not None:
+        raise RecordingError(f"{path}: refused, {unsafe} (a recording must hold its own data)")
+    schema = f.attrs.get("schema", -1)
+    if not isinstance(schema, (int, np.integer)) or int(schema) != SCHEMA_VERSION:
+        raise RecordingError(f"{path}: recording schema {schema}, this version reads {SCHEMA_VERSION}")
+    if "meta" not in f.attrs:
+        raise RecordingError(f"{path}: no meta attribute")
+    try:
+        meta = json.loads(f.attrs["meta"])
+    except (TypeError, ValueError) as error:
+        raise RecordingError(f"{path}: meta is not JSON ({error})") from None
+    if not isinstance(meta, dict):
+        raise RecordingError(f"{path}: meta is a JSON {type(meta).__name__}, not an object")
+    for name, kind in KEY_FIELDS.items():
+        value = meta.setdefault(name, MISSING_KEY_FIELDS[name])
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise RecordingError(f"{path}: meta.{name} is {value!r}, not a {kind.__name__}")
+    return meta
+
+
+def _check_shapes(recording: Recording, path: Path) -> None:
+    steps = len(recording)
+    if recording.qpos.ndim != 2 or steps < 1:
+        raise RecordingError(f"{path}: qpos has shape {recording.qpos.shape}; a recording has steps x joints, "
+                             f"at least one step")
+    expected = dict(tcp=(steps, 7), ft_wrench=(steps, 6), trajectory_error=(steps,), success=(steps,))
+    for name, shape in expected.items():
+        if getattr(recording, name).shape != shape:
+            raise RecordingError(f"{path}: {name} has shape {getattr(recording, name).shape}, expected {shape}")
+    if recording.action.ndim != 2 or len(recording.action) != steps:
+        raise RecordingError(f"{path}: action has shape {recording.action.shape}, expected ({steps}, A)")
+    if recording.reference_path.ndim != 2 or recording.reference_path.shape[1:] != (3,):
+        raise RecordingError(f"{path}: reference_path has shape {recording.reference_path.shape}, expected (P, 3)")
+    if recording.robot_base.shape != (7,):
+        raise RecordingError(f"{path}: robot_base has shape {recording.robot_base.shape}, expected (7,)")
+    for name, flags in recording.events.items():
+        if flags.shape != (steps,):
+            raise RecordingError(f"{path}: events/{name} has shape {flags.shape}, expected ({steps},)")
+    for name, values in recording.diagnostics.items():
+        if values.ndim < 1 or len(values) != steps:
+            raise RecordingError(f"{path}: diagnostics/{name} has shape {values.shape}, expected ({steps}, ...)")
+    for obj in recording.objects:
+        if obj.vertices.ndim != 2 or obj.vertices.shape[1:] != (3,) or obj.faces.ndim != 2 \
+                or obj.faces.shape[1:] != (3,) or obj.color.shape != (4,) or obj.poses.shape != (steps, 7):
+            raise RecordingError(f"{path}: objects/{obj.name} has arrays of the wrong shape")
+        if len(obj.faces) and (obj.faces.min() < 0 or obj.faces.max() >= len(obj.vertices)):
+            raise RecordingError(f"{path}: objects/{obj.name} has faces indexing missing vertices")
+    for camera, images in recording.images.items():
+        n = len(images.steps)
+        if images.steps.ndim != 1 or images.rgb.ndim != 4 or images.rgb.shape[0] != n or images.rgb.shape[3] != 3 \
+                or images.depth.shape != images.rgb.shape[:3] or images.rgb.dtype != np.uint8:
+            raise RecordingError(f"{path}: images/{camera} has rgb {images.rgb.shape} {images.rgb.dtype}, depth "
+                                 f"{images.depth.shape} and {n} steps; expected (N, H, W, 3) uint8 and (N, H, W)")
+
+
+def _datasets(group, path: Path, name: str) -> dict[str, np.ndarray]:
+    if not isinstance(group, h5py.Group):
+        raise RecordingError(f"{path}: {name} is not a group")
+    values = {}
+    for key, item in group.items():
+        if not isinstance(item, h5py.Dataset):
+            raise RecordingError(f"{path}: {name}/{key} is not a dataset")
+        values[key] = item[()]
+    return values
+
+
+def _groups(group, path: Path, name: str) -> dict[str, dict[str, np.ndarray]]:
+    if not isinstance(group, h5py.Group):
+        raise RecordingError(f"{path}: {name} is not a group")
+    return {key: _datasets(item, path, f"{name}/{key}") for key, item in group.items()}
+
+
 def load_recording(path: Path) -> Recording:
+    """The recording in ``path``, every array's shape checked; :class:`RecordingError` naming the file
+    when it is missing, unreadable, of another schema, malformed or not self-contained."""
     path = Path(path)
     if not path.is_file():
         raise RecordingError(f"{path}: no such recording")
     try:
         with h5py.File(path, "r") as f:
-            schema = int(f.attrs.get("schema", -1))
-            if schema != SCHEMA_VERSION:
-                raise RecordingError(f"{path}: recording schema {schema}, this version reads {SCHEMA_VERSION}")
-            read = lambda name: f[name][()]  # noqa: E731
+            meta = read_meta(f, path)
+
+            def read(name):
+                if not isinstance(f.get(name), h5py.Dataset):
+                    raise RecordingError(f"{path}: no {name} dataset")
+                return np.asarray(f[name][()])
+
+            objects = _groups(f["objects"], path, "objects")
+            images = _groups(f["images"], path, "images")
             recording = Recording(
-                meta=json.loads(f.attrs["meta"]), qpos=read("qpos"), tcp=read("tcp"), ft_wrench=read("ft_wrench"),
+                meta=meta, qpos=read("qpos"), tcp=read("tcp"), ft_wrench=read("ft_wrench"),
                 action=read("action"), trajectory_error=read("trajectory_error"), success=read("success"),
                 reference_path=read("reference_path"), robot_base=read("robot_base"),
-                events={k: v[()] for k, v in f["events"].items()},
-                diagnostics={k: v[()] for k, v in f["diagnostics"].items()},
-                objects=[SceneObject(name, g["vertices"][()], g["faces"][()], g["color"][()], g["poses"][()])
-                         for name, g in f["objects"].items()],
-                images={camera: CameraImages(g["steps"][()], g["rgb"][()], g["depth"][()])
-                        for camera, g in f["images"].items()})
+                events=_datasets(f["events"], path, "events"),
+                diagnostics=_datasets(f["diagnostics"], path, "diagnostics"),
+                objects=[SceneObject(name, g["vertices"], g["faces"], g["color"], g["poses"])
+                         for name, g in objects.items()],
+                images={camera: CameraImages(g["steps"], g["rgb"], g["depth"]) for camera, g in images.items()})
     except RecordingError:
         raise
-    except (OSError, KeyError, ValueError, json.JSONDecodeError) as error:
-        raise RecordingError(f"{path}: not a readable episode recording ({error})") from error
-    if len(recording.tcp) != len(recording) or len(recording.action) != len(recording):
-        raise RecordingError(f"{path}: per-step arrays disagree in length")
+    except (OSError, KeyError, ValueError, TypeError, AttributeError) as error:
+        raise RecordingError(f"{path}: not a readable episode recording ({type(error).__name__}: {error})") from None
+    _check_shapes(recording, path)
     return recording
 
 

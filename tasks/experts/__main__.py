@@ -12,7 +12,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import tyro
 from scipy.stats import binomtest
 from tqdm import tqdm
 
@@ -69,4 +68,6 @@ def main(config: ExpertCheckConfig) -> dict:
 
 
 if __name__ == "__main__":
-    main(tyro.cli(ExpertCheckConfig))
+    from bvcf.cli import run_command
+
+    run_command(main, ExpertCheckConfig)

@@ -1,0 +1,130 @@
+"""Checkpoints: atomic save, safe load, identity, discovery under a runs folder, resume check, load_policy.
+
+A checkpoint is a ``torch.save`` of a dict holding only tensors, numbers,
+strings, lists and dicts (``identity``, ``model``, ``optimizer``, ``step``,
+the random states, ``train_config``), so it loads with
+``torch.load(weights_only=True)``: a checkpoint is a file people exchange,
+and a pickle that names any other object is refused before anything in it
+runs. The ``identity`` (method, task, camera size, the policy's config) says
+what was trained; evaluation finds checkpoints by it and resuming checks it.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from bvcf.files import remove_stale_temporaries, temporary_path
+
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, unsafe, truncated or not ours; the message names the file."""
+
+
+def atomic_save(obj: dict, path: Path) -> None:
+    path = Path(path)
+    tmp = temporary_path(path)
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def clean_run_folder(run_dir: Path) -> list[Path]:
+    """Remove the temporary checkpoint files that a killed run left behind."""
+    return remove_stale_temporaries(run_dir, "checkpoint*.tmp")
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {text[0]}" if text else type(error).__name__
+
+
+def load_checkpoint(path: Path, map_location: str = "cpu", mmap: bool = False) -> dict:
+    """The checkpoint's dict, loaded with ``weights_only=True``; :class:`CheckpointError` otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint")
+    try:
+        checkpoint = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
+    except Exception as error:  # noqa: BLE001  unsafe pickles, truncated zips, text files alike
+        if "Weights only load failed" in str(error):
+            raise CheckpointError(f"{path}: refused, it holds objects other than tensors and plain data "
+                                  f"(a checkpoint from elsewhere can run code when unpickled)") from None
+        raise CheckpointError(f"{path}: not a readable checkpoint ({_first_line(error)})") from None
+    if not isinstance(checkpoint, dict) or not isinstance(checkpoint.get("identity"), dict) \
+            or "method" not in checkpoint["identity"] or "task" not in checkpoint["identity"]:
+        raise CheckpointError(f"{path}: not a bvcf.train checkpoint (no identity)")
+    return checkpoint
+
+
+def checkpoint_identity(path: Path) -> dict:
+    """The identity alone (memory-mapped: the weights and optimizer state are not read)."""
+    return load_checkpoint(path, mmap=True)["identity"]
+
+
+def discover_checkpoints(root: Path, explicit: tuple[str, ...] = ()) -> tuple[dict[tuple[str, str], Path],
+                                                                              dict[Path, str]]:
+    """((method label, task) -> checkpoint, unreadable file -> why).
+
+    The newest checkpoint under ``root`` for each label and task, then the explicit ``label=path`` ones,
+    which must load and be of the label they are given for."""
+    from bvcf.registry import method_label, parse_label
+
+    pairs = []
+    for item in explicit:
+        label, sep, path = item.partition("=")
+        if not sep or not label or not path:
+            raise ValueError(f"--checkpoint takes label=path, got {item!r}")
+        parse_label(label)
+        pairs.append((label, Path(path)))
+    found: dict[tuple[str, str], Path] = {}
+    unreadable: dict[Path, str] = {}
+    root = Path(root)
+    paths = sorted(root.rglob(CHECKPOINT_NAME), key=lambda p: p.stat().st_mtime) if root.is_dir() else []
+    for path in paths:
+        try:
+            identity = checkpoint_identity(path)
+            found[(method_label(identity["method"], identity.get("policy", {})), identity["task"])] = path
+        except (CheckpointError, ValueError, TypeError) as error:
+            unreadable[path] = str(error)
+    for label, path in pairs:
+        identity = checkpoint_identity(path)
+        actual = method_label(identity["method"], identity.get("policy", {}))
+        if actual != label:
+            raise CheckpointError(f"{path}: a checkpoint of {actual}, given as {label}")
+        found[(label, identity["task"])] = path
+    return found, unreadable
+
+
+def describe_difference(saved: dict, current: dict) -> str:
+    keys = sorted(set(saved) | set(current))
+    return ", ".join(f"{k}: checkpoint {saved.get(k)!r} vs now {current.get(k)!r}"
+                     for k in keys if saved.get(k) != current.get(k))
+
+
+def resume_checkpoint(path: Path, identity: dict) -> dict:
+    """The checkpoint to go on from; one of another method or config is refused, saying what differs."""
+    checkpoint = load_checkpoint(path)
+    if checkpoint["identity"] != identity:
+        raise CheckpointError(f"{path} is from a different run ({describe_difference(checkpoint['identity'], identity)}); "
+                              f"use another --run-dir or drop --resume")
+    return checkpoint
+
+
+def load_policy(path: Path, device: str = "cpu") -> tuple[Any, dict]:
+    """(policy in eval mode, the checkpoint's identity: method, task, camera_size, policy config)."""
+    from bvcf.registry import build_policy, method_config
+
+    checkpoint = load_checkpoint(path, map_location=device)
+    identity = checkpoint["identity"]
+    try:
+        policy = build_policy(identity["method"], method_config(identity["method"], **identity.get("policy", {})))
+        policy.load_state_dict(checkpoint["model"])
+    except (KeyError, TypeError, RuntimeError, ValueError) as error:
+        raise CheckpointError(f"{path}: does not fit {identity['method']} ({_first_line(error)})") from None
+    return policy.to(device).eval(), identity
+
