@@ -3,7 +3,8 @@
 Under ``pd_ee_delta_pose``: line the peg's tip up above the hole and turn it
 to the hole's yaw, then descend slowly while correcting the tip's horizontal
 error. The peg is held rigidly, so a TCP displacement moves the tip alike and
-each step commands the tip's remaining error, clipped. Batched.
+each step commands the tip's remaining error, clipped. Under an action delay
+it acts on the tip pose its command will meet (:mod:`.in_flight`). Batched.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import math
 import torch
 
 from ..peg_insertion import APPROACH_CLEARANCE, HOLE_DEPTH, INSERT_DEPTH
+from .in_flight import InFlight
 from .pick_place import FEEDBACK_GAIN, object_yaw
 
 ALIGN_TOLERANCE = 0.0008  # m of tip-to-axis error before descending
@@ -36,6 +38,7 @@ class PegInsertionExpert:
             raise ValueError(f"PegInsertionExpert drives pd_ee_delta_pose, the env uses {self.env.agent.control_mode!r}")
         arm = self.env.agent.controller.controllers["arm"].config
         self.pos_scale, self.rot_scale = float(arm.pos_upper), float(arm.rot_upper)
+        self.in_flight = InFlight(self.env, self.pos_scale, self.rot_scale)
         self.phase = torch.zeros(self.env.num_envs, dtype=torch.long, device=self.env.device)
         self.target_yaw = torch.full((self.env.num_envs,), float("nan"), device=self.env.device)
 
@@ -46,14 +49,15 @@ class PegInsertionExpert:
 
     def act(self) -> torch.Tensor:
         env = self.env
-        tip, hole = env.peg_tip(), env.fixture.pose
+        shift, turn = self.in_flight.motion()
+        tip, hole = env.peg_tip() + shift, env.fixture.pose  # the peg moves with the TCP
         target = hole.p.clone()
         target[:, 2] = torch.where(self.phase == 0, HOLE_DEPTH + APPROACH_CLEARANCE,
                                    torch.full_like(target[:, 2], HOLE_DEPTH - INSERT_DEPTH - EXTRA_DEPTH))
         error = target - tip
         # The peg fits the hole at four yaws. Pick the nearest once per episode:
         # re-picking each step chatters between two when the peg starts halfway.
-        peg_yaw = object_yaw(env.peg.pose.q)
+        peg_yaw = object_yaw(env.peg.pose.q) + turn
         unset = torch.isnan(self.target_yaw)
         self.target_yaw[unset] = (peg_yaw + _wrap_quarter_turn(object_yaw(hole.q) - peg_yaw))[unset]
         yaw_error = torch.remainder(self.target_yaw - peg_yaw + math.pi, 2 * math.pi) - math.pi

@@ -5,7 +5,11 @@ across the object's narrow side while moving above it, descend, close, lift;
 then either hold (grasp), or carry above the goal, lower, open and rise
 (pick-and-place, repeated for each sub-goal). Each step commands a fraction
 of the remaining error, clipped to the controller's range, so it is
-closed-loop and recovers from pushes. All state is batched over environments.
+closed-loop and recovers from pushes. Under an action delay it acts on the
+TCP pose its command will meet (:mod:`.in_flight`), and waits the delay
+out before counting the gripper's closing and opening time. When the
+object is lost after the grasp (knocked out of the jaws, dropped), it opens
+and grasps again. All state is batched over environments.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ import torch
 from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 
 from ..grasp import APPROACH_HEIGHT, GRASP_MIN_HEIGHT
+from .in_flight import InFlight
 
 LIFT = 0.12  # m above the grasp point
 CLOSE_STEPS = 6
@@ -27,6 +32,7 @@ MAX_STEP = 0.025  # m per control step
 # loop stays stable when actions reach the robot a control step or two late.
 FEEDBACK_GAIN = 0.5
 REACHED = 0.006  # m
+LOST_STEPS = 3  # control steps without both pads on the object, after the grasp, before grasping again
 
 
 def _wrap_half_turn(angle: torch.Tensor) -> torch.Tensor:
@@ -46,6 +52,8 @@ def object_yaw(obj_quat: torch.Tensor) -> torch.Tensor:
 
 
 ABOVE, DESCEND, CLOSE, LIFT_UP, HOLD, CARRY, LOWER, OPEN, RETREAT = range(9)
+HOLDING_PHASES = (LIFT_UP, HOLD, CARRY, LOWER)
+"""the phases in which the object must be in the jaws"""
 
 
 class PickPlaceExpert:
@@ -61,7 +69,9 @@ class PickPlaceExpert:
         arm = self.env.agent.controller.controllers["arm"].config
         self.pos_scale, self.rot_scale = float(arm.pos_upper), float(arm.rot_upper)
         self.place = place
+        self.in_flight = InFlight(self.env, self.pos_scale, self.rot_scale)
         n, device = self.env.num_envs, self.env.device
+        self.lost = torch.zeros(n, dtype=torch.long, device=device)
         self.phase = torch.zeros(n, dtype=torch.long, device=device)
         self.timer = torch.zeros(n, dtype=torch.long, device=device)
         self.hold_target = torch.zeros(n, 3, device=device)
@@ -74,10 +84,14 @@ class PickPlaceExpert:
         idx = slice(None) if env_idx is None else env_idx
         self.phase[idx] = ABOVE
         self.timer[idx] = 0
+        self.lost[idx] = 0
 
     def act(self) -> torch.Tensor:
         env = self.env
         tcp, obj = env.agent.tcp_pose, env.obj.pose
+        shift, turn = self.in_flight.motion()
+        tcp_p = tcp.p + shift  # where the TCP will be when this command executes
+        self._regrasp_lost_objects()
         phase = self.phase
         grasp_point = obj.p.clone()
         grasp_point[:, 2] = torch.clamp(obj.p[:, 2], min=GRASP_MIN_HEIGHT)
@@ -86,7 +100,7 @@ class PickPlaceExpert:
         holding = (phase == LIFT_UP) | (phase == HOLD) | (phase == RETREAT)
         target[holding] = self.hold_target[holding]
         still = (phase == CLOSE) | (phase == OPEN)
-        target[still] = tcp.p[still]
+        target[still] = tcp_p[still]
         if self.place:
             goal = env.goal_position
             carry = phase == CARRY
@@ -95,23 +109,24 @@ class PickPlaceExpert:
             lower = phase == LOWER
             target[lower] = goal[lower]
             target[lower, 2] = self.grasp_height[lower] + PLACE_ABOVE_GRASP
-        error = target - tcp.p
-        yaw_error = _wrap_half_turn(object_yaw(obj.q) - gripper_yaw(tcp.q))
+        error = target - tcp_p
+        yaw_error = _wrap_half_turn(object_yaw(obj.q) - gripper_yaw(tcp.q) - turn)
         yaw_error = torch.where(phase <= DESCEND, yaw_error, torch.zeros_like(yaw_error))
 
         reached = torch.linalg.norm(error, dim=1) < REACHED
         aligned = yaw_error.abs() < 0.03
         self.timer += 1
+        delay = self.in_flight.steps  # the gripper command reaches the gripper this many steps late
         advance = ((phase == ABOVE) & reached & aligned) | ((phase == DESCEND) & reached) \
-            | ((phase == CLOSE) & (self.timer >= CLOSE_STEPS)) | ((phase == LIFT_UP) & reached) \
+            | ((phase == CLOSE) & (self.timer >= CLOSE_STEPS + delay)) | ((phase == LIFT_UP) & reached) \
             | ((phase == CARRY) & reached) | ((phase == LOWER) & reached) \
-            | ((phase == OPEN) & (self.timer >= OPEN_STEPS)) | ((phase == RETREAT) & reached)
+            | ((phase == OPEN) & (self.timer >= OPEN_STEPS + delay)) | ((phase == RETREAT) & reached)
         new_phase = torch.where(advance, self.next_phase[phase], phase)
         self.timer = torch.where(advance, torch.zeros_like(self.timer), self.timer)
         lifting = advance & (new_phase == LIFT_UP)
-        self.grasp_height = torch.where(lifting, tcp.p[:, 2], self.grasp_height)
+        self.grasp_height = torch.where(lifting, tcp_p[:, 2], self.grasp_height)
         rising = advance & ((new_phase == LIFT_UP) | (new_phase == RETREAT))
-        self.hold_target[rising] = tcp.p[rising] + torch.tensor([0.0, 0.0, LIFT], device=env.device)
+        self.hold_target[rising] = tcp_p[rising] + torch.tensor([0.0, 0.0, LIFT], device=env.device)
         self.phase = new_phase
 
         step = (FEEDBACK_GAIN * error).clamp(-MAX_STEP, MAX_STEP)
@@ -122,6 +137,19 @@ class PickPlaceExpert:
         closed = (phase >= CLOSE) & (phase <= LOWER)
         action[:, 6] = torch.where(closed, -1.0, 1.0)
         return action.clamp(-1, 1)
+
+    def _regrasp_lost_objects(self) -> None:
+        """Back to ABOVE (the gripper opens) where the object has been out of the jaws for LOST_STEPS
+        steps in a phase that needs it there."""
+        needs_object = torch.isin(self.phase, torch.tensor(HOLDING_PHASES, device=self.phase.device))
+        # the closing command arrives ``delay`` steps late: give the pads that long to reach the object
+        settled = needs_object & ((self.phase != LIFT_UP) | (self.timer > self.in_flight.steps))
+        missing = settled & ~self.env.agent.is_grasping(self.env.obj)
+        self.lost = torch.where(missing, self.lost + 1, torch.zeros_like(self.lost))
+        dropped = self.lost >= LOST_STEPS
+        self.phase = torch.where(dropped, torch.full_like(self.phase, ABOVE), self.phase)
+        self.timer = torch.where(dropped, torch.zeros_like(self.timer), self.timer)
+        self.lost = torch.where(dropped, torch.zeros_like(self.lost), self.lost)
 
 
 class GraspExpert(PickPlaceExpert):

@@ -1,0 +1,97 @@
+"""The privileged experts under action delay: a servo that does not overshoot, success at `strong`, re-grasps."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import pytest
+import torch
+
+import bvcf  # noqa: F401
+from bvcf.tasks import TASK_IDS
+from bvcf.tasks.experts import EXPERTS, run_expert_episode
+from bvcf.tasks.experts.pick_place import ABOVE, DESCEND, HOLD, LIFT_UP
+
+
+def _approach(delay: int, predict: bool, seed: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
+    """TCP positions of the grasp expert's first phase (servo to a fixed point above a resting object),
+    and that point."""
+    env = gym.make("UR5eGrasp-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose", disturbance="none",
+                   action_delay_steps=delay)
+    expert = EXPERTS["UR5eGrasp-v1"](env)
+    if not predict:  # the servo as it was: on the measured pose, as if nothing were in flight
+        expert.in_flight.motion = lambda: (torch.zeros(1, 3), torch.zeros(1))
+    env.reset(seed=seed)
+    expert.reset()
+    u = env.unwrapped
+    target = u.obj.pose.p[0].clone()
+    target[2] += 0.1  # APPROACH_HEIGHT
+    positions = [u.agent.tcp_pose.p[0].clone()]
+    for _ in range(40):
+        env.step(expert.act())
+        positions.append(u.agent.tcp_pose.p[0].clone())
+        if int(expert.phase[0]) != ABOVE:
+            break
+    for _ in range(2 * delay + 4):  # let what is in flight arrive
+        env.step(torch.tensor([[0, 0, 0, 0, 0, 0, 1.0]]))
+        positions.append(u.agent.tcp_pose.p[0].clone())
+    env.close()
+    return torch.stack(positions), target
+
+
+def overshoot(positions: torch.Tensor, target: torch.Tensor) -> float:
+    """How far (m) past the target, along each axis with a start error over 1 cm, the TCP went."""
+    error = target - positions
+    start = error[0]
+    moving = start.abs() > 0.01
+    beyond = -(error[:, moving] * start[moving].sign())
+    return float(beyond.max().clamp(min=0))
+
+
+@pytest.mark.parametrize("delay", [1, 2])
+def test_the_translation_servo_converges_without_overshoot_under_delay(delay):
+    positions, target = _approach(delay, predict=True)
+    assert float(torch.linalg.norm(positions[-1, :2] - target[:2])) < 0.006
+    assert overshoot(positions, target) < 0.001
+
+
+def test_without_the_prediction_the_delayed_servo_overshoots():
+    positions, target = _approach(2, predict=False)
+    assert overshoot(positions, target) > 0.001  # what the prediction removes
+
+
+@pytest.mark.parametrize("task", TASK_IDS)
+def test_the_expert_succeeds_at_strong(task):
+    env = gym.make(task, obs_mode="state_dict", control_mode="pd_ee_delta_pose", disturbance="strong")
+    expert = EXPERTS[task](env)
+    outcomes = [bool(run_expert_episode(env, expert, seed)["success"][0]) for seed in (0, 1, 2)]
+    env.close()
+    assert all(outcomes), outcomes
+
+
+def test_the_grasp_expert_grasps_again_when_the_object_leaves_its_jaws():
+    env = gym.make("UR5eGrasp-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose", disturbance="none")
+    expert = EXPERTS["UR5eGrasp-v1"](env)
+    env.reset(seed=3)
+    expert.reset()
+    u = env.unwrapped
+    for _ in range(120):
+        env.step(expert.act())
+        if int(expert.phase[0]) == HOLD:
+            break
+    assert int(expert.phase[0]) == HOLD
+    # knock the object out of the jaws: put it back on the table, away from the gripper
+    pose = u.obj.pose.raw_pose.clone()
+    pose[0, :2] += torch.tensor([0.05, 0.0])
+    pose[0, 2] = float(u.object_half_heights[0]) + 0.002
+    u.obj.set_pose(pose)
+    u.obj.set_linear_velocity(torch.zeros(1, 3))
+    phases = []
+    success = False
+    for _ in range(160):
+        *_, info = env.step(expert.act())
+        phases.append(int(expert.phase[0]))
+        success = bool(info["success"][0])
+        if success:
+            break
+    env.close()
+    assert ABOVE in phases and DESCEND in phases and LIFT_UP in phases and success
