@@ -20,6 +20,9 @@ import bvcf  # noqa: F401  registers the tasks
 from bvcf.tasks import make_task
 
 WRIST, SCENE = "wrist_camera", "scene_camera"
+PROPRIO_SIZES = dict(qpos=8, qvel=8, tcp_pose=7, ft_wrench=6)
+"""the proprioceptive and F/T observation keys and their sizes (UR5e: 6 arm + 2 finger joints; TCP position +
+wxyz; flange force + torque)"""
 
 
 def flatten_observation(obs: dict) -> dict[str, torch.Tensor]:

@@ -43,6 +43,30 @@ from bvcf.tasks import TASK_IDS
 TABLE1_METHODS = ("bvcf", "ibvs", "dvs", "rl_ppo", "static_attention", "diffusion_policy", "vla_fusion")
 TABLE2_METHODS = ("bvcf", "bvcf-no_uaaf", "bvcf-no_gat_tf", "bvcf-no_e2e", "static_attention")
 EVAL_SEED_START = 100_000
+EXPERT_LABEL = "expert"
+"""the privileged scripted expert, evaluated as a reference row: it reads the true state, so it is what is
+achievable on the task and level, not a competitor (no p-value against it)"""
+
+
+class PrivilegedExpertPolicy:
+    """The task's scripted expert (:mod:`bvcf.tasks.experts`) behind the policy interface: it ignores the
+    observation and acts on the true state of ``env`` (a :class:`bvcf.envs.ManiSkillTorchRLEnv`)."""
+
+    def __init__(self, env):
+        from bvcf.tasks.experts import EXPERTS
+
+        self.expert = EXPERTS[env.task](env.maniskill_env)
+
+    def reset(self, env_ids=None) -> None:
+        self.expert.reset(env_ids)
+
+    def act(self, obs):
+        from tensordict import TensorDict
+
+        return TensorDict(action=self.expert.act().to(obs.device), batch_size=obs.batch_size)
+
+    def eval(self):
+        return self
 
 
 def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[EpisodeRecorder] = None,
@@ -113,9 +137,10 @@ def evaluate_policy(policy, task: str, episodes: int, seed_start: int, camera_si
 
 @dataclass
 class EvaluateConfig:
-    methods: tuple[str, ...] = TABLE1_METHODS
-    """method labels: registry names, and bvcf-no_uaaf / bvcf-no_gat_tf / bvcf-no_e2e for the ablations
-    (Table 2: --methods bvcf bvcf-no_uaaf bvcf-no_gat_tf bvcf-no_e2e static_attention)"""
+    methods: tuple[str, ...] = (*TABLE1_METHODS, EXPERT_LABEL)
+    """method labels: registry names, bvcf-no_uaaf / bvcf-no_gat_tf / bvcf-no_e2e for the ablations
+    (Table 2: --methods bvcf bvcf-no_uaaf bvcf-no_gat_tf bvcf-no_e2e static_attention), and expert (the
+    privileged scripted expert, a reference row)"""
     tasks: tuple[str, ...] = TASK_IDS
     levels: tuple[str, ...] = ("default",)
     """disturbance levels: default (each task's own), none, moderate, strong; none and strong give robustness"""
@@ -147,7 +172,8 @@ def resolved(config: EvaluateConfig) -> EvaluateConfig:
     from bvcf.tasks.disturbances import PRESETS
 
     for label in config.methods:
-        parse_label(label)
+        if label != EXPERT_LABEL:
+            parse_label(label)
     for task in config.tasks:
         if task not in TASK_IDS:
             raise ValueError(f"--tasks: unknown task {task!r}; our tasks: {', '.join(TASK_IDS)}")
@@ -160,7 +186,7 @@ def resolved(config: EvaluateConfig) -> EvaluateConfig:
     if config.seed_start < 0:
         raise ValueError(f"--seed-start must be >= 0, got {config.seed_start}")
     if not Path(config.runs).is_dir() and not config.checkpoint:
-        trained = [label for label in config.methods if is_trainable(parse_label(label)[0])]
+        trained = [label for label in config.methods if label != EXPERT_LABEL and is_trainable(parse_label(label)[0])]
         if trained:
             raise ValueError(f"--runs {config.runs}: no such folder (it is searched for the checkpoints of "
                              f"{', '.join(trained)}; python -m bvcf.train writes them under runs/)")
@@ -266,13 +292,15 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
     if not todo:
         return dict(label=label, task=task, level=level, ran=0)
     try:
-        policy, checkpoint = make_policy(label, task, checkpoints)
+        policy, checkpoint = (None, None) if label == EXPERT_LABEL else make_policy(label, task, checkpoints)
     except (LookupError, ImportError) as error:
         if progress is not None:
             progress.update(len(todo))
         return dict(label=label, task=task, level=level, ran=0, missing=str(error))
     disturbance = None if level == "default" else level
     env = ManiSkillTorchRLEnv(task, camera_size=config.camera_size, seed=todo[0], disturbance=disturbance)
+    if label == EXPERT_LABEL:
+        policy = PrivilegedExpertPolicy(env)
     level_name = level if level != "default" else env.maniskill_env.unwrapped.default_disturbance
     cell_file.parent.mkdir(parents=True, exist_ok=True)
     policy.eval()

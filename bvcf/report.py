@@ -36,7 +36,10 @@ from bvcf.files import atomic_write_text, temporary_path  # noqa: E402
 from bvcf.stats import (bonferroni, bootstrap_ci, cliffs_delta, cliffs_magnitude, iqm, rank_sum_p,  # noqa: E402
                         stratified_bootstrap_ci)
 
-from bvcf.evaluate import TABLE1_METHODS as TABLE1, TABLE2_METHODS as TABLE2  # noqa: E402
+from bvcf.evaluate import EXPERT_LABEL, TABLE1_METHODS, TABLE2_METHODS as TABLE2  # noqa: E402
+
+TABLE1 = (*TABLE1_METHODS, EXPERT_LABEL)
+"""Table 1's rows: the paper's seven methods, then the privileged expert as a reference row"""
 REFERENCE = "bvcf"
 EVENT_COLORS = {"object_push": "tab:red", "arm_push": "tab:orange", "occluded": "0.6"}
 
@@ -61,7 +64,7 @@ def method_rows(trials: list[dict], methods: tuple[str, ...], tasks: list[str], 
     """One row per method present: the columns of Tables 1-2 at ``level``."""
     present = [m for m in methods if _trials(trials, m, level=level)]
     reference = [float(t["success"]) for t in _trials(trials, REFERENCE, level=level)]
-    others = [m for m in present if m != REFERENCE]
+    others = [m for m in present if m not in (REFERENCE, EXPERT_LABEL)]
     raw_p = [rank_sum_p([float(t["success"]) for t in _trials(trials, m, level=level)], reference) for m in others]
     corrected = dict(zip(others, bonferroni(raw_p))) if reference else {}
     rows = []
@@ -84,7 +87,7 @@ def method_rows(trials: list[dict], methods: tuple[str, ...], tasks: list[str], 
         none = [float(t["success"]) for t in _trials(trials, method) if t["disturbance"] == "none"]
         strong = [float(t["success"]) for t in _trials(trials, method) if t["disturbance"] == "strong"]
         row["robustness"] = (np.mean(strong) / np.mean(none)) if none and strong and np.mean(none) > 0 else math.nan
-        if method != REFERENCE and reference:
+        if method in others and reference:
             mine = [float(t["success"]) for t in _trials(trials, method, level=level)]
             delta = cliffs_delta(mine, reference)
             row.update(p=corrected[method], delta=delta, magnitude=cliffs_magnitude(delta))
@@ -97,7 +100,8 @@ def _table(rows: list[dict], tasks: list[str]) -> tuple[list[str], list[list[str
               "completion s", "steps/s", "robustness", "p vs BVCF (Bonferroni)", "Cliff's delta"]
     body = []
     for row in rows:
-        cells = [row["method"]]
+        cells = ["privileged expert (reference: sees the true state)" if row["method"] == EXPERT_LABEL
+                 else row["method"]]
         for task in tasks:
             c = row.get(task)
             cells.append(f"{100 * c['rate']:.0f} [{100 * c['low']:.0f}, {100 * c['high']:.0f}] (n={c['n']})"
@@ -107,6 +111,8 @@ def _table(rows: list[dict], tasks: list[str]) -> tuple[list[str], list[list[str
         cells += [_fmt(row["completion_time"], 2), _fmt(row["steps_per_s"], 0), _fmt(row["robustness"], 2)]
         if "p" in row:
             cells += [f"{row['p']:.3g}", f"{row['delta']:+.2f} ({row['magnitude']})"]
+        elif row["method"] == EXPERT_LABEL:
+            cells += ["(not compared)", "-"]
         else:
             cells += ["(reference)", "-"]
         body.append(cells)

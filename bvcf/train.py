@@ -32,7 +32,7 @@ from torch import nn
 from tqdm import tqdm
 
 from bvcf.data.collect import CollectConfig, collect, trajectory_stem
-from bvcf.data.dataset import augment, load_demonstrations, window_buffer
+from bvcf.data.dataset import augment, load_demonstrations, pad_episodes, window_buffer
 from bvcf.checkpoint import atomic_save, clean_run_folder, resume_checkpoint
 from bvcf.cli import run_command
 from bvcf.evaluate import evaluate_policy
@@ -75,7 +75,7 @@ class TrainConfig:
     checkpoint_every: int = 200
     eval_every: int = 0
     """evaluate every this many epochs during training (0: only at the end)"""
-    eval_episodes: int = 20
+    eval_episodes: int = 100
     eval_seed_start: int = 100_000
     """held-out evaluation seeds start here (demonstrations use 0, 1, ...)"""
     resume: bool = False
@@ -86,6 +86,13 @@ class TrainConfig:
     """rl_ppo: the sample budget, simulator steps"""
     rl_frames_per_batch: int = 2_000
     """rl_ppo: steps collected per PPO update"""
+    dagger_rounds: int = 0
+    """DAgger: after training, this many rounds of rolling the policy out, labelling the states it visits with
+    the privileged expert's commands (bvcf.data.dagger), and training on everything so far"""
+    dagger_episodes: int = 30
+    """episodes rolled out per DAgger round"""
+    dagger_epochs: int = 20
+    """passes over the aggregated data after each DAgger round"""
     stop_after_steps: Optional[int] = None
     """end this invocation (checkpointed) once this many steps are done; --resume goes on"""
 
@@ -97,7 +104,8 @@ def policy_fields(config: TrainConfig) -> dict:
     # each method keeps the fields it has: the task's sentence (VLA), its goal input (RL), image size, ...
     fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta, memory=config.window,
                   instruction=task.instruction, image_size=config.camera_size, task=config.task,
-                  goal=hasattr(task, "goal_position"), total_frames=config.rl_frames,
+                  goal=hasattr(task, "goal_position"), hold_latch=bool(getattr(task, "ends_holding", False)),
+                  total_frames=config.rl_frames,
                   frames_per_batch=config.rl_frames_per_batch, minibatch=min(250, config.rl_frames_per_batch))
     for switch, changes in ABLATIONS.items():
         if getattr(config, switch):
@@ -135,7 +143,7 @@ def ensure_demonstrations(config: TrainConfig) -> Path:
     return path
 
 
-RUN_OUTPUTS = ("checkpoint.pt", "result.json", "tb", "recordings")
+RUN_OUTPUTS = ("checkpoint.pt", "result.json", "tb", "recordings", "dagger")
 """what a run leaves in its folder"""
 
 
@@ -176,7 +184,18 @@ def check_config(config: TrainConfig) -> None:
                       ("checkpoint_every", 1), ("rl_frames", 1), ("rl_frames_per_batch", 1)):
         if getattr(config, name) < low:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(config, name)}")
-    for name in ("eval_episodes", "eval_every", "augment_shift", "seed", "lambda_1", "lambda_2", "beta"):
+    if config.dagger_rounds:
+        from bvcf.data.dagger import check_labellable
+
+        if learns_online(config.method):
+            raise ValueError(f"--dagger-rounds: {config.method} learns in the simulator from rewards, not from "
+                             f"labelled demonstrations")
+        check_labellable(config.task)
+    for name in ("dagger_episodes", "dagger_epochs"):
+        if getattr(config, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(config, name)}")
+    for name in ("eval_episodes", "eval_every", "augment_shift", "seed", "lambda_1", "lambda_2", "beta",
+                 "dagger_rounds"):
         if not getattr(config, name) >= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(config, name)}")
     if not (config.lr > 0 and math.isfinite(config.lr)):
@@ -199,6 +218,9 @@ def train(config: TrainConfig) -> dict:
     policy_config = method_config(config.method, **policy_fields(config))
     identity = dict(method=config.method, task=config.task, camera_size=config.camera_size,
                     policy=dataclasses.asdict(policy_config))
+    if config.dagger_rounds:
+        identity["dagger"] = dict(rounds=config.dagger_rounds, episodes=config.dagger_episodes,
+                                  epochs=config.dagger_epochs)
     if learns_online(config.method):  # from the simulator, not from demonstrations
         from bvcf.baselines.rl_ppo import train_ppo
 
@@ -225,9 +247,6 @@ def train(config: TrainConfig) -> dict:
     optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=config.lr)
     augment_generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
     window = getattr(policy, "window", config.window)  # a method may need longer windows (action chunks)
-    buffer = window_buffer(steps, window, config.batch_size)
-    steps_per_epoch = max(1, len(steps) // (config.batch_size * window))
-    total_steps = config.epochs * steps_per_epoch
     step = 0
     if config.resume and checkpoint_path.exists():
         checkpoint = resume_checkpoint(checkpoint_path, identity)
@@ -242,50 +261,83 @@ def train(config: TrainConfig) -> dict:
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(run_dir / "tb"))
-    progress = tqdm(total=total_steps, initial=step, desc=f"train {config.method} {config.task}",
-                    disable=not main_rank)
     last_good = step
-    end = total_steps if config.stop_after_steps is None else min(total_steps, config.stop_after_steps)
-    while step < end:
-        batch = buffer.sample().reshape(config.batch_size, window).to(config.device)
-        batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator)
-        terms = loss_module(batch)
-        for name, value in terms.items():
-            if not torch.isfinite(value):
-                raise FloatingPointError(f"{name} is {float(value.detach())} at step {step}; stopped. The last good checkpoint "
-                                 f"is {checkpoint_path} (step {last_good})")
-        optimizer.zero_grad()
-        terms["loss"].backward()
-        optimizer.step()
-        if hasattr(policy, "after_optimizer_step"):  # e.g. an EMA of the weights
-            policy.after_optimizer_step()
-        step += 1
-        if main_rank:
-            scalars = {k: float(v.detach()) for k, v in terms.items()}
-            for name, value in scalars.items():
-                writer.add_scalar(f"train/{name}", value, step)
-            progress.update(1)
-            progress.set_postfix({k.replace("loss_", ""): f"{v:.3g}" for k, v in scalars.items()})
-        if step % config.checkpoint_every == 0 or step == end:
-            rng = [torch.get_rng_state()]
-            if world > 1:
-                gathered = [None] * world
-                dist.all_gather_object(gathered, torch.get_rng_state())
-                rng = gathered
-            if main_rank:
-                atomic_save(dict(identity=identity, model=policy.state_dict(), optimizer=optimizer.state_dict(),
-                                 step=step, rng=rng, augment_rng=augment_generator.get_state(),
-                                 train_config=plain_config(config) | dict(demo_path=str(path))),
-                            checkpoint_path)
-                last_good = step
-        if main_rank and config.eval_every and step % (config.eval_every * steps_per_epoch) == 0 and step < total_steps:
-            result = evaluate_policy(policy, config.task, max(1, config.eval_episodes // 4), config.eval_seed_start,
-                                     config.camera_size, config.device)
-            writer.add_scalar("eval/success_rate", result["success_rate"], step)
-    progress.close()
+    # phase 0 learns from the demonstrations; phase r >= 1 from them and DAgger rounds 1..r
+    datasets, phase_start, total_steps, stopped = [steps], 0, 0, False
+    for phase in range(config.dagger_rounds + 1):
+        if phase > 0:
+            if step < phase_start:  # a later phase's data is collected once this one's training is done
+                break
+            from bvcf.data.dagger import collect_round
 
-    result: dict = dict(steps=step, demonstrations=str(path), demo_steps=len(steps))
-    if main_rank and config.eval_episodes > 0 and step == total_steps:
+            if main_rank:
+                round_path = collect_round(policy, config.task, run_dir, phase, config.dagger_episodes,
+                                           config.camera_size, config.device)
+            if world > 1:
+                dist.barrier()
+            from bvcf.data.dagger import round_file
+
+            datasets.append(load_demonstrations(round_file(run_dir, phase), config.task))
+            if main_rank:
+                print(f"DAgger round {phase}: {config.dagger_episodes} episodes labelled in {round_path}")
+        aggregated = torch.cat(datasets) if len(datasets) > 1 else steps
+        buffer = window_buffer(pad_episodes(aggregated, *getattr(policy, "padding", (0, 0))), window,
+                               config.batch_size)
+        steps_per_epoch = max(1, len(aggregated) // (config.batch_size * window))
+        phase_steps = (config.epochs if phase == 0 else config.dagger_epochs) * steps_per_epoch
+        phase_end = phase_start + phase_steps
+        total_steps = phase_end
+        end = phase_end if config.stop_after_steps is None else min(phase_end, config.stop_after_steps)
+        progress = tqdm(total=phase_steps, initial=min(max(step - phase_start, 0), phase_steps),
+                        desc=f"train {config.method} {config.task}" + (f" DAgger {phase}" if phase else ""),
+                        disable=not main_rank or step >= phase_end)
+        while step < end:
+            batch = buffer.sample().reshape(config.batch_size, window).to(config.device)
+            batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator)
+            terms = loss_module(batch)
+            for name, value in terms.items():
+                if not torch.isfinite(value):
+                    raise FloatingPointError(f"{name} is {float(value.detach())} at step {step}; stopped. The last "
+                                             f"good checkpoint is {checkpoint_path} (step {last_good})")
+            optimizer.zero_grad()
+            terms["loss"].backward()
+            optimizer.step()
+            if hasattr(policy, "after_optimizer_step"):  # e.g. an EMA of the weights
+                policy.after_optimizer_step()
+            step += 1
+            if main_rank:
+                scalars = {k: float(v.detach()) for k, v in terms.items()}
+                for name, value in scalars.items():
+                    writer.add_scalar(f"train/{name}", value, step)
+                progress.update(1)
+                progress.set_postfix({k.replace("loss_", ""): f"{v:.3g}" for k, v in scalars.items()})
+            if step % config.checkpoint_every == 0 or step == end:
+                rng = [torch.get_rng_state()]
+                if world > 1:
+                    gathered = [None] * world
+                    dist.all_gather_object(gathered, torch.get_rng_state())
+                    rng = gathered
+                if main_rank:
+                    atomic_save(dict(identity=identity, model=policy.state_dict(), optimizer=optimizer.state_dict(),
+                                     step=step, phase=phase, rng=rng, augment_rng=augment_generator.get_state(),
+                                     train_config=plain_config(config) | dict(demo_path=str(path))),
+                                checkpoint_path)
+                    last_good = step
+            if main_rank and config.eval_every and step % (config.eval_every * steps_per_epoch) == 0 \
+                    and step < phase_end:
+                result = evaluate_policy(policy, config.task, max(1, config.eval_episodes // 4),
+                                         config.eval_seed_start, config.camera_size, config.device)
+                writer.add_scalar("eval/success_rate", result["success_rate"], step)
+        progress.close()
+        if step < phase_end:
+            stopped = True
+            break
+        phase_start = phase_end
+    finished = not stopped and step == total_steps and len(datasets) == config.dagger_rounds + 1
+
+    result: dict = dict(steps=step, demonstrations=str(path), demo_steps=len(steps),
+                        dagger_rounds=len(datasets) - 1, training_steps=sum(len(d) for d in datasets))
+    if main_rank and config.eval_episodes > 0 and finished:
         evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,
                                      config.camera_size, config.device, record_dir=run_dir / "recordings",
                                      meta=dict(method=method_label(config.method, identity["policy"]),

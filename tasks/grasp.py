@@ -6,7 +6,7 @@ import hashlib
 import math
 import os
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Optional, Sequence
 
 import numpy as np
 import sapien
@@ -121,7 +121,19 @@ class TabletopObjectEnv(UR5eTableEnv):
     object_pool: tuple[GraspObject, ...] = OBJECTS
     visual_target_actor = "object"
 
-    def __init__(self, *args, reconfiguration_freq=None, num_envs: int = 1, **kwargs):
+    def __init__(self, *args, reconfiguration_freq=None, num_envs: int = 1, objects: Optional[Sequence[str]] = None,
+                 pose_scale: float = 1.0, **kwargs):
+        """``objects``: names from ``object_pool`` to draw from (default: all); ``pose_scale`` in [0, 1]
+        scales the position range and the yaw range of the object's placement (0: the centre, yaw 0)."""
+        if objects is not None:
+            names = [o.name for o in self.object_pool]
+            unknown = [name for name in objects if name not in names]
+            if unknown or not objects:
+                raise ValueError(f"objects: unknown or none {unknown or list(objects)}; valid: {', '.join(names)}")
+            self.object_pool = tuple(o for o in self.object_pool if o.name in objects)
+        if not 0.0 <= pose_scale <= 1.0:
+            raise ValueError(f"pose_scale must be in [0, 1], got {pose_scale!r}")
+        self.pose_scale = float(pose_scale)
         if reconfiguration_freq is None:
             reconfiguration_freq = 1 if num_envs == 1 else 0
         super().__init__(*args, reconfiguration_freq=reconfiguration_freq, num_envs=num_envs, **kwargs)
@@ -158,6 +170,8 @@ class UR5eGraspEnv(TabletopObjectEnv):
       when ``num_envs == 1``, as ManiSkill's PickSingleYCB-v1 does);
     - its position: uniform in ``WORKSPACE_CENTER +- WORKSPACE_HALF`` (x, y);
     - its yaw: uniform in [-pi, pi).
+    ``gym.make(..., objects=("bar",), pose_scale=0.2)`` narrows both (a simpler
+    setting for quick experiments and tests).
 
     **Success Conditions:** the object is at least ``LIFT_HEIGHT`` (5 cm)
     above its resting height, grasped by both pads, and still (linear speed
@@ -171,6 +185,8 @@ class UR5eGraspEnv(TabletopObjectEnv):
     """
 
     instruction = "pick up the object on the table and hold it still above the table"
+    ends_holding = True
+    """the episode ends with the grasped object held still where it was lifted to (policies may latch the hold)"""
 
     reference_waypoints = 3
 
@@ -178,7 +194,9 @@ class UR5eGraspEnv(TabletopObjectEnv):
         super()._initialize_episode(env_idx, options)
         with torch.device(self.device):
             b = len(env_idx)
-            xy, q = sample_planar_pose(self._batched_episode_rng[env_idx], b, WORKSPACE_CENTER, WORKSPACE_HALF, math.pi)
+            half = tuple(self.pose_scale * h for h in WORKSPACE_HALF)
+            xy, q = sample_planar_pose(self._batched_episode_rng[env_idx], b, WORKSPACE_CENTER, half,
+                                       self.pose_scale * math.pi)
             xyz = self.place_object(env_idx, xy, q)
             self._last_obj_p[env_idx] = xyz
             self._last_obj_q[env_idx] = q

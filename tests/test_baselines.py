@@ -62,7 +62,8 @@ def test_diffusion_policy_samples_finite_actions_inside_the_bounds_and_replans_e
     torch.manual_seed(0)
     policy = build_policy("diffusion_policy", method_config("diffusion_policy", inference_steps=5))
     c = policy.config
-    steps = TensorDict(action=torch.rand(50, 7) * 0.4 - 0.2, batch_size=[50])
+    steps = TensorDict(action=torch.rand(50, 7) * 0.4 - 0.2, observation=fake_batch(b=50, t=1)["observation"][:, 0],
+                       batch_size=[50])
     steps["action"][:, 3:5] = 0.0  # dimensions the demonstrations never move
     policy.fit_to_data(steps)
     obs = fake_batch(b=3, t=c.obs_horizon)["observation"]
@@ -81,6 +82,60 @@ def test_diffusion_policy_samples_finite_actions_inside_the_bounds_and_replans_e
     policy.reset(torch.tensor([1]))  # one env starts over: only it samples at the next step
     policy.act(step_obs)
     assert calls == [3, 3, 1]
+
+
+def _recorded_episode(length: int):
+    """An episode whose observation carries its step (qpos[0] = t) and whose action is unique per step."""
+    from tensordict import TensorDict
+
+    obs = fake_batch(b=1, t=length)["observation"][0]
+    obs["qpos"][:, 0] = torch.arange(length, dtype=torch.float32)
+    action = torch.zeros(length, 7)
+    action[:, 0] = torch.arange(length) / 100.0
+    return TensorDict(observation=obs, action=action, episode=torch.zeros(length, dtype=torch.long),
+                      step=torch.arange(length), batch_size=[length])
+
+
+def test_diffusion_policy_executes_the_action_of_the_current_step():
+    """The chunk it regresses to in training, replayed by act: each step executes the recorded action of that
+    step (not the next one's)."""
+    from bvcf.data.dataset import pad_episodes
+
+    policy = build_policy("diffusion_policy", method_config("diffusion_policy", inference_steps=2))
+    c = policy.config
+    length = 40
+    episode = _recorded_episode(length)
+    padded = pad_episodes(episode, *policy.padding)
+    before = policy.padding[0]
+
+    def oracle(window, **kwargs):  # the training target of the window whose last observation is now
+        now = int(window["qpos"][0, -1, 0])
+        start = now - (c.obs_horizon - 1) + before  # that window's first row in the padded episode
+        _, chunk = policy.chunk_target(padded[start: start + policy.window][None])
+        return chunk
+
+    policy.sample = oracle
+    policy.reset()
+    for t in range(length):
+        obs = episode["observation"][t: t + 1]
+        executed = policy.act(obs)["action"]
+        torch.testing.assert_close(executed, episode["action"][t: t + 1])
+
+
+def test_diffusion_policy_windows_reach_every_step_after_padding():
+    from bvcf.data.dataset import pad_episodes
+
+    policy = build_policy("diffusion_policy", method_config("diffusion_policy"))
+    c = policy.config
+    episode = _recorded_episode(20)
+    padded = pad_episodes(episode, *policy.padding)
+    assert len(padded) == 20 + sum(policy.padding)
+    assert bool(padded["padded"][: policy.padding[0]].all()) and bool(padded["padded"][-policy.padding[1]:].all())
+    currents = {int(padded["observation"]["qpos"][s + c.obs_horizon - 1, 0])
+                for s in range(len(padded) - policy.window + 1) if not padded["padded"][s + c.obs_horizon - 1]}
+    assert currents == set(range(20))  # the last steps (lift and hold) are trained on too
+    unpadded = {s + c.obs_horizon - 1 for s in range(20 - policy.window + 1)}
+    assert max(unpadded) < 19 - c.action_horizon  # without padding the last steps were never the current one
 
 
 def test_vla_action_tokenizer_round_trips_to_within_half_a_bin():

@@ -95,3 +95,15 @@ def test_the_grasp_expert_grasps_again_when_the_object_leaves_its_jaws():
             break
     env.close()
     assert ABOVE in phases and DESCEND in phases and LIFT_UP in phases and success
+
+
+def test_the_expert_is_a_reference_row_of_table_1(tmp_path):
+    from bvcf.evaluate import EvaluateConfig, evaluate
+
+    results = evaluate(EvaluateConfig(methods=("expert", "ibvs"), tasks=("UR5eGrasp-v1",), levels=("none",),
+                                      trials=2, runs=tmp_path, out=tmp_path / "out", camera_size=32, record=False))
+    expert = [t for t in results["trials"] if t["method"] == "expert"]
+    assert len(expert) == 2 and all(t["success"] for t in expert)
+    table = (tmp_path / "out" / "table1.md").read_text()
+    row = next(line for line in table.splitlines() if "privileged expert" in line)
+    assert "(not compared)" in row and "100 [" in row

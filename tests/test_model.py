@@ -34,7 +34,8 @@ def test_known_pixel_and_depth_back_project_to_the_known_point():
 
 def test_uaaf_is_even_at_equal_uncertainty_and_shifts_away_from_the_uncertain_branch():
     w_v, w_c = uaaf_weights(torch.tensor([1.3]), torch.tensor([1.3]), beta=2.0)
-    torch.testing.assert_close(w_v, torch.tensor([0.5])) and torch.testing.assert_close(w_c, torch.tensor([0.5]))
+    torch.testing.assert_close(w_v, torch.tensor([0.5]))
+    torch.testing.assert_close(w_c, torch.tensor([0.5]))
     w_v, w_c = uaaf_weights(torch.tensor([3.0]), torch.tensor([1.0]), beta=1.0)
     assert float(w_v) < 0.5 < float(w_c)
     torch.testing.assert_close(w_v, torch.tensor([math.exp(-3) / (math.exp(-3) + math.exp(-1))]))
@@ -42,19 +43,110 @@ def test_uaaf_is_even_at_equal_uncertainty_and_shifts_away_from_the_uncertain_br
     assert float(sharper) < float(w_v)
 
 
-def test_sliding_mode_law_drives_s_to_zero_and_keeps_the_lyapunov_condition():
-    control = SlidingModeImpedance(lam=4.0, switching_gain=0.5, boundary=0.05, dt=0.01)
-    x, v = torch.zeros(1, 3), torch.tensor([[0.2, -0.1, 0.0]])
-    target, force = torch.tensor([[0.1, 0.05, -0.08]]), torch.zeros(1, 3)
-    norms = []
+def point_mass_run(control, start_error, delay: int, steps: int = 80):
+    """The control branch alone on the nominal discrete plant x[k+1] = x[k] + dt v[k - delay], from rest with
+    a fixed target; returns the errors (steps + 1, 3) and V (steps,) it saw."""
+    target = torch.zeros(1, 3)
+    x = -torch.as_tensor(start_error, dtype=torch.float32)[None]
+    queue = [torch.zeros(1, 3)] * delay
+    velocity = torch.zeros(1, 3)
+    errors, values = [target - x], []
     with torch.no_grad():
-        for _ in range(400):
-            out = control(x, v, target, force)
-            norms.append(float(out.s.norm()))
-            v = out.v_cmd  # the nominal model: the arm reaches the command within the step
-            x = x + v * control.dt
-    assert norms[-1] < 0.02 * norms[0]
-    assert float((target - x).norm()) < 5e-3
+        for _ in range(steps):
+            out = control(x, velocity, target, torch.zeros(1, 3))
+            values.append(float(out.V))
+            queue.append(out.v_cmd)
+            velocity = queue.pop(0)  # what the arm executes this step, and the velocity measured after it
+            x = x + control.dt * velocity
+            errors.append(target - x)
+    return torch.cat(errors), torch.tensor(values)
+
+
+@pytest.mark.parametrize("delay", [0, 1])
+@pytest.mark.parametrize("start", [(0.002, 0.0, 0.0), (0.08, -0.05, 0.12), (-0.3, 0.01, 0.0)])
+def test_the_control_branch_at_its_default_gains_converges_monotonically_under_delay(delay, start):
+    control = SlidingModeImpedance()
+    errors, values = point_mass_run(control, start, delay)
+    start_error = errors[0]
+    moving = start_error.abs() > 0
+    progress = errors[:, moving] * start_error[moving].sign()  # the error left, along the start's sign
+    assert bool((progress >= -1e-7).all()), "the error crossed zero: overshoot"
+    assert bool((progress[1:] <= progress[:-1] + 1e-7).all()), "the error grew"
+    assert float(errors[-1].norm()) < 0.01 * float(start_error.norm())
+    assert bool((values[1:] <= values[:-1] * (1 + 1e-5) + 1e-12).all()), "V grew (eq. 4 in discrete form)"
+
+
+def test_the_deadbeat_gain_the_branch_used_to_have_oscillates_under_one_step_of_delay():
+    class Deadbeat(SlidingModeImpedance):  # u_eq = s / dt in velocity form: the whole error in one step
+        def forward(self, x, x_dot, x_d, force_world, visual_correction=None):
+            out = super().forward(x, x_dot, x_d, force_world, visual_correction)
+            out.v_cmd = (x_d - x) / self.dt - self.dt * (x_d - x) * 0 + out.s * 0 + (x_d - x) * 0 \
+                if False else (self.lam * (x_d - x) - self.lam * self.dt * x_dot)
+            return out
+
+    errors, _ = point_mass_run(Deadbeat(), (0.05, 0, 0), delay=1, steps=30)
+    assert float(errors[:, 0].min()) < -0.01  # what the bound on the servo gain removes
+
+
+def test_the_wrench_is_rotated_into_the_world_frame_and_small_forces_leave_the_target():
+    from bvcf.model.control import contact_force, wrench_to_world
+
+    # the TCP pointing down (x along world x, z along world -z): a 180 degree turn about x, wxyz (0, 1, 0, 0)
+    down = torch.tensor([[0.0, 1.0, 0.0, 0.0]])
+    flange = torch.tensor([[3.0, 4.0, 20.0]])  # N in the flange frame: 20 N along the tool axis
+    world = wrench_to_world(flange, down)
+    torch.testing.assert_close(world, torch.tensor([[3.0, -4.0, -20.0]]))
+    control = SlidingModeImpedance(stiffness=400.0, force_deadband=5.0, max_yield=1.0)
+    x, target, still = torch.zeros(1, 3), torch.zeros(1, 3), torch.zeros(1, 3)
+    e_f, _ = control.sliding_surface(x, still, target, world)
+    magnitude = float(world.norm())
+    expected = -world * (magnitude - 5.0) / magnitude / 400.0  # e_c = e - K_d^-1 (F beyond the deadband)
+    torch.testing.assert_close(e_f, expected, rtol=1e-3, atol=1e-6)
+    held = wrench_to_world(torch.tensor([[0.0, 0.0, 4.5]]), down)  # a held object's weight, 4.5 N
+    torch.testing.assert_close(contact_force(held, 5.0), torch.zeros(1, 3))
+    e_f, _ = control.sliding_surface(x, still, target, held)
+    torch.testing.assert_close(e_f, torch.zeros(1, 3))
+    pressing = torch.tensor([[0.0, 0.0, 600.0]])  # pressing on the table: the yield stays within its bound
+    e_f, _ = SlidingModeImpedance(max_yield=0.005).sliding_surface(x, still, target, pressing)
+    assert 0.004 < float(e_f.norm()) <= 0.005
+
+
+def expert_motion(start_error: float, steps: int = 30, gain: float = 0.5, max_step: float = 0.025):
+    """The demonstrations' servo on a point mass (half the remaining error per step, at most 2.5 cm), from
+    rest: positions (steps + 1,), and the velocity executed in each step."""
+    x, positions, velocities = -start_error, [-start_error], []
+    for _ in range(steps):
+        step = max(-max_step, min(max_step, gain * (0.0 - x)))
+        velocities.append(step / 0.05)
+        x += step
+        positions.append(x)
+    return positions, velocities
+
+
+def test_the_lyapunov_hinge_is_zero_for_the_experts_own_motion_and_ignores_the_target():
+    policy = BVCFPolicy(BVCFConfig())
+    for start in (0.003, 0.04, 0.2):
+        positions, velocities = expert_motion(start)
+        measured = 0.0
+        for k, v in enumerate(velocities):
+            x = torch.tensor([[positions[k], 0.0, 0.0]])
+            target = torch.zeros(1, 3, requires_grad=True)
+            step = dict(x=x, x_dot=torch.tensor([[measured, 0.0, 0.0]]), target=target,
+                        force_world=torch.zeros(1, 3), correction=torch.zeros(1, 3))
+            action = torch.zeros(1, 7)
+            action[0, 0] = v * 0.05 / policy.config.pos_scale
+            hinge = policy.stability_hinge(step, action)
+            assert float(hinge) == 0.0, (start, k, float(hinge))
+            measured = v
+    # where the hinge is active, its gradient reaches the action, never the target
+    step = dict(x=torch.zeros(1, 3), x_dot=torch.zeros(1, 3), target=torch.tensor([[0.1, 0, 0]], requires_grad=True),
+                force_world=torch.zeros(1, 3), correction=torch.zeros(1, 3))
+    action = torch.zeros(1, 7, requires_grad=True)
+    with torch.no_grad():
+        action[0, 0] = -1.0  # away from the target
+    hinge = policy.stability_hinge(step, action)
+    hinge.sum().backward()
+    assert float(hinge) > 0 and step["target"].grad is None and float(action.grad[0, 0].abs()) > 0
 
 
 def test_lyapunov_hinge_is_zero_when_the_decrease_condition_holds():

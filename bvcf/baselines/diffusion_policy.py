@@ -34,6 +34,8 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
+from bvcf.data.normalization import ObservationNormalizer
+from bvcf.envs import PROPRIO_SIZES
 from bvcf.model.perception import VisualPerception
 from bvcf.model.policy import ACTION_DIM
 
@@ -128,20 +130,24 @@ class ConditionalUnet1D(nn.Module):
         return self.final(x).transpose(1, 2)
 
 
+STATE_KEYS = ("qpos", "tcp_pose")
+"""the arm's state each observation step gives the denoiser, beside the image features"""
+
+
 class ObservationEncoder(nn.Module):
     """(B, obs_horizon) observations -> (B, cond_dim): per step, image features and the arm's state."""
 
     def __init__(self, channels: int, obs_horizon: int):
         super().__init__()
         self.image = conv_encoder(channels)
-        self.dim = obs_horizon * (2 * channels + 8 + 7)
+        self.normalizer = ObservationNormalizer(STATE_KEYS)
+        self.dim = obs_horizon * (2 * channels + sum(PROPRIO_SIZES[k] for k in STATE_KEYS))
 
     def forward(self, obs: TensorDict) -> torch.Tensor:
         b, t = obs.batch_size[:2]
         flat = obs.reshape(b * t)
         features = self.image(VisualPerception.image_tensor(flat["rgb"], flat["depth"]))
-        state = torch.cat([flat["qpos"].float(), flat["tcp_pose"].float()], -1)
-        return torch.cat([features, state], -1).reshape(b, -1)
+        return torch.cat([features, self.normalizer.cat(flat, STATE_KEYS)], -1).reshape(b, -1)
 
 
 class DiffusionPolicy(nn.Module):
@@ -171,11 +177,23 @@ class DiffusionPolicy(nn.Module):
 
     @property
     def window(self) -> int:
-        """Consecutive steps each training sample needs: the observation history and the predicted chunk."""
-        return self.config.obs_horizon + self.config.pred_horizon - 1
+        """Consecutive steps each training sample needs: the chunk, which begins with the observation history
+        (Chi et al.: chunk[k] is the action at t - obs_horizon + 1 + k, so chunk[obs_horizon - 1] is now's)."""
+        return self.config.pred_horizon
+
+    @property
+    def padding(self) -> tuple[int, int]:
+        """Steps each episode is padded with before and after (:func:`bvcf.data.dataset.pad_episodes`): the first
+        observation repeated, as ``act`` repeats it, and the last action, so that every real step, the last ones
+        of an episode included, is the current step of some training window."""
+        c = self.config
+        return c.obs_horizon - 1, c.pred_horizon - c.obs_horizon
 
     def fit_to_data(self, steps: TensorDict) -> None:
-        """The demonstrations' action range, which the denoiser works in ([-1, 1] after normalising)."""
+        """The demonstrations' action range, which the denoiser works in ([-1, 1] after normalising), and
+        the observation statistics."""
+        self.encoder.normalizer.fit(steps["observation"])
+        self.ema["encoder"].normalizer.load_state_dict(self.encoder.normalizer.state_dict())
         actions = steps["action"].float()
         low, high = actions.min(0).values, actions.max(0).values
         flat = (high - low) < 1e-4  # a dimension the demonstrations never move
@@ -188,10 +206,17 @@ class DiffusionPolicy(nn.Module):
     def unnormalize(self, x: torch.Tensor) -> torch.Tensor:
         return (x.clamp(-1, 1) + 1) / 2 * (self.action_high - self.action_low) + self.action_low
 
+    def chunk_target(self, batch: TensorDict) -> tuple[TensorDict, torch.Tensor]:
+        """(observation history (B, obs_horizon), action chunk (B, pred_horizon, 7)) of a training window: the
+        chunk begins with the history's first step, so its element obs_horizon - 1 is the action taken at
+        the last observation, the one ``act`` executes first."""
+        c = self.config
+        return batch["observation"][:, : c.obs_horizon], batch["action"][:, : c.pred_horizon].float()
+
     def loss(self, batch: TensorDict) -> TensorDict:
         c = self.config
-        obs = batch["observation"][:, : c.obs_horizon]
-        actions = self.normalize(batch["action"][:, c.obs_horizon - 1 : c.obs_horizon - 1 + c.pred_horizon].float())
+        obs, chunk = self.chunk_target(batch)
+        actions = self.normalize(chunk)
         cond = self.encoder(obs)
         noise = torch.randn_like(actions)
         steps = torch.randint(0, c.train_steps, (actions.shape[0],), device=actions.device)

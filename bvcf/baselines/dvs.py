@@ -18,6 +18,8 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from bvcf.data.normalization import ObservationNormalizer
+from bvcf.envs import PROPRIO_SIZES
 from bvcf.model.perception import VisualPerception
 from bvcf.model.policy import ACTION_DIM, weighted_action_error
 
@@ -40,6 +42,10 @@ def conv_encoder(channels: int) -> nn.Sequential:
         nn.AdaptiveAvgPool2d(1), nn.Flatten())
 
 
+STATE_KEYS = ("qpos", "tcp_pose")
+"""the arm's state appended to the image features"""
+
+
 class DVSPolicy(nn.Module):
     required_keys = ("rgb", "depth", "qpos", "tcp_pose")
 
@@ -47,14 +53,20 @@ class DVSPolicy(nn.Module):
         super().__init__()
         self.config = c = config or DVSConfig()
         self.encoder = conv_encoder(c.channels)
-        self.head = nn.Sequential(nn.Linear(2 * c.channels + 8 + 7, c.hidden), nn.ReLU(),
+        self.normalizer = ObservationNormalizer(STATE_KEYS)
+        state_dim = sum(PROPRIO_SIZES[k] for k in STATE_KEYS)
+        self.head = nn.Sequential(nn.Linear(2 * c.channels + state_dim, c.hidden), nn.ReLU(),
                                   nn.Linear(c.hidden, c.hidden), nn.ReLU(), nn.Linear(c.hidden, ACTION_DIM))
 
     def forward(self, obs: TensorDict) -> torch.Tensor:
         """(B,) observations -> (B, 7) actions in [-1, 1]."""
         image = VisualPerception.image_tensor(obs["rgb"], obs["depth"])
-        state = torch.cat([obs["qpos"].float(), obs["tcp_pose"].float()], -1)
+        state = self.normalizer.cat(obs, STATE_KEYS)
         return torch.tanh(self.head(torch.cat([self.encoder(image), state], -1)))
+
+    def fit_to_data(self, steps: TensorDict) -> None:
+        """The observation statistics of the demonstrations."""
+        self.normalizer.fit(steps["observation"])
 
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
         """Nothing to forget: DVS has no memory."""

@@ -31,6 +31,8 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
+from bvcf.data.normalization import ObservationNormalizer
+from bvcf.envs import PROPRIO_SIZES
 from bvcf.model.perception import VisualPerception
 from bvcf.model.policy import ACTION_DIM
 
@@ -103,6 +105,10 @@ def _encoder(dim: int, heads: int, layers: int) -> nn.TransformerEncoder:
     return nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
 
 
+STATE_KEYS = ("qpos", "tcp_pose")
+"""the proprioception token's inputs"""
+
+
 class VLAFusionPolicy(nn.Module):
     required_keys = ("rgb", "depth", "qpos", "tcp_pose")
 
@@ -114,7 +120,8 @@ class VLAFusionPolicy(nn.Module):
         self.patch_position = nn.Parameter(torch.randn((c.image_size // c.patch) ** 2, c.dim) * 0.02)
         self.vision = _encoder(c.dim, c.heads, c.vision_layers)
         self.language = nn.Linear(SENTENCE_DIM, c.dim)
-        self.proprio = nn.Linear(8 + 7, c.dim)
+        self.normalizer = ObservationNormalizer(STATE_KEYS)
+        self.proprio = nn.Linear(sum(PROPRIO_SIZES[k] for k in STATE_KEYS), c.dim)
         self.action_queries = nn.Parameter(torch.randn(ACTION_DIM, c.dim) * 0.02)
         self.type_embedding = nn.Parameter(torch.randn(4, c.dim) * 0.02)  # vision, language, state, action
         self.fusion = _encoder(c.dim, c.heads, c.fusion_layers)
@@ -122,7 +129,9 @@ class VLAFusionPolicy(nn.Module):
         self.tokenizer = ActionTokenizer(ACTION_DIM, c.bins)
 
     def fit_to_data(self, steps: TensorDict) -> None:
+        """The action bins and the observation statistics of the demonstrations."""
         self.tokenizer.fit(steps["action"])
+        self.normalizer.fit(steps["observation"])
 
     def logits(self, obs: TensorDict) -> torch.Tensor:
         """(B,) observations -> (B, 7, bins)."""
@@ -133,7 +142,7 @@ class VLAFusionPolicy(nn.Module):
         b = image.shape[0]
         vision = self.vision(self.patches(image).flatten(2).transpose(1, 2) + self.patch_position)
         language = self.language(self.instruction_embedding).expand(b, 1, -1)
-        state = self.proprio(torch.cat([obs["qpos"].float(), obs["tcp_pose"].float()], -1))[:, None]
+        state = self.proprio(self.normalizer.cat(obs, STATE_KEYS))[:, None]
         queries = self.action_queries.expand(b, -1, -1)
         tokens = torch.cat([vision + self.type_embedding[0], language + self.type_embedding[1],
                             state + self.type_embedding[2], queries + self.type_embedding[3]], 1)

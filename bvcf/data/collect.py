@@ -11,7 +11,10 @@ Episode ``k`` is seeded with ``seed_start + k``. Each episode is written to
 disk as soon as it ends, into ``*.partNNN.h5`` files next to a manifest of
 the seeds tried; a run that is interrupted picks up after the last seed on
 disk, and the parts are merged into the one file when the count is reached.
-By default only successful episodes are kept.
+By default only successful episodes are kept. Each episode also holds
+``expert_actions``, the expert's clean command per step: with
+``--action-noise`` the executed ``actions`` are perturbed (DART-style) and
+training uses the clean label.
 """
 
 from __future__ import annotations
@@ -24,10 +27,12 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import h5py
+import torch
 from tqdm import tqdm
 
 import bvcf  # noqa: F401  registers the tasks
 from bvcf.cli import run_command
+from bvcf.data.dataset import LABEL_DATASET
 from bvcf.files import atomic_write_json
 from bvcf.tasks import make_task
 from bvcf.tasks.experts import EXPERTS, run_expert_episode
@@ -245,10 +250,14 @@ def collect(config: CollectConfig) -> CollectResult:
         while kept < config.episodes and attempts_left > 0:
             while seed in done:
                 seed += 1
-            info = run_expert_episode(env, expert, seed, max_steps, config.action_noise)
+            labels: list = []
+            info = run_expert_episode(env, expert, seed, max_steps, config.action_noise, labels)
             success = bool(info["success"][0])
             keep = success or config.keep_failures
             env.flush_trajectory(save=keep)
+            if keep:  # the expert's clean commands beside the executed (perturbed) ones
+                env._h5_file[f"traj_{env._episode_id}"].create_dataset(
+                    LABEL_DATASET, data=torch.cat(labels).cpu().numpy().astype("float32"))
             env._h5_file.flush()
             done[seed] = keep
             collection.save_manifest(done)

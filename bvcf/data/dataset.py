@@ -1,8 +1,10 @@
 """Demonstrations from ManiSkill trajectory files into a torchrl replay buffer of time windows.
 
 ``load_demonstrations`` reads a ``bvcf.collect`` file (rgbd obs) into one
-flat TensorDict of steps with the policy's observation keys, the action and
-an ``episode`` index; ``window_buffer`` puts it in a ``LazyTensorStorage``
+flat TensorDict of steps with the policy's observation keys (and the hold
+latch of :mod:`bvcf.model.hold`, from the executed actions), the action
+label (the expert's clean command, ``expert_actions``, where the file has
+it; else the executed action), the executed action and an ``episode`` index; ``window_buffer`` puts it in a ``LazyTensorStorage``
 with a ``SliceSampler`` that draws windows of consecutive steps from one
 episode, as the LSTM of GAT-TF needs. ``augment`` shifts RGB and depth by
 the same random crop (moving the principal point with them) and jitters RGB
@@ -22,6 +24,10 @@ from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 
 from bvcf.envs import flatten_observation
 from bvcf.files import hdf5_external_reference
+from bvcf.model.hold import hold_latch
+
+LABEL_DATASET = "expert_actions"
+"""per-episode dataset (T, A) beside ManiSkill's ``actions`` (what was executed): the labeller's command"""
 
 
 class DemonstrationError(ValueError):
@@ -65,10 +71,14 @@ def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
                     raise DemonstrationError(f"{path} holds no rgbd observations; make them with: "
                                              f"{collect_command(meta['env_info']['env_id'])}")
                 obs = flatten_observation(_read(group["obs"]))
-                actions = torch.from_numpy(group["actions"][:]).float()
-                steps = len(actions)
+                executed = torch.from_numpy(group["actions"][:]).float()
+                # the label: the expert's own command where the executed one was perturbed (DART) or
+                # another's (DAgger); the executed command is what the robot did
+                label = torch.from_numpy(group[LABEL_DATASET][:]).float() if LABEL_DATASET in group else executed
+                steps = len(executed)
                 td = TensorDict({k: v[:steps] for k, v in obs.items()}, batch_size=[steps])
-                episode_td = TensorDict(observation=td, action=actions,
+                td["hold_latched"], td["hold_position"] = hold_latch(executed[:, -1], td["tcp_pose"][:, :3].float())
+                episode_td = TensorDict(observation=td, action=label, executed_action=executed,
                                         episode=torch.full((steps,), index, dtype=torch.long),
                                         step=torch.arange(steps), batch_size=[steps])
                 if target_actor is not None:
@@ -82,6 +92,23 @@ def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
                                  f"{collect_command(task)} --overwrite") from error
     if not episodes:
         raise DemonstrationError(f"{path} holds no episodes; make them with: {collect_command(task)}")
+    return torch.cat(episodes)
+
+
+def pad_episodes(steps: TensorDict, before: int, after: int) -> TensorDict:
+    """Each episode with its first step repeated ``before`` times and its last ``after`` times (Chi et al.'s
+    padding), so that strict windows reach every step, the last ones included; ``padded`` marks the copies."""
+    if before == 0 and after == 0:
+        return steps
+    episodes = []
+    for index in steps["episode"].unique(sorted=True).tolist():
+        episode = steps[steps["episode"] == index]
+        order = torch.cat([torch.zeros(before, dtype=torch.long), torch.arange(len(episode)),
+                           torch.full((after,), len(episode) - 1, dtype=torch.long)])
+        padded = episode[order].clone()
+        padded["padded"] = torch.ones(len(order), dtype=torch.bool)
+        padded["padded"][before: before + len(episode)] = False
+        episodes.append(padded)
     return torch.cat(episodes)
 
 

@@ -1,30 +1,59 @@
 """Control, eq. 3-4 and 8-12: impedance, sliding surface, sliding-mode law, extended visual error, V and sigma_c.
 
-Convention. The task controller takes a position step per control step,
-so the arm is velocity-commanded: the branch computes the TCP acceleration
-``u`` (m/s^2) and hands over the velocity ``v_cmd = xdot + u dt``. The
-nominal model is that the arm reaches ``v_cmd`` within the step. With
-e = x_d - x for a target that does not move, edot = -xdot and eddot = -u, so
-for the surface s = edot + lambda e (eq. 9)
+Convention. The task controller takes a position step per control step, so
+the arm is velocity-commanded: the branch hands over a TCP velocity ``v_cmd``
+for the next control step of ``dt`` seconds, and the nominal model is the
+discrete integrator x[k+1] = x[k] + dt v[k - d], with d = 0 (or one step of
+action delay, d = 1). With e = x_d - x for a target that does not move and
+the measured velocity xdot, the sliding surface (eq. 9) is
 
-    sdot = -u - lambda xdot.
+    s = edot + lambda e_f = lambda e_f - xdot.
 
-The law (eq. 10) is u = u_eq + K_s sat(s / phi) with the equivalent control
-u_eq = -lambda xdot + s / dt, which reaches the surface within one control
-step under the nominal model. Then sdot = -s / dt - K_s sat(s / phi), hence
-Vdot = s^T sdot = -||s||^2 / dt - K_s s^T sat(s / phi) <= 0, and
-Vdot <= -eta ||s|| outside the boundary layer whenever K_s >= eta (eq. 4).
-Written out, v_cmd = lambda e_f - lambda dt xdot + K_s dt sat(s / phi):
-on the surface the arm closes the error at the rate lambda. The paper's sgn
-is replaced by sat(s / phi), a boundary layer of width phi, which removes
-chattering; inside it the law is linear in s. (The paper writes
--K_s sgn(s) for its sign convention of u.) The command is limited smoothly
-to a learned speed v_max, v_cmd <- v_max tanh(v_cmd / v_max), per axis.
+The law (eq. 10, velocity form) is v_cmd = lambda_s e_f + K_s sat(s / phi):
+a servo at the rate lambda_s plus the switching term, with the paper's sgn
+replaced by sat(s / phi), a boundary layer of width phi (m/s) that removes
+chattering.
+
+Discrete-time conditions (the branch runs at dt = 50 ms, so a
+continuous-time derivation does not hold: the one-step equivalent control
+u_eq = s / dt is a deadbeat loop gain of 1, whose pole moves to -1.6 under
+one step of delay). Write g_s = lambda_s dt and g = lambda dt, and neglect
+the switching term (K_s is small, a robustness margin):
+
+- d = 0: e[k+1] = (1 - g_s) e[k], monotone without overshoot for 0 < g_s <= 1;
+- d = 1: e[k+1] = e[k] - g_s e[k-1], characteristic z^2 - z + g_s = 0, real
+  positive poles p = (1 +- sqrt(1 - 4 g_s)) / 2 iff g_s <= 1/4, so the error
+  decays monotonically without overshoot; lambda_s is parametrised to keep
+  g_s <= 1/4 (it starts at 0.22);
+- V = 1/2 s^T s (eq. 3) must not grow (eq. 4 in discrete form). From rest,
+  s = lambda e >= 0; it stays >= 0 and shrinks while the arm is slower than
+  the surface's rate, lambda e >= xdot, and the velocity falls by no more
+  than 1 / (1 + g) per step: s[k] - s[k+1] = (1 + g) xdot[k+1] - xdot[k].
+  The servo's velocity falls by its slowest pole p per step (1 - g_s, or
+  the larger root above), so the condition is g >= 1 / p - 1; lambda is
+  parametrised as lambda = (1 + softplus(.)) / dt >= 1 / dt, which meets it
+  for every g_s <= 1/4 (1 / p - 1 <= 1). The state then reaches the surface
+  from one side, never crossing it: a reaching law chosen for the discrete
+  loop in place of the continuous equivalent control. lambda = 1 / dt is
+  also the surface the demonstrations' own servo (half the remaining error
+  per step) slides on, so L_stab does not pull against behaviour cloning.
+
+The command is limited smoothly to a learned speed v_max,
+v_cmd <- v_max tanh(v_cmd / v_max), per axis.
 
 Impedance (eq. 8), M_d eddot + D_d edot + K_d e = F_e, is used in its
 quasi-static form: a contact force F_e shifts the error the arm accepts by
 K_d^-1 F_e, e_c = e - K_d^-1 F_e, so the arm yields to contact instead of
-pushing through it.
+pushing through it. The wrist sensor reports the wrench in the flange frame;
+it is rotated into the world frame (the frame of e) with the TCP's
+orientation, which the flange shares. Only contact moves the target: the
+part of ||F|| within a deadband of ``force_deadband`` newtons (the weight
+of a held object, up to half a kilogram, and the tool's inertial transients
+while it accelerates) is removed first, so free-space motion and holding
+an object leave the impedance target where it is. The yield is bounded,
+smoothly, to ``max_yield`` (5 mm): pressing on the table or an object can
+reach hundreds of newtons in the simulator, which K_d^-1 F alone would turn
+into a target half a metre away.
 
 Extended error (eq. 11): e_f = e_c - R_wc J_v^+ (s_v - s_v*), with s_v the
 keypoints' normalised image coordinates, s_v* their learned desired values,
@@ -93,9 +122,36 @@ def lyapunov(s: torch.Tensor) -> torch.Tensor:
     return 0.5 * (s**2).sum(-1)
 
 
-def lyapunov_hinge(v_dot: torch.Tensor, s: torch.Tensor, eta: float) -> torch.Tensor:
-    """Eq. 20, L_stab = max(0, Vdot + eta ||s||), per sample: zero wherever eq. 4 holds."""
-    return F.relu(v_dot + eta * torch.linalg.norm(s, dim=-1))
+def lyapunov_hinge(v_dot: torch.Tensor, s: torch.Tensor, eta: float, boundary: torch.Tensor | float = 0.0
+                   ) -> torch.Tensor:
+    """Eq. 20, L_stab = max(0, Vdot + eta ||s||), per sample: zero wherever eq. 4 holds. Inside the
+    boundary layer (||s|| <= ``boundary``) the reaching condition is Vdot <= 0 alone: a linear decay there has
+    Vdot of order ||s||^2, which no eta ||s|| can bound as s goes to 0."""
+    norm = torch.linalg.norm(s, dim=-1)
+    return F.relu(v_dot + eta * norm * (norm > boundary).float())
+
+
+def wrench_to_world(force_flange: torch.Tensor, tcp_quaternion: torch.Tensor) -> torch.Tensor:
+    """(B, 3) flange-frame force -> world frame, with the TCP's wxyz orientation (the flange's)."""
+    from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
+
+    return (quaternion_to_matrix(tcp_quaternion) @ force_flange[..., None])[..., 0]
+
+
+def contact_force(force_world: torch.Tensor, deadband: float) -> torch.Tensor:
+    """The force beyond a deadband of ``deadband`` N in magnitude, same direction (0 within it)."""
+    norm = torch.linalg.norm(force_world, dim=-1, keepdim=True)
+    return force_world * (F.relu(norm - deadband) / norm.clamp(min=1e-9))
+
+
+def softplus_inverse(value: float) -> torch.Tensor:
+    """softplus^-1(v) = v + log(1 - exp(-v)), finite for large v (log(expm1(v)) overflows float32 past 88)."""
+    v = torch.tensor(float(value), dtype=torch.float64)
+    return (v + torch.log(-torch.expm1(-v))).float()
+
+
+MAX_SERVO_GAIN = 0.25
+"""the largest per-step servo gain lambda_s dt with real, positive poles under one step of delay"""
 
 
 @dataclass
@@ -112,39 +168,63 @@ class ControlOutput:
 
 
 class SlidingModeImpedance(nn.Module):
-    """Eq. 8-12 with learnable positive gains (diagonal lambda, K_s, K_d; boundary layer phi; speed limit v_max)."""
+    """Eq. 8-12 with learnable gains: the servo rate lambda_s (lambda_s dt <= 1/4), the surface slope
+    lambda >= 1 / dt, K_s, K_d (positive, diagonal), the boundary layer phi and the speed limit v_max."""
 
-    def __init__(self, lam: float = 20.0, switching_gain: float = 0.5, stiffness: float = 300.0,
-                 boundary: float = 0.05, dt: float = 0.05, feature_dim: int = 64, max_speed: float = 0.5):
+    def __init__(self, servo_gain: float = 0.22, surface_margin: float = 0.01, switching_gain: float = 0.002,
+                 stiffness: float = 1000.0, boundary: float = 0.05, dt: float = 0.05, feature_dim: int = 64,
+                 max_speed: float = 0.5, force_deadband: float = 5.0, max_yield: float = 0.005):
         super().__init__()
-        inv = lambda v: torch.log(torch.expm1(torch.tensor(float(v))))  # softplus^-1
-        self.raw_lam = nn.Parameter(inv(lam).repeat(3))
+        if not 0 < servo_gain < MAX_SERVO_GAIN:
+            raise ValueError(f"servo_gain (lambda_s dt) must be in (0, {MAX_SERVO_GAIN}), got {servo_gain}")
+        inv = softplus_inverse
+        logit = lambda p: torch.log(torch.tensor(p / (1 - p)))
+        self.raw_servo = nn.Parameter(logit(servo_gain / MAX_SERVO_GAIN).repeat(3))
+        self.raw_lam = nn.Parameter(inv(surface_margin).repeat(3))
         self.raw_switching = nn.Parameter(inv(switching_gain).repeat(3))
         self.raw_stiffness = nn.Parameter(inv(stiffness).repeat(3))
         self.raw_boundary = nn.Parameter(inv(boundary))
         self.raw_max_speed = nn.Parameter(inv(max_speed))
         self.dt = dt
+        self.force_deadband = force_deadband
+        self.max_yield = max_yield
         self.log_var_head = nn.Sequential(nn.Linear(9, feature_dim), nn.ReLU(), nn.Linear(feature_dim, 3))
 
     @property
     def lam(self) -> torch.Tensor:
-        return F.softplus(self.raw_lam)
+        """The surface slope lambda (1/s), >= 1 / dt."""
+        return (1.0 + F.softplus(self.raw_lam)) / self.dt
 
-    def forward(self, x: torch.Tensor, x_dot: torch.Tensor, x_d: torch.Tensor, force: torch.Tensor,
-                visual_correction: torch.Tensor | None = None) -> ControlOutput:
-        lam, k_s, k_d = self.lam, F.softplus(self.raw_switching), F.softplus(self.raw_stiffness)
-        phi = F.softplus(self.raw_boundary)
-        e = x_d - x
-        e_c = e - force / k_d  # eq. 8, quasi-static
+    @property
+    def servo_rate(self) -> torch.Tensor:
+        """lambda_s (1/s), with lambda_s dt < 1/4."""
+        return MAX_SERVO_GAIN * torch.sigmoid(self.raw_servo) / self.dt
+
+    @property
+    def boundary(self) -> torch.Tensor:
+        return F.softplus(self.raw_boundary)
+
+    def sliding_surface(self, x: torch.Tensor, x_dot: torch.Tensor, x_d: torch.Tensor, force_world: torch.Tensor,
+                        visual_correction: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(e_f, s) of eq. 8, 9 and 11."""
+        k_d = F.softplus(self.raw_stiffness)
+        yield_ = contact_force(force_world, self.force_deadband) / k_d  # eq. 8, quasi-static
+        e_c = (x_d - x) - self.max_yield * torch.tanh(yield_ / self.max_yield)
         e_f = e_c if visual_correction is None else e_c - visual_correction  # eq. 11
-        e_dot = -x_dot
-        s = e_dot + lam * e_f  # eq. 9
-        u = -lam * x_dot + s / self.dt + k_s * saturate(s / phi)  # eq. 10, u_eq + switching
+        return e_f, self.lam * e_f - x_dot  # eq. 9, edot = -xdot
+
+    def forward(self, x: torch.Tensor, x_dot: torch.Tensor, x_d: torch.Tensor, force_world: torch.Tensor,
+                visual_correction: torch.Tensor | None = None) -> ControlOutput:
+        """``force_world``: the wrist force in the world frame (:func:`wrench_to_world`)."""
+        lam, k_s, phi = self.lam, F.softplus(self.raw_switching), self.boundary
+        e_f, s = self.sliding_surface(x, x_dot, x_d, force_world, visual_correction)
+        v = self.servo_rate * e_f + k_s * saturate(s / phi)  # eq. 10, velocity form
         v_max = F.softplus(self.raw_max_speed)
-        v_cmd = v_max * torch.tanh((x_dot + u * self.dt) / v_max)
+        v_cmd = v_max * torch.tanh(v / v_max)
         grad_norm = torch.linalg.norm(lam * s, dim=-1)
-        log_var = self.log_var_head(torch.cat([e_f, x_dot, force], -1)).clamp(-12, 6)
+        log_var = self.log_var_head(torch.cat([e_f, x_dot, force_world], -1)).clamp(-12, 6)
         step_dm = self.dt * 10.0  # m/s -> dm per control step
         sigma_c = grad_norm * self.dt * step_dm + log_var.exp().sum(-1) * step_dm**2  # eq. 12
+        u = (v_cmd - x_dot) / self.dt  # the TCP acceleration the command asks for
         return ControlOutput(u=u, v_cmd=v_cmd, s=s, V=lyapunov(s), e_f=e_f, grad_V_norm=grad_norm,
                              log_var=log_var, sigma_c=sigma_c, lam=lam)

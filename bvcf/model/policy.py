@@ -8,6 +8,16 @@ translation is the control branch's velocity command ``v_cmd`` (servoing to
 the visual target) over one control step, plus the head's correction from
 the fused GAT-TF state; rotation and gripper come from the head.
 
+The hold (a departure from the paper, which does not say how a policy holds
+still): once the policy has commanded the gripper closed, it is *latched*
+(:mod:`.hold`) and the control branch servoes to a world-frame point, the
+TCP position where the latch began plus a learned offset (the lift),
+instead of the visual target, which moves with the hand. While latched the
+head's translation and rotation corrections and the visual term of eq. 11
+are off, so the arm settles on that point with the servo's restoring force
+and holds still. Proprioceptive and F/T inputs of the encoders are
+normalised with the demonstrations' statistics (``fit_to_data``).
+
 Loss (eq. 18): L = L_task + lambda_1 L_stab + lambda_2 L_recon, where
 - L_task (eq. 19) compares what the fused state decodes to with the
   demonstrated motion x_d: the squared error of the action, plus the
@@ -16,8 +26,11 @@ Loss (eq. 18): L = L_task + lambda_1 L_stab + lambda_2 L_recon, where
   Sigma_c of eq. 12 is learned), plus, where the demonstrations record the
   task's target (``target_position``: the object, the hole), the squared
   error of the visual target estimate that the control branch servoes to;
-- L_stab (eq. 20) = max(0, Vdot + eta ||s||) with Vdot = s^T sdot for the
-  fused action's velocity under the nominal model (see :mod:`.control`);
+- L_stab (eq. 20) = max(0, Vdot + eta ||s||) (eta only outside the boundary
+  layer), with Vdot the discrete change of V over one step of the nominal
+  model when the arm executes the fused action (see :mod:`.control`). The
+  target is detached inside L_stab: the hinge constrains the action, and
+  cannot be met by moving the target the surface is built on;
 - L_recon (eq. 21) = ||I_t - I_hat_t||^2 of a decoder from the visual
   feature maps to the RGB-D image at 1/4 resolution.
 The visual target x_d that the control branch servoes to comes from the
@@ -38,9 +51,13 @@ from torch import nn
 
 from bvcf.agents.ur5e.kinematics import position_jacobian
 
-from .control import SlidingModeImpedance, lyapunov_hinge, normalize_pixels, visual_error_correction
+from bvcf.data.normalization import ObservationNormalizer
+
+from .control import (SlidingModeImpedance, lyapunov, lyapunov_hinge, normalize_pixels, visual_error_correction,
+                      wrench_to_world)
 from .fusion import UAAF
 from .gat_tf import GATTemporalFusion
+from .hold import hold_latch, step_latch
 from .perception import VisualPerception
 
 OBS_KEYS = ("rgb", "depth", "intrinsic", "extrinsic", "qpos", "qvel", "tcp_pose", "ft_wrench")
@@ -85,6 +102,10 @@ class BVCFConfig:
     costs about what a 0.3 error of the gripper command does"""
     memory: int = 8
     """steps the LSTM sees in ``act``, from a zero state, as in the training windows"""
+    hold_latch: bool = False
+    """after the gripper closes, servo to a world-frame point latched there (see the module docstring); on for
+    tasks that end holding the object still (``ends_holding``: UR5eGrasp-v1), where carrying or inserting
+    does not follow the grasp"""
 
 
 @dataclass
@@ -117,6 +138,11 @@ class BVCFPolicy(nn.Module):
         self.temporal = GATTemporalFusion(c.feature_dim, 4, c.heads, c.head_dim, c.hidden, enabled=c.gat_tf)
         self.head = nn.Sequential(nn.Linear(c.hidden + c.feature_dim, c.hidden), nn.ReLU(), nn.Linear(c.hidden, ACTION_DIM))
         self.decoder = nn.Sequential(nn.Conv2d(c.channels, c.channels, 3, padding=1), nn.ReLU(), nn.Conv2d(c.channels, 4, 1))
+        self.normalizer = ObservationNormalizer()
+        self.hold_offset = nn.Parameter(torch.zeros(3))  # the latched point's offset: the lift
+        self._latched: Optional[torch.Tensor] = None  # (B,) bool
+        self._latch_point: Optional[torch.Tensor] = None  # (B, 3)
+        self._last_gripper: Optional[torch.Tensor] = None  # (B,) the previous gripper command
         self._history: Optional[torch.Tensor] = None  # (B, memory, nodes, dim) of the last steps
         self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset
 
@@ -130,24 +156,43 @@ class BVCFPolicy(nn.Module):
         estimate = (weights[..., None] * detach(per.keypoints_world)).sum(1)  # x_v: where vision puts the target
         tcp = obs["tcp_pose"].float()
         qpos, qvel = obs["qpos"].float(), obs["qvel"].float()
-        offset = self.target_offset(torch.cat([features, qpos, tcp], -1))
+        arm = self.normalizer.cat(obs, ("qpos", "tcp_pose"))
+        offset = self.target_offset(torch.cat([features, arm], -1))
         target = estimate + 0.2 * torch.tanh(offset)  # x_d the control branch servoes to: up to 20 cm off the target
+        latched = self._latch_of(obs, tcp)
+        if latched is not None:
+            target = torch.where(latched[:, None], obs["hold_position"].float() + self.hold_offset, target)
         x_dot = (position_jacobian(qpos[:, :6]).float() @ qvel[:, :6, None])[..., 0]
         force = obs["ft_wrench"].float()
+        force_world = wrench_to_world(force[:, :3], tcp[:, 3:7])
         rotation_wc = obs["extrinsic"][:, :, :3].float().transpose(1, 2)
         normalized = normalize_pixels(detach(per.keypoints_pixel), obs["intrinsic"].float())
         correction = visual_error_correction(normalized, torch.tanh(self.desired_features).expand_as(normalized),
                                              detach(per.keypoint_depth), rotation_wc)
         # the correction is a small servo term: bound it to the scale of the workspace
         correction = 0.05 * torch.tanh(correction / 0.05)
-        ctrl = self.control(tcp[:, :3], x_dot, target, force[:, :3], correction)
+        if latched is not None:
+            correction = correction * (~latched[:, None]).float()
+        ctrl = self.control(tcp[:, :3], x_dot, target, force_world, correction)
         control_state = torch.cat([ctrl.u, ctrl.s, ctrl.e_f, ctrl.V[:, None]], -1)
         x_f, x_v, x_c, w_v, w_c = self.uaaf(features, control_state, detach(per.sigma_v), ctrl.sigma_c)
-        joint = self.joint_encoder(torch.cat([qpos, qvel, tcp], -1))
-        wrench = self.force_encoder(force)
+        joint = self.joint_encoder(self.normalizer.cat(obs, ("qpos", "qvel", "tcp_pose")))
+        wrench = self.force_encoder(self.normalizer("ft_wrench", force))
         nodes = torch.stack([2 * w_v[:, None] * x_v, joint, wrench, 2 * w_c[:, None] * x_c], 1)
         return dict(per=per, ctrl=ctrl, x_f=x_f, w_v=w_v, w_c=w_c, nodes=nodes, x_dot=x_dot, target=target,
-                    estimate=estimate)
+                    estimate=estimate, latched=latched, force_world=force_world, correction=correction,
+                    x=tcp[:, :3])
+
+    def _latch_of(self, obs: TensorDict, tcp: torch.Tensor) -> Optional[torch.Tensor]:
+        """(B,) whether the step is latched (``hold_latched`` in the observation: the dataset adds it to
+        demonstrations, ``act`` and ``loss`` fill it), None without the latch or the key."""
+        if not self.config.hold_latch or "hold_latched" not in obs.keys():
+            return None
+        return obs["hold_latched"].reshape(-1).bool()
+
+    def fit_to_data(self, steps: TensorDict) -> None:
+        """The normalisation statistics of the demonstrations' observations."""
+        self.normalizer.fit(steps["observation"])
 
     def forward(self, obs: TensorDict, state=None):
         """obs with batch (B, T), a window from a zero LSTM state -> (action (B, T, 7), step features,
@@ -157,14 +202,17 @@ class BVCFPolicy(nn.Module):
         step = self._step_features(flat)
         out, attention, state = self.temporal(step["nodes"].view(b, t, *step["nodes"].shape[1:]), state)
         raw = self.head(torch.cat([out, step["x_f"].view(b, t, -1)], -1))
-        return self._action(raw, step["ctrl"].v_cmd.view(b, t, 3)), step, attention, state
+        latched = None if step["latched"] is None else step["latched"].view(b, t)
+        return self._action(raw, step["ctrl"].v_cmd.view(b, t, 3), latched), step, attention, state
 
-    def _action(self, head: torch.Tensor, v_cmd: torch.Tensor) -> torch.Tensor:
+    def _action(self, head: torch.Tensor, v_cmd: torch.Tensor, latched: Optional[torch.Tensor]) -> torch.Tensor:
         """The control branch's velocity command as the translation step, plus the head's correction;
-        rotation and gripper from the head. Normalised to the controller's [-1, 1]."""
+        rotation and gripper from the head. Normalised to the controller's [-1, 1]. While latched the
+        arm's command is the servo's alone (no correction, no rotation)."""
         c = self.config
-        translation = v_cmd * c.control_dt / c.pos_scale + torch.tanh(head[..., :3])
-        return torch.cat([translation.clamp(-1, 1), torch.tanh(head[..., 3:])], -1)
+        free = torch.ones_like(head[..., :1]) if latched is None else (~latched[..., None]).float()
+        translation = v_cmd * c.control_dt / c.pos_scale + free * torch.tanh(head[..., :3])
+        return torch.cat([translation.clamp(-1, 1), free * torch.tanh(head[..., 3:6]), torch.tanh(head[..., 6:])], -1)
 
     # the policy interface -------------------------------------------------------
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
@@ -173,15 +221,27 @@ class BVCFPolicy(nn.Module):
             self._history = None
             return
         self._count[env_ids] = 0
+        self._latched[env_ids] = False
+        self._latch_point[env_ids] = 0.0
+        self._last_gripper[env_ids] = 1.0
 
     @torch.no_grad()
     def act(self, obs: TensorDict) -> TensorDict:
         """One step for a (B,) batch of observations. The LSTM runs from a zero state over the
         last ``memory`` steps of each env (fewer after a reset), as it does over training windows."""
         b = obs.batch_size[0]
+        if self._history is None or self._history.shape[0] != b:
+            self._history = None
+            self._latched = torch.zeros(b, dtype=torch.bool, device=obs.device)
+            self._latch_point = torch.zeros(b, 3, device=obs.device)
+            self._last_gripper = torch.ones(b, device=obs.device)
+        self._latched, self._latch_point = step_latch(self._latched, self._latch_point, self._last_gripper,
+                                                      obs["tcp_pose"][:, :3].float())
+        obs = obs.clone(False)
+        obs["hold_latched"], obs["hold_position"] = self._latched.clone(), self._latch_point.clone()
         step = self._step_features(obs)
         nodes = step["nodes"]
-        if self._history is None or self._history.shape[0] != b:
+        if self._history is None:
             self._history = nodes.new_zeros(b, self.config.memory, *nodes.shape[1:])
             self._count = torch.zeros(b, dtype=torch.long, device=nodes.device)
         self._history = torch.cat([self._history[:, 1:], nodes[:, None]], 1)
@@ -196,11 +256,13 @@ class BVCFPolicy(nn.Module):
                 if attention is None:
                     attention = alpha.new_zeros(b, *alpha.shape[2:])
                 attention[envs] = alpha[:, -1]
-        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd)
+        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["latched"])
+        self._last_gripper = action[:, 6].clone()
         per, ctrl = step["per"], step["ctrl"]
         result = TensorDict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=per.sigma_v,
                             sigma_c=ctrl.sigma_c, V=ctrl.V, keypoints=per.keypoints_pixel,
-                            visual_target=step["estimate"], batch_size=obs.batch_size)
+                            visual_target=step["estimate"], hold_latched=self._latched.clone(),
+                            batch_size=obs.batch_size)
         if attention is not None:
             result["attention"] = attention
         return result
@@ -210,6 +272,8 @@ class BVCFPolicy(nn.Module):
         c = self.config
         obs, target_action = batch["observation"], batch["action"].float()
         b, t = obs.batch_size[:2]
+        if c.hold_latch and "hold_latched" not in obs.keys():
+            obs = with_hold_latch(obs, batch.get("executed_action", batch["action"]))
         action, step, _, _ = self.forward(obs)
         per, ctrl = step["per"], step["ctrl"]
         action_error = weighted_action_error(action, target_action, c.translation_weight)
@@ -221,10 +285,7 @@ class BVCFPolicy(nn.Module):
             # demonstrations record (in dm, so that a 10 cm miss costs 1)
             miss = (step["estimate"] - batch["target_position"].reshape(b * t, 3).float()) * 10.0
             loss_task = loss_task + (miss**2).sum(-1).mean()
-        # eq. 20: Vdot = s^T sdot, sdot = -(v_f - xdot) / dt - lambda xdot for the fused action's velocity v_f
-        v_f = action[..., :3].reshape(b * t, 3) * c.pos_scale / c.control_dt
-        s_dot = -(v_f - step["x_dot"]) / c.control_dt - ctrl.lam * step["x_dot"]
-        loss_stab = lyapunov_hinge((ctrl.s * s_dot).sum(-1), ctrl.s, c.eta).mean()
+        loss_stab = self.stability_hinge(step, action.reshape(b * t, -1)).mean()
         image = self.perception.image_tensor(obs["rgb"].reshape(b * t, *obs["rgb"].shape[2:]),
                                              obs["depth"].reshape(b * t, *obs["depth"].shape[2:]))
         reconstruction = self.decoder(per.feature_maps)
@@ -232,4 +293,32 @@ class BVCFPolicy(nn.Module):
         total = loss_task + c.lambda_1 * loss_stab + c.lambda_2 * loss_recon
         return TensorDict(loss=total, loss_task=loss_task, loss_stab=loss_stab, loss_recon=loss_recon,
                           w_v=step["w_v"].mean().detach(), batch_size=[])
+
+    def stability_hinge(self, step: dict, action: torch.Tensor) -> torch.Tensor:
+        """Eq. 20 per sample, in discrete form: the surface s of the step with its target detached, and
+        s' after one step of the nominal model in which the arm moves at the fused action's velocity v_f,
+        s' = lambda (e_f - dt v_f) - v_f; Vdot = (V(s') - V(s)) / dt."""
+        c = self.config
+        control = self.control
+        x_dot = step["x_dot"]
+        e_f, s = control.sliding_surface(step["x"], x_dot, step["target"].detach(), step["force_world"],
+                                         step["correction"].detach())
+        v_f = action[:, :3] * c.pos_scale / c.control_dt
+        s_next = control.lam * (e_f - c.control_dt * v_f) - v_f
+        v_dot = (lyapunov(s_next) - lyapunov(s)) / c.control_dt
+        return lyapunov_hinge(v_dot, s, c.eta, control.boundary)
+
+
+def with_hold_latch(obs: TensorDict, executed_action: torch.Tensor) -> TensorDict:
+    """(B, T) observations with ``hold_latched``/``hold_position`` filled from the window's own executed
+    actions, as if each window began unlatched (demonstrations carry the episode's own, see
+    :func:`bvcf.data.dataset.load_demonstrations`)."""
+    b, t = obs.batch_size[:2]
+    latched = torch.zeros(b, t, dtype=torch.bool)
+    points = torch.zeros(b, t, 3)
+    for i in range(b):
+        latched[i], points[i] = hold_latch(executed_action[i, :, 6].float(), obs["tcp_pose"][i, :, :3].float())
+    obs = obs.clone(False)
+    obs["hold_latched"], obs["hold_position"] = latched, points
+    return obs
 

@@ -1,0 +1,124 @@
+"""Labels: DART-style collection trains on the expert's clean command; DAgger labels the policy's own states,
+resumes a killed round without losing or doubling an episode, and refuses what it cannot label."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import h5py
+import pytest
+import torch
+
+from bvcf.data.collect import CollectConfig, collect
+from bvcf.data.dagger import DAGGER_SEED_BASE, dagger_seed, round_file
+from bvcf.data.dataset import LABEL_DATASET, load_demonstrations
+from bvcf.model.hold import hold_latch, step_latch
+from bvcf.train import TrainConfig, check_config, train
+
+
+@pytest.fixture(scope="module")
+def noisy_demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("noisy")
+    return collect(CollectConfig(task="UR5eGrasp-v1", episodes=2, obs_mode="rgbd", camera_size=32, out=out,
+                                 action_noise=0.1)).trajectory_path
+
+
+def test_noisy_collection_stores_the_clean_label_and_training_uses_it(noisy_demos):
+    with h5py.File(noisy_demos, "r") as f:
+        executed, clean = f["traj_0"]["actions"][()], f["traj_0"][LABEL_DATASET][()]
+    assert executed.shape == clean.shape
+    open_gripper = clean[:, 6] > 0
+    difference = executed[:, :3] - clean[:, :3]
+    assert abs(difference[open_gripper]).max() > 0.05  # the perturbation was executed ...
+    assert abs(difference[~open_gripper]).max() == 0.0  # ... only while approaching
+    steps = load_demonstrations(noisy_demos, "UR5eGrasp-v1")
+    first = steps[steps["episode"] == 0]
+    torch.testing.assert_close(first["action"], torch.from_numpy(clean))  # the label is the clean command
+    torch.testing.assert_close(first["executed_action"], torch.from_numpy(executed))
+
+
+def test_the_hold_latch_follows_the_executed_gripper_commands():
+    gripper = torch.tensor([1.0, 1.0, -1.0, -1.0, -1.0, 1.0, -1.0])
+    tcp = torch.arange(21, dtype=torch.float32).reshape(7, 3)
+    latched, points = hold_latch(gripper, tcp)
+    assert latched.tolist() == [False, False, False, True, True, True, False]
+    torch.testing.assert_close(points[3], tcp[3])
+    torch.testing.assert_close(points[5], tcp[3])  # held from the first latched step
+    assert float(points[0].abs().sum()) == 0.0 and float(points[6].abs().sum()) == 0.0
+    # the step-by-step rule in act() gives the same
+    state, point = torch.zeros(1, dtype=torch.bool), torch.zeros(1, 3)
+    previous = torch.ones(1)
+    for t in range(7):
+        state, point = step_latch(state, point, previous, tcp[t: t + 1])
+        assert bool(state[0]) == bool(latched[t])
+        torch.testing.assert_close(point[0], points[t])
+        previous = gripper[t: t + 1]
+
+
+def test_a_latched_policy_commands_only_the_servo_towards_the_latched_point():
+    from test_model import fake_batch
+
+    from bvcf.model.policy import BVCFConfig, BVCFPolicy
+
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig(hold_latch=True))
+    obs = fake_batch(b=2, t=1)["observation"][:, 0]
+    obs["qvel"][:] = 0.0
+    obs["ft_wrench"][:] = 0.0
+    policy.reset()
+    policy.act(obs)  # the memory starts
+    policy._latched[:] = True
+    policy._last_gripper[:] = -1.0
+    with torch.no_grad():
+        policy.hold_offset.copy_(torch.tensor([0.0, 0.0, 0.05]))
+    policy._latch_point = obs["tcp_pose"][:, :3].clone() - policy.hold_offset  # the target is where the TCP is
+    out = policy.act(obs)
+    assert bool(out["hold_latched"].all())
+    torch.testing.assert_close(out["action"][:, :6], torch.zeros(2, 6), atol=1e-6, rtol=0)  # it holds still
+
+
+def test_dagger_refuses_what_it_cannot_label():
+    with pytest.raises(ValueError, match="learns in the simulator"):
+        check_config(TrainConfig(method="rl_ppo", dagger_rounds=1))
+    with pytest.raises(ValueError, match="needs a privileged expert.*UR5eTable-v1 has none"):
+        check_config(TrainConfig(task="UR5eTable-v1", dagger_rounds=1))
+    assert DAGGER_SEED_BASE > 100_000 + 10_000 and dagger_seed(9, 9_999) < 1_000_000
+
+
+def _seeds(path):
+    episodes = json.loads(path.with_suffix(".json").read_text())["episodes"]
+    return [ep["reset_kwargs"]["seed"] for ep in episodes]
+
+
+def test_dagger_labels_the_policys_states_and_a_killed_round_resumes_without_doubling(noisy_demos, tmp_path,
+                                                                                     monkeypatch):
+    config = TrainConfig(demo_path=noisy_demos, camera_size=32, epochs=1, batch_size=2, window=4, run_dir=tmp_path,
+                         eval_episodes=0, dagger_rounds=2, dagger_episodes=2, dagger_epochs=1)
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    flushes = {"n": 0}
+    real_flush = RecordEpisode.flush_trajectory
+
+    def dies_in_round_two(self, *args, **kwargs):
+        flushes["n"] += 1
+        if flushes["n"] == 3:  # round 1's two episodes are done; killed after round 2's first
+            real_flush(self, *args, **kwargs)
+            raise KeyboardInterrupt
+        return real_flush(self, *args, **kwargs)
+
+    monkeypatch.setattr(RecordEpisode, "flush_trajectory", dies_in_round_two)
+    with pytest.raises(KeyboardInterrupt):
+        train(config)
+    monkeypatch.setattr(RecordEpisode, "flush_trajectory", real_flush)
+    first = round_file(tmp_path, 1)
+    before = first.read_bytes()
+    assert not (round_file(tmp_path, 2).parent / "round.json").exists()
+    result = train(dataclasses.replace(config, resume=True))
+    assert first.read_bytes() == before  # the finished round is kept as it was
+    assert _seeds(first) == [dagger_seed(1, 0), dagger_seed(1, 1)]
+    assert _seeds(round_file(tmp_path, 2)) == [dagger_seed(2, 0), dagger_seed(2, 1)]  # once each
+    assert result["dagger_rounds"] == 2
+    labelled = load_demonstrations(round_file(tmp_path, 2), "UR5eGrasp-v1")
+    # the policy's commands were executed; the labels are the expert's, which differ from them
+    assert not torch.allclose(labelled["action"], labelled["executed_action"])
