@@ -241,7 +241,8 @@ def train(config: TrainConfig) -> dict:
                          f"it has {', '.join(sorted(steps['observation'].keys()))}")
     loss_module = LossModule(policy)
     if world > 1:
-        loss_module = nn.parallel.DistributedDataParallel(loss_module)
+        # static: the same parameters take part in every step, some of them never (a switched-off term's)
+        loss_module = nn.parallel.DistributedDataParallel(loss_module, static_graph=True)
     if hasattr(policy, "fit_to_data"):  # dataset statistics the method keeps (action ranges, bins)
         policy.fit_to_data(steps)
     optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=config.lr)

@@ -51,9 +51,11 @@ part of ||F|| within a deadband of ``force_deadband`` newtons (the weight
 of a held object, up to half a kilogram, and the tool's inertial transients
 while it accelerates) is removed first, so free-space motion and holding
 an object leave the impedance target where it is. The yield is bounded,
-smoothly, to ``max_yield`` (5 mm): pressing on the table or an object can
-reach hundreds of newtons in the simulator, which K_d^-1 F alone would turn
-into a target half a metre away.
+smoothly, to ``max_yield``: pressing on the table or an object can reach
+hundreds of newtons in the simulator, which K_d^-1 F alone would turn into a
+target half a metre away. ``max_yield = 0`` turns the yield off; BVCF's
+config chooses (``BVCFConfig.impedance_yield``, off by default: on the grasp
+task a 5 mm yield measured 69/100 held-out grasps against 89/100 without).
 
 Extended error (eq. 11): e_f = e_c - R_wc J_v^+ (s_v - s_v*), with s_v the
 keypoints' normalised image coordinates, s_v* their learned desired values,
@@ -208,8 +210,10 @@ class SlidingModeImpedance(nn.Module):
                         visual_correction: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(e_f, s) of eq. 8, 9 and 11."""
         k_d = F.softplus(self.raw_stiffness)
-        yield_ = contact_force(force_world, self.force_deadband) / k_d  # eq. 8, quasi-static
-        e_c = (x_d - x) - self.max_yield * torch.tanh(yield_ / self.max_yield)
+        e_c = x_d - x
+        if self.max_yield > 0:
+            yield_ = contact_force(force_world, self.force_deadband) / k_d  # eq. 8, quasi-static
+            e_c = e_c - self.max_yield * torch.tanh(yield_ / self.max_yield)
         e_f = e_c if visual_correction is None else e_c - visual_correction  # eq. 11
         return e_f, self.lam * e_f - x_dot  # eq. 9, edot = -xdot
 

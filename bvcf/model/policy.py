@@ -102,6 +102,10 @@ class BVCFConfig:
     costs about what a 0.3 error of the gripper command does"""
     memory: int = 8
     """steps the LSTM sees in ``act``, from a zero state, as in the training windows"""
+    impedance_yield: float = 0.0
+    """m: the most a contact force (beyond 5 N, in the world frame) may move the impedance target (eq. 8); 0
+    turns it off. Measured on UR5eGrasp-v1 (python -m bvcf.train, 100 held-out seeds): 0.005 gave 69/100,
+    unbounded 52/100, off 89/100"""
     hold_latch: bool = False
     """after the gripper closes, servo to a world-frame point latched there (see the module docstring); on for
     tasks that end holding the object still (``ends_holding``: UR5eGrasp-v1), where carrying or inserting
@@ -129,7 +133,7 @@ class BVCFPolicy(nn.Module):
         self.target_offset = nn.Sequential(nn.Linear(c.feature_dim + 8 + 7, c.feature_dim), nn.ReLU(),
                                            nn.Linear(c.feature_dim, 3))
         self.desired_features = nn.Parameter(torch.zeros(c.num_keypoints, 2))  # s_v* of eq. 11
-        self.control = SlidingModeImpedance(dt=c.control_dt, feature_dim=c.feature_dim)
+        self.control = SlidingModeImpedance(dt=c.control_dt, feature_dim=c.feature_dim, max_yield=c.impedance_yield)
         control_dim = 3 + 3 + 3 + 1  # u, s, e_f, V
         mode = "learned" if c.static_fusion else ("uncertainty" if c.uaaf else "equal")
         self.uaaf = UAAF(c.feature_dim, control_dim, c.feature_dim, c.beta, mode=mode)
