@@ -48,6 +48,10 @@ EXPERT_LABEL = "expert"
 achievable on the task and level, not a competitor (no p-value against it)"""
 
 
+TABLE1_ROWS = (*TABLE1_METHODS, EXPERT_LABEL)
+"""Table 1's rows: the paper's seven methods, then the privileged expert as a reference row"""
+
+
 class PrivilegedExpertPolicy:
     """The task's scripted expert (:mod:`bvcf.tasks.experts`) behind the policy interface: it ignores the
     observation and acts on the true state of ``env`` (a :class:`bvcf.envs.ManiSkillTorchRLEnv`)."""
@@ -137,7 +141,7 @@ def evaluate_policy(policy, task: str, episodes: int, seed_start: int, camera_si
 
 @dataclass
 class EvaluateConfig:
-    methods: tuple[str, ...] = (*TABLE1_METHODS, EXPERT_LABEL)
+    methods: tuple[str, ...] = TABLE1_ROWS
     """method labels: registry names, bvcf-no_uaaf / bvcf-no_gat_tf / bvcf-no_e2e for the ablations
     (Table 2: --methods bvcf bvcf-no_uaaf bvcf-no_gat_tf bvcf-no_e2e static_attention), and expert (the
     privileged scripted expert, a reference row)"""

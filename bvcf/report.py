@@ -36,10 +36,7 @@ from bvcf.files import atomic_write_text, temporary_path  # noqa: E402
 from bvcf.stats import (bonferroni, bootstrap_ci, cliffs_delta, cliffs_magnitude, iqm, rank_sum_p,  # noqa: E402
                         stratified_bootstrap_ci)
 
-from bvcf.evaluate import EXPERT_LABEL, TABLE1_METHODS, TABLE2_METHODS as TABLE2  # noqa: E402
-
-TABLE1 = (*TABLE1_METHODS, EXPERT_LABEL)
-"""Table 1's rows: the paper's seven methods, then the privileged expert as a reference row"""
+from bvcf.evaluate import EXPERT_LABEL, TABLE1_ROWS as TABLE1, TABLE2_METHODS as TABLE2  # noqa: E402
 REFERENCE = "bvcf"
 EVENT_COLORS = {"object_push": "tab:red", "arm_push": "tab:orange", "occluded": "0.6"}
 

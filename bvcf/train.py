@@ -32,6 +32,7 @@ from torch import nn
 from tqdm import tqdm
 
 from bvcf.data.collect import CollectConfig, collect, trajectory_stem
+from bvcf.data.dagger import check_labellable, collect_round, round_file
 from bvcf.data.dataset import augment, load_demonstrations, pad_episodes, window_buffer
 from bvcf.checkpoint import atomic_save, clean_run_folder, resume_checkpoint
 from bvcf.cli import run_command
@@ -185,8 +186,6 @@ def check_config(config: TrainConfig) -> None:
         if getattr(config, name) < low:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(config, name)}")
     if config.dagger_rounds:
-        from bvcf.data.dagger import check_labellable
-
         if learns_online(config.method):
             raise ValueError(f"--dagger-rounds: {config.method} learns in the simulator from rewards, not from "
                              f"labelled demonstrations")
@@ -266,21 +265,18 @@ def train(config: TrainConfig) -> dict:
     # phase 0 learns from the demonstrations; phase r >= 1 from them and DAgger rounds 1..r
     datasets, phase_start, total_steps, stopped = [steps], 0, 0, False
     for phase in range(config.dagger_rounds + 1):
-        if phase > 0:
-            if step < phase_start:  # a later phase's data is collected once this one's training is done
-                break
-            from bvcf.data.dagger import collect_round
-
+        if phase > 0:  # reached only once the previous phase's training is done
             if main_rank:
-                round_path = collect_round(policy, config.task, run_dir, phase, config.dagger_episodes,
-                                           config.camera_size, config.device)
+                collect_round(policy, config.task, run_dir, phase, config.dagger_episodes, config.camera_size,
+                              config.device)
+                print(f"DAgger round {phase}: {config.dagger_episodes} episodes labelled in "
+                      f"{round_file(run_dir, phase)}")
             if world > 1:
                 dist.barrier()
-            from bvcf.data.dagger import round_file
-
-            datasets.append(load_demonstrations(round_file(run_dir, phase), config.task))
-            if main_rank:
-                print(f"DAgger round {phase}: {config.dagger_episodes} episodes labelled in {round_path}")
+            labelled = load_demonstrations(round_file(run_dir, phase), config.task)
+            # episode ids are per file; make them unique over the aggregate, as windows and padding go by them
+            labelled["episode"] += int(datasets[-1]["episode"].max()) + 1
+            datasets.append(labelled)
         aggregated = torch.cat(datasets) if len(datasets) > 1 else steps
         buffer = window_buffer(pad_episodes(aggregated, *getattr(policy, "padding", (0, 0))), window,
                                config.batch_size)

@@ -199,6 +199,13 @@ class Collection:
         return final
 
 
+def store_labels(recorder, labels: list) -> None:
+    """Write the labeller's commands of the episode ``recorder`` (ManiSkill's RecordEpisode) just flushed,
+    (T, A), as ``expert_actions`` beside its executed ``actions``."""
+    recorder._h5_file[f"traj_{recorder._episode_id}"].create_dataset(
+        LABEL_DATASET, data=torch.cat(labels).cpu().numpy().astype("float32"))
+
+
 def check_config(config: CollectConfig) -> None:
     """Every field in its valid range (ValueError naming it), before anything runs."""
     from bvcf.tasks import TASK_IDS
@@ -256,8 +263,7 @@ def collect(config: CollectConfig) -> CollectResult:
             keep = success or config.keep_failures
             env.flush_trajectory(save=keep)
             if keep:  # the expert's clean commands beside the executed (perturbed) ones
-                env._h5_file[f"traj_{env._episode_id}"].create_dataset(
-                    LABEL_DATASET, data=torch.cat(labels).cpu().numpy().astype("float32"))
+                store_labels(env, labels)
             env._h5_file.flush()
             done[seed] = keep
             collection.save_manifest(done)

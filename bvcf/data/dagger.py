@@ -26,8 +26,7 @@ import torch
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from bvcf.data.collect import CONTROL_MODE
-from bvcf.data.dataset import LABEL_DATASET
+from bvcf.data.collect import CONTROL_MODE, store_labels
 from bvcf.envs import flatten_observation
 from bvcf.files import atomic_write_json
 from bvcf.tasks import make_task
@@ -91,7 +90,7 @@ def collect_round(policy, task: str, run_dir: Path, round_index: int, episodes: 
             for _ in range(max_steps):
                 labels.append(expert.act().clone())  # the expert's command for the state the policy is in
                 flat = flatten_observation(obs)
-                td = TensorDict({key: value for key, value in flat.items()}, batch_size=[1]).to(device)
+                td = TensorDict(flat, batch_size=[1]).to(device)
                 with torch.no_grad():
                     action = policy.act(td)["action"].to(env.unwrapped.device)
                 obs, _, terminated, truncated, info = env.step(action)
@@ -101,8 +100,7 @@ def collect_round(policy, task: str, run_dir: Path, round_index: int, episodes: 
                 if bool(torch.as_tensor(truncated).any()):
                     break
             env.flush_trajectory(save=True)
-            env._h5_file[f"traj_{env._episode_id}"].create_dataset(
-                LABEL_DATASET, data=torch.cat(labels).cpu().numpy().astype("float32"))
+            store_labels(env, labels)
             env._h5_file.flush()
     finally:
         env.close()

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 
-from bvcf.files import hdf5_external_reference
+from bvcf.files import hdf5_external_reference, temporary_path
 from bvcf.tasks.base import distance_to_polyline
 from bvcf.tasks.disturbances import EVENTS
 
@@ -111,7 +111,7 @@ class Recording:
     def save(self, path: Path) -> Path:
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".h5.tmp")
+        tmp = temporary_path(path)
         with h5py.File(tmp, "w") as f:
             f.attrs["schema"] = SCHEMA_VERSION
             f.attrs["meta"] = json.dumps(self.meta)

@@ -57,7 +57,7 @@ from .control import (SlidingModeImpedance, lyapunov, lyapunov_hinge, normalize_
                       wrench_to_world)
 from .fusion import UAAF
 from .gat_tf import GATTemporalFusion
-from .hold import hold_latch, step_latch
+from .hold import step_latch
 from .perception import VisualPerception
 
 OBS_KEYS = ("rgb", "depth", "intrinsic", "extrinsic", "qpos", "qvel", "tcp_pose", "ft_wrench")
@@ -163,7 +163,7 @@ class BVCFPolicy(nn.Module):
         arm = self.normalizer.cat(obs, ("qpos", "tcp_pose"))
         offset = self.target_offset(torch.cat([features, arm], -1))
         target = estimate + 0.2 * torch.tanh(offset)  # x_d the control branch servoes to: up to 20 cm off the target
-        latched = self._latch_of(obs, tcp)
+        latched = self._latch_of(obs)
         if latched is not None:
             target = torch.where(latched[:, None], obs["hold_position"].float() + self.hold_offset, target)
         x_dot = (position_jacobian(qpos[:, :6]).float() @ qvel[:, :6, None])[..., 0]
@@ -187,9 +187,9 @@ class BVCFPolicy(nn.Module):
                     estimate=estimate, latched=latched, force_world=force_world, correction=correction,
                     x=tcp[:, :3])
 
-    def _latch_of(self, obs: TensorDict, tcp: torch.Tensor) -> Optional[torch.Tensor]:
+    def _latch_of(self, obs: TensorDict) -> Optional[torch.Tensor]:
         """(B,) whether the step is latched (``hold_latched`` in the observation: the dataset adds it to
-        demonstrations, ``act`` and ``loss`` fill it), None without the latch or the key."""
+        demonstrations, ``act`` fills it), None without the latch or the key (unlatched)."""
         if not self.config.hold_latch or "hold_latched" not in obs.keys():
             return None
         return obs["hold_latched"].reshape(-1).bool()
@@ -242,7 +242,7 @@ class BVCFPolicy(nn.Module):
         self._latched, self._latch_point = step_latch(self._latched, self._latch_point, self._last_gripper,
                                                       obs["tcp_pose"][:, :3].float())
         obs = obs.clone(False)
-        obs["hold_latched"], obs["hold_position"] = self._latched.clone(), self._latch_point.clone()
+        obs["hold_latched"], obs["hold_position"] = self._latched, self._latch_point
         step = self._step_features(obs)
         nodes = step["nodes"]
         if self._history is None:
@@ -276,8 +276,6 @@ class BVCFPolicy(nn.Module):
         c = self.config
         obs, target_action = batch["observation"], batch["action"].float()
         b, t = obs.batch_size[:2]
-        if c.hold_latch and "hold_latched" not in obs.keys():
-            obs = with_hold_latch(obs, batch.get("executed_action", batch["action"]))
         action, step, _, _ = self.forward(obs)
         per, ctrl = step["per"], step["ctrl"]
         action_error = weighted_action_error(action, target_action, c.translation_weight)
@@ -311,18 +309,4 @@ class BVCFPolicy(nn.Module):
         s_next = control.lam * (e_f - c.control_dt * v_f) - v_f
         v_dot = (lyapunov(s_next) - lyapunov(s)) / c.control_dt
         return lyapunov_hinge(v_dot, s, c.eta, control.boundary)
-
-
-def with_hold_latch(obs: TensorDict, executed_action: torch.Tensor) -> TensorDict:
-    """(B, T) observations with ``hold_latched``/``hold_position`` filled from the window's own executed
-    actions, as if each window began unlatched (demonstrations carry the episode's own, see
-    :func:`bvcf.data.dataset.load_demonstrations`)."""
-    b, t = obs.batch_size[:2]
-    latched = torch.zeros(b, t, dtype=torch.bool)
-    points = torch.zeros(b, t, 3)
-    for i in range(b):
-        latched[i], points[i] = hold_latch(executed_action[i, :, 6].float(), obs["tcp_pose"][i, :, :3].float())
-    obs = obs.clone(False)
-    obs["hold_latched"], obs["hold_position"] = latched, points
-    return obs
 
