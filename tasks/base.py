@@ -15,6 +15,7 @@ import torch
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
+from mani_skill.utils.geometry.rotation_conversions import quaternion_to_axis_angle
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
@@ -69,6 +70,10 @@ class UR5eTableEnv(BaseEnv):
     """number of points of the reference path after the start point"""
     visual_target_actor: Optional[str] = None
     """name of the actor whose position is the task's target state for vision (recorded in env_states)"""
+    approach_above_target = False
+    """whether the TCP's horizontal target is the visual target's own position until the task's end (the
+    grasp point is the object's centre; the peg goes down the hole's axis), so a learned policy needs no
+    lateral offset from it"""
 
     SUPPORTED_ROBOTS = ["ur5e"]
     SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]
@@ -167,12 +172,20 @@ class UR5eTableEnv(BaseEnv):
     def hold_action(self) -> torch.Tensor:
         """(N, A) action that keeps the arm where it is and the gripper as the task starts it."""
         hold = torch.zeros(self.num_envs, self.agent.action_space.shape[-1], device=self.device)
-        if self.agent.control_mode == "pd_joint_pos":
+        mode = self.agent.control_mode
+        if mode == "pd_joint_pos":
             hold[:, :6] = self.agent.robot.get_qpos()[:, :6]
+        elif mode == "pd_ee_pose":
+            pose = self.agent.controller.controllers["arm"].ee_pose_at_base
+            hold[:, :3] = pose.p
+            hold[:, 3:6] = quaternion_to_axis_angle(pose.q)
         hold[:, -1] = self.hold_gripper
         return hold
 
     def _step_action(self, action):
+        # checked as given: a delay queue would hold a bad command back and fail a step later
+        if isinstance(action, (torch.Tensor, np.ndarray)) and not bool(torch.isfinite(torch.as_tensor(action)).all()):
+            raise ValueError(f"{type(self).__name__}: the action has non-finite values (NaN or inf): {action}")
         if isinstance(action, (torch.Tensor, np.ndarray)) and self.action_delay.steps > 0:
             action = torch.as_tensor(action, dtype=torch.float32, device=self.device).reshape(self.num_envs, -1)
             action = self.action_delay(action, self.hold_action())
@@ -211,6 +224,20 @@ class UR5eTableEnv(BaseEnv):
                     trajectory_error=1000.0 * self._path_error_sum / self._path_steps.clamp(min=1),
                     peak_contact_force=self._peak_force.clone())
         return info
+
+    def get_state_dict(self):
+        """ManiSkill's simulation state plus the F/T sensor's (its last reading and filter memory), so that
+        ``set_state_dict`` restores the observation too."""
+        state = super().get_state_dict()
+        state["ft_sensor"] = self.agent.ft_sensor.state()
+        return state
+
+    def set_state_dict(self, state: dict, env_idx: Optional[torch.Tensor] = None):
+        state = dict(state)
+        sensor = state.pop("ft_sensor", None)  # absent in trajectories recorded before it was state
+        super().set_state_dict(state, env_idx)
+        if sensor is not None:
+            self.agent.ft_sensor.set_state(sensor, env_idx)
 
     def target_pose(self) -> torch.Tensor:
         """(N, 7) pose (position, wxyz) of the body the task is about, the ``visual_target_actor``: privileged

@@ -234,3 +234,16 @@ def test_ablation_switches(switch):
     else:
         assert "attention" not in out.keys()
     assert torch.isfinite(policy.loss(fake_batch())["loss"])
+
+
+def test_without_a_lateral_offset_the_servo_aims_straight_above_the_visual_target():
+    torch.manual_seed(0)
+    obs = fake_batch(b=3, t=1)["observation"][:, 0]
+    for lateral, exact in ((0.0, True), (0.2, False)):
+        policy = BVCFPolicy(BVCFConfig(lateral_offset=lateral))
+        with torch.no_grad():  # an offset network that asks for a large move in every direction
+            policy.target_offset[-1].bias.fill_(3.0)
+        step = policy._step_features(obs)
+        across = (step["target"] - step["estimate"])[:, :2]
+        assert bool((across.abs() < 1e-7).all()) == exact
+        assert bool(((step["target"] - step["estimate"])[:, 2] > 0.15).all())  # the height offset stays

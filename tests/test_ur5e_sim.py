@@ -73,16 +73,22 @@ def test_ft_sensor_noise_bias_and_filter(probe_env):
     bias = (1.0, -2.0, 0.5, 0.0, 0.1, 0.0)
     agent.configure_ft_sensor(FTSensorConfig(bias=bias))
     probe_env.reset(seed=0)
-    ideal = agent.ft_sensor.ideal_wrench()
-    np.testing.assert_allclose((agent.ft_sensor.read() - ideal)[0].numpy(), bias, atol=1e-5)
+    sensor = agent.ft_sensor
+
+    def sample(generator=None):
+        """one new reading: a sub-step's wrench sampled, then read, minus the ideal wrench"""
+        sensor.accumulate()
+        return (sensor.read(None if generator is None else [generator]) - sensor.ideal_wrench())[0]
+
+    np.testing.assert_allclose(sample().numpy(), bias, atol=1e-5)
     agent.configure_ft_sensor(FTSensorConfig(force_noise_std=0.5))
-    gen = torch.Generator().manual_seed(0)
-    samples = torch.stack([agent.ft_sensor.read([gen])[0] - agent.ft_sensor.ideal_wrench()[0] for _ in range(400)])
+    sensor, gen = agent.ft_sensor, torch.Generator().manual_seed(0)
+    samples = torch.stack([sample(gen) for _ in range(400)])
     assert float(samples[:, :3].std()) == pytest.approx(0.5, rel=0.15)
     assert float(samples[:, 3:].abs().max()) == 0.0
     agent.configure_ft_sensor(FTSensorConfig(force_noise_std=0.5, lowpass_cutoff_hz=1.0))
-    gen = torch.Generator().manual_seed(0)
-    filtered = torch.stack([agent.ft_sensor.read([gen])[0] - agent.ft_sensor.ideal_wrench()[0] for _ in range(400)])
+    sensor, gen = agent.ft_sensor, torch.Generator().manual_seed(0)
+    filtered = torch.stack([sample(gen) for _ in range(400)])
     assert float(filtered[50:, :3].std(dim=0).max()) < 0.5 * float(samples[:, :3].std())
     agent.configure_ft_sensor(FTSensorConfig())
     with pytest.raises(ValueError, match="force_noise_std"):

@@ -10,6 +10,7 @@ import torch
 
 from mani_skill.agents.base_agent import BaseAgent, Keyframe
 from mani_skill.agents.controllers import (
+    PDEEPosControllerConfig,
     PDEEPoseControllerConfig,
     PDJointPosControllerConfig,
     PDJointPosMimicControllerConfig,
@@ -90,6 +91,15 @@ class UR5e(BaseAgent):
             self.arm_joint_names, lower=None, upper=None, normalize_action=False, **arm_common)
         arm_pd_joint_delta_pos = PDJointPosControllerConfig(
             self.arm_joint_names, lower=-0.1, upper=0.1, use_delta=True, **arm_common)
+        arm_pd_joint_target_delta_pos = deepcopy(arm_pd_joint_delta_pos)
+        arm_pd_joint_target_delta_pos.use_target = True
+        arm_pd_ee_delta_pos = PDEEPosControllerConfig(
+            joint_names=self.arm_joint_names, pos_lower=-0.1, pos_upper=0.1, ee_link=self.ee_link_name,
+            urdf_path=self.urdf_path, **arm_common)
+        # absolute TCP pose in the robot's base frame: position (m) and axis-angle rotation (rad)
+        arm_pd_ee_pose = PDEEPoseControllerConfig(
+            joint_names=self.arm_joint_names, pos_lower=-2.0, pos_upper=2.0, ee_link=self.ee_link_name, urdf_path=self.urdf_path, use_delta=False, normalize_action=False,
+            **arm_common)
         arm_pd_ee_delta_pose = PDEEPoseControllerConfig(
             joint_names=self.arm_joint_names, pos_lower=-0.1, pos_upper=0.1, rot_lower=-0.1, rot_upper=0.1,
             ee_link=self.ee_link_name, urdf_path=self.urdf_path, **arm_common)
@@ -107,7 +117,10 @@ class UR5e(BaseAgent):
         return deepcopy_dict(dict(
             pd_joint_pos=dict(arm=arm_pd_joint_pos, gripper=gripper),
             pd_joint_delta_pos=dict(arm=arm_pd_joint_delta_pos, gripper=gripper),
+            pd_joint_target_delta_pos=dict(arm=arm_pd_joint_target_delta_pos, gripper=gripper),
+            pd_ee_delta_pos=dict(arm=arm_pd_ee_delta_pos, gripper=gripper),
             pd_ee_delta_pose=dict(arm=arm_pd_ee_delta_pose, gripper=gripper),
+            pd_ee_pose=dict(arm=arm_pd_ee_pose, gripper=gripper),
             pd_ee_target_delta_pose=dict(arm=arm_pd_ee_target_delta_pose, gripper=gripper),
         ))
 

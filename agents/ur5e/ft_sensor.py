@@ -23,6 +23,15 @@ so the PD controller's within-step jerks average out.
 
 On top of the ideal wrench the model adds a constant bias, zero-mean Gaussian
 noise and a first-order low-pass filter, all configurable.
+
+The reading is sensor state, as it is on a real sensor: a read with no
+simulation sub-step since the last one (the observation taken again without
+stepping, right after a reset, after ``set_state_dict``) returns the last
+reading, since there is no new sample. A reset env reads the bias alone (the
+sensor starts each episode tared, with no sample yet); :meth:`state` and
+:meth:`set_state` carry the reading and the filter's memory with the
+simulation state (the tasks put them in ``get_state_dict``), so restoring a
+state restores the observation.
 """
 
 from __future__ import annotations
@@ -118,6 +127,7 @@ class WristFTSensor:
         self.gravity = torch.as_tensor(gravity, dtype=torch.float32, device=self.device)
         self.sample_rate_hz = sample_rate_hz
         self._filtered: Optional[torch.Tensor] = None
+        self._reading: Optional[torch.Tensor] = None
         self._sum: Optional[torch.Tensor] = None
         self._count = 0
         self._bias = torch.as_tensor(self.config.bias, dtype=torch.float32, device=self.device)
@@ -169,18 +179,47 @@ class WristFTSensor:
         return mean
 
     def reset(self, env_idx: Optional[torch.Tensor] = None) -> None:
-        """Forget the low-pass filter state of the given environments (all if None)."""
-        if self._filtered is None:
-            return
-        if env_idx is None:
+        """Start the given environments (all if None) afresh: the reading is the bias alone, the low-pass
+        filter forgets its memory, and the sub-steps summed so far are dropped."""
+        n = self.flange.pose.raw_pose.shape[0]
+        if self._reading is None or self._reading.shape[0] != n:
+            self._reading = self._bias.expand(n, 6).clone()
             self._filtered = None
-        else:
-            self._filtered[env_idx] = float("nan")
+        idx = slice(None) if env_idx is None else env_idx
+        self._reading[idx] = self._bias
+        if self._filtered is not None:
+            self._filtered[idx] = float("nan")
+        self._sum, self._count = None, 0
+
+    def state(self) -> dict[str, torch.Tensor]:
+        """The sensor's state: ``reading`` (N, 6), the last reading, and ``filter`` (N, 6), the low-pass
+        filter's memory (NaN where it has none)."""
+        n = self.flange.pose.raw_pose.shape[0]
+        reading = self._bias.expand(n, 6).clone() if self._reading is None else self._reading.clone()
+        memory = torch.full_like(reading, float("nan")) if self._filtered is None else self._filtered.clone()
+        return dict(reading=reading, filter=memory)
+
+    def set_state(self, state: dict, env_idx: Optional[torch.Tensor] = None) -> None:
+        """Restore what :meth:`state` returned (for the given environments, all if None)."""
+        if self._reading is None:
+            self.reset(None)
+        idx = slice(None) if env_idx is None else env_idx
+        reading = torch.as_tensor(state["reading"], dtype=torch.float32, device=self.device).reshape(-1, 6)
+        memory = torch.as_tensor(state["filter"], dtype=torch.float32, device=self.device).reshape(-1, 6)
+        self._reading[idx] = reading[idx] if reading.shape[0] == self._reading.shape[0] else reading
+        if self.config.lowpass_cutoff_hz is not None:
+            if self._filtered is None:
+                self._filtered = torch.full_like(self._reading, float("nan"))
+            self._filtered[idx] = memory[idx] if memory.shape[0] == self._filtered.shape[0] else memory
+        self._sum, self._count = None, 0
 
     def read(self, generators: Optional[Sequence[torch.Generator]] = None) -> torch.Tensor:
         """(N, 6) sensor reading: ideal wrench + bias + noise, then low-pass filtered.
 
-        ``generators``: one per environment, so each env's noise follows its own seed."""
+        ``generators``: one per environment, so each env's noise follows its own seed. Without a simulation
+        sub-step since the last read, the last reading (see the module docstring)."""
+        if self._count == 0 and self._reading is not None:
+            return self._reading.clone()
         wrench = self._control_step_mean() + self._bias
         if bool((self._noise_std > 0).any()):
             if generators is None:
@@ -190,7 +229,8 @@ class WristFTSensor:
             wrench = wrench + noise.to(self.device) * self._noise_std
         cutoff = self.config.lowpass_cutoff_hz
         if cutoff is None:
-            return wrench
+            self._reading = wrench
+            return wrench.clone()
         alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff / self.sample_rate_hz)
         if self._filtered is None or self._filtered.shape != wrench.shape:
             self._filtered = wrench.clone()
@@ -198,4 +238,5 @@ class WristFTSensor:
             fresh = torch.isnan(self._filtered[:, 0])
             self._filtered[fresh] = wrench[fresh]
             self._filtered = self._filtered + alpha * (wrench - self._filtered)
+        self._reading = self._filtered.clone()
         return self._filtered.clone()

@@ -106,6 +106,12 @@ class BVCFConfig:
     """m: the most a contact force (beyond 5 N, in the world frame) may move the impedance target (eq. 8); 0
     turns it off. Measured on UR5eGrasp-v1 (python -m bvcf.train, 100 held-out seeds): 0.005 gave 69/100,
     unbounded 52/100, off 89/100"""
+    lateral_offset: float = 0.2
+    """m: the most the learned target offset may move x_d across (x and y) from the visual target x_v; 0 on
+    tasks whose TCP approaches straight above the target (``approach_above_target``: the grasp point is the
+    object's centre, the peg goes down the hole's axis), so that the approach is as precise as the estimate
+    itself (an offset network's residual of a few mm jams a peg with 1 mm of clearance on the rim).
+    Measured: see the README"""
     hold_latch: bool = False
     """after the gripper closes, servo to a world-frame point latched there (see the module docstring); on for
     tasks that end holding the object still (``ends_holding``: UR5eGrasp-v1), where carrying or inserting
@@ -161,8 +167,9 @@ class BVCFPolicy(nn.Module):
         tcp = obs["tcp_pose"].float()
         qpos, qvel = obs["qpos"].float(), obs["qvel"].float()
         arm = self.normalizer.cat(obs, ("qpos", "tcp_pose"))
-        offset = self.target_offset(torch.cat([features, arm], -1))
-        target = estimate + 0.2 * torch.tanh(offset)  # x_d the control branch servoes to: up to 20 cm off the target
+        offset = torch.tanh(self.target_offset(torch.cat([features, arm], -1)))
+        reach = offset.new_tensor([c.lateral_offset, c.lateral_offset, 0.2])
+        target = estimate + reach * offset  # x_d the control branch servoes to: up to 20 cm above the target
         latched = self._latch_of(obs)
         if latched is not None:
             target = torch.where(latched[:, None], obs["hold_position"].float() + self.hold_offset, target)
