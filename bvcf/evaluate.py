@@ -74,11 +74,16 @@ class PrivilegedExpertPolicy:
 
 
 def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[EpisodeRecorder] = None,
-                on_step: Optional[Callable[[int], None]] = None, should_stop: Optional[Callable[[], bool]] = None):
+                on_step: Optional[Callable[[int], None]] = None, should_stop: Optional[Callable[[], bool]] = None,
+                timings: Optional[dict] = None):
     """One episode of ``policy`` on a :class:`bvcf.envs.ManiSkillTorchRLEnv` from ``seed``.
 
     Returns (success, steps to first success or None, steps run). ``on_step(t)`` is called after each
-    recorded step; ``should_stop()`` ends the episode early when it returns True."""
+    recorded step; ``should_stop()`` ends the episode early when it returns True. ``timings``, when given,
+    gains ``policy_s`` (in ``act``) and ``record_s`` (in the recorder), seconds summed over the episode."""
+    timer = {"policy_s": 0.0, "record_s": 0.0} if timings is None else timings
+    timer.setdefault("policy_s", 0.0)
+    timer.setdefault("record_s", 0.0)
     env.set_seed(seed)
     td = env.reset()
     policy.reset()
@@ -89,12 +94,16 @@ def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[
     steps = 0
     with torch.no_grad():
         for t in range(max_steps):
+            start = time.perf_counter()
             out = policy.act(td.to(device)).to(env.device)
+            timer["policy_s"] += time.perf_counter() - start
             td["action"] = out["action"]
             result = env.step(td)["next"]
             steps = t + 1
             if recorder is not None:
+                start = time.perf_counter()
                 recorder.record(td, out, out["action"], result["success"])
+                timer["record_s"] += time.perf_counter() - start
             if on_step is not None:
                 on_step(t)
             if first_success is None and bool(result["success"].any()):
@@ -107,12 +116,14 @@ def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[
 
 def evaluate_policy(policy, task: str, episodes: int, seed_start: int, camera_size: int, device: str = "cpu",
                     progress: bool = True, record_dir: Optional[Path] = None, meta: Optional[dict] = None,
-                    disturbance: Optional[str] = None, image_stride: int = 5) -> dict:
+                    disturbance: Optional[str] = None, image_stride: int = 5, task_options: Optional[dict] = None) -> dict:
     """Success rate of ``policy`` over ``episodes`` seeds from ``seed_start`` (the task's default disturbance
-    unless one is given). With ``record_dir``, each episode's :class:`Recording` is written there."""
+    unless one is given; ``task_options``: gym.make kwargs of a narrowed setting). With ``record_dir``, each
+    episode's :class:`Recording` is written there."""
     from bvcf.envs import ManiSkillTorchRLEnv
 
-    env = ManiSkillTorchRLEnv(task, camera_size=camera_size, seed=seed_start, disturbance=disturbance)
+    env = ManiSkillTorchRLEnv(task, camera_size=camera_size, seed=seed_start, disturbance=disturbance,
+                              **(task_options or {}))
     level = disturbance or env.maniskill_env.unwrapped.default_disturbance
     successes, times = [], []
     policy.eval()
@@ -314,15 +325,17 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
             recorder = EpisodeRecorder(env, dict(method=label, task=task, disturbance=level_name, seed=seed,
                                                  checkpoint=str(checkpoint) if checkpoint else None),
                                        image_stride=config.image_stride)
-        start = time.perf_counter()
-        success, first, steps = run_episode(env, policy, seed, recorder=recorder)
+        start, timings = time.perf_counter(), {}
+        success, first, steps = run_episode(env, policy, seed, recorder=recorder, timings=timings)
         wall = time.perf_counter() - start
         info = env.maniskill_env.unwrapped.get_info()
         metric = lambda key: float(info[key].reshape(-1)[0]) if key in info else math.nan  # noqa: E731
         record = dict(method=label, task=task, level=level, disturbance=level_name, seed=seed,
                       trial=seed - config.seed_start, success=success, steps=steps,
                       completion_time=metric("completion_time"), trajectory_error=metric("trajectory_error"),
-                      peak_contact_force=metric("peak_contact_force"), wall_s=wall, steps_per_s=steps / wall)
+                      peak_contact_force=metric("peak_contact_force"), wall_s=wall,
+                      steps_per_s=steps / max(wall - timings["record_s"], 1e-9),
+                      policy_hz=steps / max(timings["policy_s"], 1e-9))
         if recorder is not None:
             path = out / "recordings" / recording_name(label, task, level_name, seed)
             recorder.finish(info).save(path)

@@ -1,18 +1,18 @@
 """The evaluation's report: Tables 1-2 (Markdown and CSV), Figures 2-5 (PNG) and ``report.md``.
 
-Table 1: every method by task: success rate with its 95% percentile
-bootstrap interval; then, over the tasks, the trajectory error's IQM (mm)
-with a task-stratified bootstrap interval, the mean completion time of the
-successful trials, the closed-loop real-time rate (median policy + env
-steps per second), the robustness score (success under ``strong`` /
-success under ``none``, where both levels were run), and the comparison
-with BVCF on per-trial success: the Mann-Whitney U p-value, Bonferroni
-corrected over the methods compared, and Cliff's delta with its magnitude.
-Table 2: the same for the ablations. Figure 2: success rate against the
-number of trials; Figure 3: trajectory error over time with the disturbance
-events marked; Figure 4: BVCF's fusion weights over time with the events;
-Figure 5: GAT-TF's attention at key moments (the first step and the first
-steps after disturbance events), from the episode recordings.
+Tables 1 (methods) and 2 (ablations) have one row per (method, task) cell,
+every statistic computed within the cell (:func:`cell_rows`): success with
+its Wilson interval, the trajectory error's IQM with a bootstrap interval,
+the mean completion time of the successful trials, closed-loop steps/s and
+policy Hz, robustness (success under ``strong`` / under ``none`` on the
+same seeds, n/a where not run), and the comparison with BVCF on the seeds
+both ran: exact McNemar and Mann-Whitney U p-values, Bonferroni-corrected
+over the table's family of comparisons (stated under the table), and
+Cliff's delta of BVCF (Full) against the method. Figure 2: success rate
+against the number of trials; Figure 3: trajectory error over time with the
+disturbance events marked; Figure 4: BVCF's fusion weights over time with
+the events; Figure 5: GAT-TF's attention at key moments (the first step and
+the first steps after disturbance events), from the episode recordings.
 """
 
 from __future__ import annotations
@@ -22,6 +22,7 @@ import functools
 import io
 import math
 import os
+import zlib
 from pathlib import Path
 from typing import Optional
 
@@ -33,8 +34,8 @@ import numpy as np  # noqa: E402
 
 from bvcf.data.recording import Recording, RecordingError, load_recording  # noqa: E402
 from bvcf.files import atomic_write_text, temporary_path  # noqa: E402
-from bvcf.stats import (bonferroni, bootstrap_ci, cliffs_delta, cliffs_magnitude, iqm, rank_sum_p,  # noqa: E402
-                        stratified_bootstrap_ci)
+from bvcf.stats import (bonferroni, bootstrap_ci, cliffs_delta, cliffs_magnitude, iqm, mcnemar_exact_p,  # noqa: E402
+                        rank_sum_p, ratio_interval, wilson_interval)
 
 from bvcf.evaluate import EXPERT_LABEL, TABLE1_ROWS as TABLE1, TABLE2_METHODS as TABLE2  # noqa: E402
 REFERENCE = "bvcf"
@@ -57,63 +58,109 @@ def _fmt(value: float, digits: int = 1) -> str:
     return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
 
 
-def method_rows(trials: list[dict], methods: tuple[str, ...], tasks: list[str], level: str) -> list[dict]:
-    """One row per method present: the columns of Tables 1-2 at ``level``."""
-    present = [m for m in methods if _trials(trials, m, level=level)]
-    reference = [float(t["success"]) for t in _trials(trials, REFERENCE, level=level)]
-    others = [m for m in present if m not in (REFERENCE, EXPERT_LABEL)]
-    raw_p = [rank_sum_p([float(t["success"]) for t in _trials(trials, m, level=level)], reference) for m in others]
-    corrected = dict(zip(others, bonferroni(raw_p))) if reference else {}
-    rows = []
-    for method in present:
-        row: dict = dict(method=method)
-        for task in tasks:
+def _cell_seed(*names: str) -> int:
+    """A bootstrap seed of its own for each cell (resampling seeds differ per cell, reproducibly)."""
+    return zlib.crc32("|".join(names).encode())
+
+
+def _by_seed(cell: list[dict]) -> dict[int, bool]:
+    return {int(t["seed"]): bool(t["success"]) for t in cell}
+
+
+def _robustness(trials: list[dict], method: str, task: str) -> tuple[float, float, float]:
+    """Success at ``strong`` over success at ``none`` on the seeds both ran, with a bootstrap interval (NaNs
+    where a level was not run or nothing succeeded at ``none``)."""
+    none = _by_seed([t for t in _trials(trials, method, task) if t["disturbance"] == "none"])
+    strong = _by_seed([t for t in _trials(trials, method, task) if t["disturbance"] == "strong"])
+    seeds = sorted(set(none) & set(strong))
+    return ratio_interval(sum(strong[s] for s in seeds), len(seeds), sum(none[s] for s in seeds), len(seeds),
+                          seed=_cell_seed(method, task, "robustness"))
+
+
+def cell_rows(trials: list[dict], methods: tuple[str, ...], tasks: list[str], level: str) -> list[dict]:
+    """One row per (method, task) cell at ``level``, every statistic computed within the cell: success with
+    its Wilson interval; the trajectory error's IQM with a bootstrap interval; the mean completion time of the
+    successful trials; the median closed-loop steps/s and policy Hz; robustness; and, for each method other
+    than BVCF and the expert, the comparison with BVCF on the seeds both ran: exact McNemar and Mann-Whitney
+    U p-values, each Bonferroni-corrected over every comparison the table makes (methods x tasks), and
+    Cliff's delta of BVCF (Full) against the method."""
+    rows, compared = [], []
+    for task in tasks:
+        reference = _by_seed(_trials(trials, REFERENCE, task, level))
+        for method in methods:
             cell = _trials(trials, method, task, level)
-            success = [float(t["success"]) for t in cell]
-            if success:
-                low, high = bootstrap_ci(success)
-                row[task] = dict(n=len(success), rate=float(np.mean(success)), low=low, high=high)
-        per_task_errors = [[t["trajectory_error"] for t in _trials(trials, method, task, level)] for task in tasks]
-        errors = [e for group in per_task_errors for e in group if not math.isnan(e)]
-        row["trajectory_error_iqm"] = float(iqm(errors)) if errors else math.nan
-        row["trajectory_error_ci"] = stratified_bootstrap_ci(per_task_errors)
-        times = [t["completion_time"] for t in _trials(trials, method, level=level) if t["success"]]
-        row["completion_time"] = float(np.mean(times)) if times else math.nan
-        rates = [t["steps_per_s"] for t in _trials(trials, method, level=level)]
-        row["steps_per_s"] = float(np.median(rates)) if rates else math.nan
-        none = [float(t["success"]) for t in _trials(trials, method) if t["disturbance"] == "none"]
-        strong = [float(t["success"]) for t in _trials(trials, method) if t["disturbance"] == "strong"]
-        row["robustness"] = (np.mean(strong) / np.mean(none)) if none and strong and np.mean(none) > 0 else math.nan
-        if method in others and reference:
-            mine = [float(t["success"]) for t in _trials(trials, method, level=level)]
-            delta = cliffs_delta(mine, reference)
-            row.update(p=corrected[method], delta=delta, magnitude=cliffs_magnitude(delta))
-        rows.append(row)
+            if not cell:
+                continue
+            k, n = sum(bool(t["success"]) for t in cell), len(cell)
+            errors = [t["trajectory_error"] for t in cell if not math.isnan(t["trajectory_error"])]
+            times = [t["completion_time"] for t in cell if t["success"]]
+            rates = [t["steps_per_s"] for t in cell if not math.isnan(t.get("steps_per_s", math.nan))]
+            hz = [t["policy_hz"] for t in cell if not math.isnan(t.get("policy_hz", math.nan))]
+            row = dict(method=method, task=task, n=n, successes=k, rate=k / n, interval=wilson_interval(k, n),
+                       trajectory_error_iqm=float(iqm(errors)) if errors else math.nan,
+                       trajectory_error_ci=bootstrap_ci(errors, iqm, seed=_cell_seed(method, task)),
+                       completion_time=float(np.mean(times)) if times else math.nan,
+                       steps_per_s=float(np.median(rates)) if rates else math.nan,
+                       policy_hz=float(np.median(hz)) if hz else math.nan,
+                       robustness=_robustness(trials, method, task))
+            mine = _by_seed(cell)
+            shared = sorted(set(mine) & set(reference))
+            if method not in (REFERENCE, EXPERT_LABEL) and shared:
+                full, other = [reference[s] for s in shared], [mine[s] for s in shared]
+                delta = cliffs_delta(np.array(full, float), np.array(other, float))
+                row.update(pairs=len(shared), p_mcnemar=mcnemar_exact_p(full, other),
+                           p_rank_sum=rank_sum_p(np.array(other, float), np.array(full, float)),
+                           delta=delta, magnitude=cliffs_magnitude(delta))
+                compared.append(row)
+            rows.append(row)
+    for key in ("p_mcnemar", "p_rank_sum"):
+        for row, corrected in zip(compared, bonferroni([row[key] for row in compared])):
+            row[key + "_corrected"] = corrected
     return rows
 
 
-def _table(rows: list[dict], tasks: list[str]) -> tuple[list[str], list[list[str]]]:
-    header = ["method", *[f"{t} success % [95% CI]" for t in tasks], "traj. error IQM mm [95% CI]",
-              "completion s", "steps/s", "robustness", "p vs BVCF (Bonferroni)", "Cliff's delta"]
+def comparisons(rows: list[dict]) -> int:
+    """The size of the family of comparisons the table's p-values are corrected for."""
+    return sum("p_mcnemar" in row for row in rows)
+
+
+TABLE_HEADER = ["method", "task", "success % [95% Wilson]", "traj. error IQM mm [95% CI]", "completion s",
+                "closed-loop steps/s", "policy Hz", "robustness strong/none [95% CI]",
+                "p McNemar vs BVCF (Bonf.)", "p Mann-Whitney vs BVCF (Bonf.)", "Cliff's delta (Full vs method)"]
+
+
+def _table(rows: list[dict]) -> tuple[list[str], list[list[str]]]:
     body = []
     for row in rows:
-        cells = ["privileged expert (reference: sees the true state)" if row["method"] == EXPERT_LABEL
-                 else row["method"]]
-        for task in tasks:
-            c = row.get(task)
-            cells.append(f"{100 * c['rate']:.0f} [{100 * c['low']:.0f}, {100 * c['high']:.0f}] (n={c['n']})"
-                         if c else "-")
-        low, high = row["trajectory_error_ci"]
-        cells.append(f"{_fmt(row['trajectory_error_iqm'])} [{_fmt(low)}, {_fmt(high)}]")
-        cells += [_fmt(row["completion_time"], 2), _fmt(row["steps_per_s"], 0), _fmt(row["robustness"], 2)]
-        if "p" in row:
-            cells += [f"{row['p']:.3g}", f"{row['delta']:+.2f} ({row['magnitude']})"]
+        method = ("privileged expert (reference: sees the true state)" if row["method"] == EXPERT_LABEL
+                  else row["method"])
+        low, high = row["interval"]
+        error_low, error_high = row["trajectory_error_ci"]
+        ratio, ratio_low, ratio_high = row["robustness"]
+        cells = [method, row["task"], f"{100 * row['rate']:.0f} [{100 * low:.0f}, {100 * high:.0f}] "
+                 f"({row['successes']}/{row['n']})",
+                 f"{_fmt(row['trajectory_error_iqm'])} [{_fmt(error_low)}, {_fmt(error_high)}]",
+                 _fmt(row["completion_time"], 2), _fmt(row["steps_per_s"], 0), _fmt(row["policy_hz"], 0),
+                 "n/a" if math.isnan(ratio) else f"{ratio:.2f} [{ratio_low:.2f}, {ratio_high:.2f}]"]
+        if "p_mcnemar" in row:
+            cells += [f"{row['p_mcnemar_corrected']:.3g}", f"{row['p_rank_sum_corrected']:.3g}",
+                      f"{row['delta']:+.2f} ({row['magnitude']})"]
         elif row["method"] == EXPERT_LABEL:
-            cells += ["(not compared)", "-"]
+            cells += ["(not compared)", "(not compared)", "-"]
         else:
-            cells += ["(reference)", "-"]
+            cells += ["(reference)", "(reference)", "-"]
         body.append(cells)
-    return header, body
+    return TABLE_HEADER, body
+
+
+def table_note(rows: list[dict], results: dict, level: str) -> str:
+    """What stands under a table: seeds, trials, level, the comparisons' family and the command."""
+    config = results["config"]
+    trials = max((row["n"] for row in rows), default=0)
+    return (f"Seeds {config.get('seed_start')}.. (held out from training), up to {trials} trials per cell, "
+            f"disturbance level `{level}`; every method met the same seeds. p-values are Bonferroni-corrected "
+            f"over the {comparisons(rows)} comparisons of this table (methods x tasks). Cliff's delta is BVCF "
+            f"(Full) against the method: positive where BVCF succeeds more. Command: `{results['command']}`\n")
 
 
 def _write_table(out: Path, name: str, header: list[str], body: list[list[str]]) -> str:
@@ -268,13 +315,21 @@ def write_report(out: Path, results: dict) -> Path:
     sections = [f"# Evaluation report\n\n`{results['command']}`\n",
                 f"Trials per cell: up to {results['config'].get('trials')}; seeds from "
                 f"{results['config'].get('seed_start')} (held out from training); level `{level}` in the tables. "
-                "Success intervals: 95% percentile bootstrap of the mean (10,000 resamples); trajectory error: "
-                "IQM with a task-stratified bootstrap interval; p: two-sided Mann-Whitney U of per-trial success "
-                "against BVCF, Bonferroni-corrected over the methods in the table; Cliff's delta of success "
-                "against BVCF (negligible < 0.147 <= small < 0.33 <= medium < 0.474 <= large).\n"]
+                "Every statistic is computed per (method, task) cell. Success: 95% Wilson score intervals. "
+                "Trajectory error: IQM with a 95% percentile bootstrap interval (10,000 resamples, a seed per "
+                "cell). Completion time: mean over the cell's successful trials. Closed-loop steps/s: simulation, "
+                "rendering and the policy together, recording excluded; policy Hz: the policy's `act` alone at "
+                "batch 1 (the paper's 43 FPS is an inference rate: compare it with policy Hz). Robustness: success "
+                "at `strong` over success at `none` on the same seeds, with a bootstrap interval; n/a where a level "
+                "was not run. Comparisons with BVCF use the seeds both ran: the exact McNemar test on the discordant "
+                "seeds (paired) and the paper's two-sided Mann-Whitney U, each Bonferroni-corrected over the "
+                "table's family of comparisons; Cliff's delta is BVCF (Full) against the method (negligible < 0.147 "
+                "<= small < 0.33 <= medium < 0.474 <= large).\n"]
     for name, methods, title in (("table1", TABLE1, "Table 1: methods"), ("table2", TABLE2, "Table 2: ablations")):
-        header, body = _table(method_rows(trials, methods, tasks, level), tasks)
-        sections.append(f"## {title}\n\n" + (_write_table(out, name, header, body) if body else "no trials\n"))
+        rows = cell_rows(trials, methods, tasks, level)
+        header, body = _table(rows)
+        sections.append(f"## {title}\n\n" + (_write_table(out, name, header, body) + "\n" +
+                                                table_note(rows, results, level) if body else "no trials\n"))
     all_methods = tuple(dict.fromkeys(TABLE1 + TABLE2))
     figure_success_vs_trials(trials, all_methods, tasks, level, out / "figure2_success_vs_trials.png")
     precise = "UR5ePegInsertion-v1" if "UR5ePegInsertion-v1" in tasks else tasks[0] if tasks else ""

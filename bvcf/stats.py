@@ -1,12 +1,14 @@
-"""Statistics of the evaluation: bootstrap intervals, rank-sum tests with Bonferroni, Cliff's delta, IQM.
+"""Statistics of the evaluation: intervals, paired and rank-sum tests with Bonferroni, Cliff's delta, IQM.
 
-Following Agarwal et al., "Deep RL at the edge of the statistical precipice"
-(NeurIPS 2021, rliable): percentile bootstrap confidence intervals (of the
-mean per cell; stratified by task for aggregates) and the interquartile mean
-(IQM) for continuous metrics. Methods are compared with BVCF by the
-two-sided Mann-Whitney U (Wilcoxon rank-sum) test of ``scipy.stats``, the
-p-values Bonferroni-corrected for the number of comparisons, and by Cliff's
-delta with Romano et al.'s magnitude thresholds.
+Success rates get Wilson score intervals (``scipy.stats.binomtest``): a
+percentile bootstrap collapses to [1, 1] at 20/20. Continuous metrics follow
+Agarwal et al., "Deep RL at the edge of the statistical precipice" (NeurIPS
+2021, rliable): the interquartile mean (IQM) with a percentile bootstrap
+interval. Every method meets the same seeds, so success is compared with
+BVCF's by the exact McNemar test on the discordant seeds (paired), next to
+the paper's two-sided Mann-Whitney U; p-values are Bonferroni-corrected over
+the family of comparisons a table makes; Cliff's delta comes with Romano et
+al.'s magnitude thresholds.
 """
 
 from __future__ import annotations
@@ -18,6 +20,41 @@ from scipy import stats as sps
 
 BOOTSTRAP_SAMPLES = 10_000
 CLIFF_THRESHOLDS = ((0.147, "negligible"), (0.33, "small"), (0.474, "medium"))
+
+
+def wilson_interval(successes: int, trials: int, level: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a success rate (NaN, NaN for no trials)."""
+    if trials <= 0:
+        return (float("nan"), float("nan"))
+    ci = sps.binomtest(int(successes), int(trials)).proportion_ci(confidence_level=level, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+def ratio_interval(successes_a: int, trials_a: int, successes_b: int, trials_b: int, level: float = 0.95,
+                   samples: int = BOOTSTRAP_SAMPLES, seed: int = 0) -> tuple[float, float, float]:
+    """Rate a / rate b with a percentile bootstrap interval (each rate resampled as a binomial); NaNs where
+    either has no trials or b has no success."""
+    if trials_a <= 0 or trials_b <= 0 or successes_b <= 0:
+        return (float("nan"), float("nan"), float("nan"))
+    rng = np.random.default_rng(seed)
+    a = rng.binomial(trials_a, successes_a / trials_a, samples) / trials_a
+    b = rng.binomial(trials_b, successes_b / trials_b, samples) / trials_b
+    draws = np.divide(a, b, out=np.full(samples, np.nan), where=b > 0)
+    tail = (1 - level) / 2 * 100
+    ratio = (successes_a / trials_a) / (successes_b / trials_b)
+    return float(ratio), float(np.nanpercentile(draws, tail)), float(np.nanpercentile(draws, 100 - tail))
+
+
+def mcnemar_exact_p(a: Sequence[bool], b: Sequence[bool]) -> float:
+    """Two-sided exact McNemar p-value of paired binary outcomes (the same seeds): the binomial test of the
+    seeds where only ``a`` succeeded against those where only ``b`` did, at 1/2 (1.0 with none discordant)."""
+    a, b = np.asarray(a, dtype=bool), np.asarray(b, dtype=bool)
+    if a.shape != b.shape:
+        raise ValueError(f"McNemar needs paired outcomes, got {a.shape} and {b.shape}")
+    only_a, only_b = int((a & ~b).sum()), int((~a & b).sum())
+    if only_a + only_b == 0:
+        return 1.0
+    return float(sps.binomtest(only_a, only_a + only_b, 0.5).pvalue)
 
 
 def bootstrap_ci(values: Sequence[float], statistic=np.mean, level: float = 0.95, samples: int = BOOTSTRAP_SAMPLES,
@@ -36,22 +73,6 @@ def bootstrap_ci(values: Sequence[float], statistic=np.mean, level: float = 0.95
 def iqm(values: Sequence[float], axis=None) -> np.ndarray:
     """Interquartile mean: the mean of the middle 50% (scipy's 25% trimmed mean)."""
     return sps.trim_mean(np.asarray(values, dtype=np.float64), 0.25, axis=axis)
-
-
-def stratified_bootstrap_ci(groups: Sequence[Sequence[float]], statistic=iqm, level: float = 0.95,
-                            samples: int = 2_000, seed: int = 0) -> tuple[float, float]:
-    """Bootstrap interval of ``statistic`` over the union of ``groups``, each resampled within itself
-    (strata: tasks), as rliable does for aggregates."""
-    groups = [np.asarray(g, dtype=np.float64)[~np.isnan(np.asarray(g, dtype=np.float64))] for g in groups]
-    groups = [g for g in groups if len(g)]
-    if not groups:
-        return (float("nan"), float("nan"))
-    rng = np.random.default_rng(seed)
-    draws = np.empty(samples)
-    for k in range(samples):
-        draws[k] = statistic(np.concatenate([g[rng.integers(0, len(g), len(g))] for g in groups]))
-    tail = (1 - level) / 2 * 100
-    return float(np.percentile(draws, tail)), float(np.percentile(draws, 100 - tail))
 
 
 def rank_sum_p(a: Sequence[float], b: Sequence[float]) -> float:

@@ -31,13 +31,14 @@ import torch.distributed as dist
 from torch import nn
 from tqdm import tqdm
 
-from bvcf.data.collect import CollectConfig, collect, trajectory_stem
+from bvcf.data.collect import CollectConfig, collect, task_options, trajectory_stem
 from bvcf.data.dagger import check_labellable, collect_round, round_file
 from bvcf.data.dataset import augment, load_demonstrations, pad_episodes, window_buffer
 from bvcf.checkpoint import atomic_save, clean_run_folder, resume_checkpoint
 from bvcf.cli import run_command
 from bvcf.evaluate import evaluate_policy
 from bvcf.files import atomic_write_json
+from bvcf.tasks import setting_suffix
 from bvcf.registry import ABLATIONS, build_policy, is_trainable, learns_online, method_config, method_label
 
 
@@ -52,6 +53,11 @@ class TrainConfig:
     no_e2e: bool = False
     """ablation: visual features detached from the control loss"""
     camera_size: int = 64
+    objects: Optional[tuple[str, ...]] = None
+    """tabletop-object tasks: draw the object from these only (a narrowed setting, for quick experiments; default:
+    all), in demonstrations, DAgger rounds and the evaluation alike"""
+    pose_scale: float = 1.0
+    """tabletop-object tasks: scale of the object's placement ranges (0: the centre, yaw 0), likewise"""
     demos: int = 150
     """demonstration episodes (collected when the file is missing)"""
     demo_path: Optional[Path] = None
@@ -132,7 +138,8 @@ def demo_file(config: TrainConfig) -> Path:
     collect_config = CollectConfig(task=config.task, episodes=config.demos, obs_mode="rgbd",
                                    camera_size=config.camera_size)
     noise = f"-noise{config.demo_action_noise:g}" if config.demo_action_noise > 0 else ""
-    return Path("demos") / f"{config.task}-{config.camera_size}{noise}" / f"{trajectory_stem(collect_config)}.h5"
+    setting = setting_suffix(task_options(config))
+    return Path("demos") / f"{config.task}-{config.camera_size}{noise}{setting}" / f"{trajectory_stem(collect_config)}.h5"
 
 
 def ensure_demonstrations(config: TrainConfig) -> Path:
@@ -141,7 +148,8 @@ def ensure_demonstrations(config: TrainConfig) -> Path:
     if config.demo_path is None:
         collect(CollectConfig(task=config.task, episodes=config.demos, obs_mode="rgbd",
                               camera_size=config.camera_size, out=path.parent,
-                              action_noise=config.demo_action_noise))
+                              action_noise=config.demo_action_noise, objects=config.objects,
+                              pose_scale=config.pose_scale))
     return path
 
 
@@ -180,6 +188,7 @@ def check_config(config: TrainConfig) -> None:
     from bvcf.tasks import task_class
 
     task_class(config.task)
+    task_options(config)
     if not is_trainable(config.method):
         raise ValueError(f"{config.method} has nothing to train (no learned parameters); evaluate it directly")
     for name, low in (("camera_size", 8), ("demos", 1), ("epochs", 1), ("batch_size", 1), ("window", 1),
@@ -218,6 +227,9 @@ def train(config: TrainConfig) -> dict:
     policy_config = method_config(config.method, **policy_fields(config))
     identity = dict(method=config.method, task=config.task, camera_size=config.camera_size,
                     policy=dataclasses.asdict(policy_config))
+    setting = task_options(config)
+    if setting:  # a narrowed setting is another experiment; the task's own keeps the identity it had
+        identity["setting"] = setting
     if config.dagger_rounds:
         identity["dagger"] = dict(rounds=config.dagger_rounds, episodes=config.dagger_episodes,
                                   epochs=config.dagger_epochs)
@@ -269,7 +281,7 @@ def train(config: TrainConfig) -> dict:
         if phase > 0:  # reached only once the previous phase's training is done
             if main_rank:
                 collect_round(policy, config.task, run_dir, phase, config.dagger_episodes, config.camera_size,
-                              config.device)
+                              config.device, task_options=setting)
                 print(f"DAgger round {phase}: {config.dagger_episodes} episodes labelled in "
                       f"{round_file(run_dir, phase)}")
             if world > 1:
@@ -324,7 +336,8 @@ def train(config: TrainConfig) -> dict:
             if main_rank and config.eval_every and step % (config.eval_every * steps_per_epoch) == 0 \
                     and step < phase_end:
                 result = evaluate_policy(policy, config.task, max(1, config.eval_episodes // 4),
-                                         config.eval_seed_start, config.camera_size, config.device)
+                                         config.eval_seed_start, config.camera_size, config.device,
+                                         task_options=setting)
                 writer.add_scalar("eval/success_rate", result["success_rate"], step)
         progress.close()
         if step < phase_end:
@@ -339,7 +352,7 @@ def train(config: TrainConfig) -> dict:
         evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,
                                      config.camera_size, config.device, record_dir=run_dir / "recordings",
                                      meta=dict(method=method_label(config.method, identity["policy"]),
-                                               checkpoint=str(checkpoint_path)))
+                                               checkpoint=str(checkpoint_path)), task_options=setting)
         writer.add_scalar("eval/success_rate", evaluation["success_rate"], step)
         result.update(evaluation)
         print(f"{config.method} on {config.task}: success {evaluation['successes']}/{evaluation['episodes']} "

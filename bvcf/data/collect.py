@@ -34,7 +34,7 @@ import bvcf  # noqa: F401  registers the tasks
 from bvcf.cli import run_command
 from bvcf.data.dataset import LABEL_DATASET
 from bvcf.files import atomic_write_json
-from bvcf.tasks import make_task
+from bvcf.tasks import make_task, setting_options
 from bvcf.tasks.experts import EXPERTS, run_expert_episode
 
 CONTROL_MODE = "pd_ee_delta_pose"
@@ -64,6 +64,10 @@ class CollectConfig:
     """replace an existing, different collection in the output folder"""
     max_attempts: Optional[int] = None
     """give up after this many episodes tried; default 2 * episodes + 10"""
+    objects: Optional[tuple[str, ...]] = None
+    """tabletop-object tasks: draw the object from these only (a narrowed setting; default: all)"""
+    pose_scale: float = 1.0
+    """tabletop-object tasks: scale of the object's placement ranges (0: the centre, yaw 0)"""
 
 
 @dataclass
@@ -77,7 +81,13 @@ def _settings(config: CollectConfig) -> dict:
     """What must match for a folder's episodes to belong to one collection."""
     return dict(task=config.task, obs_mode=config.obs_mode, control_mode=CONTROL_MODE,
                 disturbance=config.disturbance, camera_size=config.camera_size,
-                seed_start=config.seed_start, keep_failures=config.keep_failures, action_noise=config.action_noise)
+                seed_start=config.seed_start, keep_failures=config.keep_failures, action_noise=config.action_noise,
+                **task_options(config))
+
+
+def task_options(config) -> dict:
+    """The narrowed setting a config names (``objects``, ``pose_scale``), as ``gym.make`` kwargs."""
+    return setting_options(config.task, config.objects, config.pose_scale)
 
 
 def trajectory_stem(config: CollectConfig) -> str:
@@ -227,6 +237,7 @@ def check_config(config: CollectConfig) -> None:
         raise ValueError(f"--camera-size must be >= 8, got {config.camera_size}")
     if config.seed_start < 0:
         raise ValueError(f"--seed-start must be >= 0, got {config.seed_start}")
+    task_options(config)
 
 
 def collect(config: CollectConfig) -> CollectResult:
@@ -241,7 +252,7 @@ def collect(config: CollectConfig) -> CollectResult:
         return CollectResult(collection.merge(), kept, len(done))
 
     kwargs = dict(obs_mode=config.obs_mode, control_mode=CONTROL_MODE, render_mode="rgb_array",
-                  camera_width=config.camera_size, camera_height=config.camera_size)
+                  camera_width=config.camera_size, camera_height=config.camera_size, **task_options(config))
     if config.disturbance is not None:
         kwargs["disturbance"] = config.disturbance
     env = make_task(config.task, **kwargs)

@@ -59,8 +59,9 @@ def round_complete(run_dir: Path, round_index: int) -> bool:
 
 
 def collect_round(policy, task: str, run_dir: Path, round_index: int, episodes: int, camera_size: int,
-                  device: str = "cpu", disturbance: Optional[str] = None) -> Path:
-    """Run ``policy`` for ``episodes`` episodes of ``task`` and record them, labelled; returns the file."""
+                  device: str = "cpu", disturbance: Optional[str] = None, task_options: Optional[dict] = None) -> Path:
+    """Run ``policy`` for ``episodes`` episodes of ``task`` (in the narrowed setting ``task_options``, gym.make
+    kwargs, if any) and record them, labelled; returns the file."""
     from mani_skill.utils.wrappers.record import RecordEpisode
 
     check_labellable(task)
@@ -70,7 +71,7 @@ def collect_round(policy, task: str, run_dir: Path, round_index: int, episodes: 
     shutil.rmtree(path.parent, ignore_errors=True)  # an interrupted round starts over
     path.parent.mkdir(parents=True)
     kwargs = dict(obs_mode="rgbd", control_mode=CONTROL_MODE, render_mode="rgb_array",
-                  camera_width=camera_size, camera_height=camera_size)
+                  camera_width=camera_size, camera_height=camera_size, **(task_options or {}))
     if disturbance is not None:
         kwargs["disturbance"] = disturbance
     env = RecordEpisode(make_task(task, **kwargs), str(path.parent), trajectory_name=TRAJECTORY_NAME,

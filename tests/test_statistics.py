@@ -1,0 +1,101 @@
+"""The report's statistics: Wilson intervals, McNemar on shared seeds, per-cell tests, Cliff's delta direction,
+robustness, and Tables 1-2 rendered from fixed trials byte for byte."""
+
+import math
+from pathlib import Path
+
+import pytest
+from scipy import stats as sps
+
+from bvcf.report import cell_rows, write_report
+from bvcf.stats import mcnemar_exact_p, rank_sum_p, ratio_interval, wilson_interval
+
+Z95 = 1.959963984540054
+
+
+def wilson_by_formula(k: int, n: int) -> tuple[float, float]:
+    p = k / n
+    centre = (p + Z95**2 / (2 * n)) / (1 + Z95**2 / n)
+    half = Z95 / (1 + Z95**2 / n) * math.sqrt(p * (1 - p) / n + Z95**2 / (4 * n * n))
+    return centre - half, centre + half
+
+
+@pytest.mark.parametrize("k,n", [(20, 20), (0, 20), (8, 10), (89, 100), (1, 3)])
+def test_wilson_intervals_match_the_formula(k, n):
+    assert wilson_interval(k, n) == pytest.approx(wilson_by_formula(k, n), abs=1e-9)
+
+
+def test_wilson_does_not_collapse_at_a_perfect_score():
+    low, high = wilson_interval(20, 20)
+    assert low == pytest.approx(0.8389, abs=1e-4) and high == pytest.approx(1.0)
+
+
+def test_mcnemar_is_the_binomial_test_of_the_discordant_seeds():
+    full = [True] * 12 + [False] * 3 + [True] * 5 + [False] * 10
+    other = [False] * 12 + [True] * 3 + [True] * 5 + [False] * 10
+    assert mcnemar_exact_p(full, other) == pytest.approx(sps.binomtest(12, 15, 0.5).pvalue)
+    assert mcnemar_exact_p(full, full) == 1.0
+    with pytest.raises(ValueError, match="paired"):
+        mcnemar_exact_p([True], [True, False])
+
+
+def test_robustness_ratio_and_its_interval():
+    ratio, low, high = ratio_interval(18, 20, 20, 20)
+    assert ratio == pytest.approx(0.9) and low < 0.9 <= high <= 1.0
+    assert all(math.isnan(x) for x in ratio_interval(3, 20, 0, 20))
+
+
+def trial(method, task, seed, success, level="default", disturbance="none", error=10.0, time=2.0):
+    return dict(method=method, task=task, level=level, disturbance=disturbance, seed=seed, trial=seed,
+                success=success, steps=50, completion_time=time if success else math.nan,
+                trajectory_error=error, peak_contact_force=1.0, wall_s=1.0, steps_per_s=50.0, policy_hz=400.0)
+
+
+def two_task_trials():
+    """BVCF beats dvs on task A (18 vs 4 of 20) and loses on task B (4 vs 18): pooled, the two even out."""
+    trials = []
+    for seed in range(20):
+        trials += [trial("bvcf", "A", seed, seed < 18), trial("dvs", "A", seed, seed < 4),
+                   trial("bvcf", "B", seed, seed < 4), trial("dvs", "B", seed, seed < 18)]
+    return trials
+
+
+def test_every_statistic_is_per_cell_and_differs_from_the_pooled_one():
+    rows = {(r["method"], r["task"]): r for r in cell_rows(two_task_trials(), ("bvcf", "dvs"), ["A", "B"], "default")}
+    pooled = rank_sum_p([t["success"] for t in two_task_trials() if t["method"] == "dvs"],
+                        [t["success"] for t in two_task_trials() if t["method"] == "bvcf"])
+    assert pooled == pytest.approx(1.0)
+    for task in ("A", "B"):
+        cell = rows[("dvs", task)]
+        assert cell["p_mcnemar"] == pytest.approx(sps.binomtest(14, 14, 0.5).pvalue)
+        assert cell["p_rank_sum"] < 0.01 < pooled
+        assert cell["p_mcnemar_corrected"] == pytest.approx(min(1.0, 2 * cell["p_mcnemar"]))  # 2 comparisons
+    # Cliff's delta is Full (BVCF) vs the method: positive where BVCF succeeds more
+    assert rows[("dvs", "A")]["delta"] > 0.5 and rows[("dvs", "B")]["delta"] < -0.5
+    assert rows[("bvcf", "A")]["successes"] == 18 and rows[("bvcf", "B")]["successes"] == 4
+    assert math.isnan(rows[("bvcf", "A")]["robustness"][0])  # strong was not run: n/a, not a number
+
+
+def test_robustness_is_per_task_on_the_same_seeds():
+    trials = [trial("bvcf", "A", s, True, level=level, disturbance=level) for s in range(10)
+              for level in ("none", "strong")]
+    trials += [trial("bvcf", "B", s, level == "none" or s < 5, level=level, disturbance=level) for s in range(10)
+               for level in ("none", "strong")]
+    rows = {r["task"]: r for r in cell_rows(trials, ("bvcf",), ["A", "B"], "none")}
+    assert rows["A"]["robustness"][0] == pytest.approx(1.0)
+    assert rows["B"]["robustness"][0] == pytest.approx(0.5)
+
+
+EXPECTED = Path(__file__).parent / "data" / "report"
+"""Tables 1 of :func:`two_task_trials`, rendered once and checked by hand (Wilson 18/20 = [0.70, 0.97], ...)"""
+
+
+def test_the_report_renders_fixed_trials_byte_for_byte(tmp_path):
+    trials = two_task_trials()
+    results = dict(trials=trials, command="python -m bvcf.evaluate --tasks A B", config=dict(trials=20, seed_start=0),
+                   versions={}, checkpoints={}, missing=[])
+    write_report(tmp_path, results)
+    assert (tmp_path / "table1.md").read_text() == (EXPECTED / "table1.md").read_text()
+    assert (tmp_path / "table1.csv").read_text() == (EXPECTED / "table1.csv").read_text()
+    report = (tmp_path / "report.md").read_text()
+    assert "over the 2 comparisons of this table" in report and "Wilson" in report
