@@ -22,6 +22,13 @@ ms at batch 1 and 64, 64 x 64 RGB-D), as ratios to BVCF. Diffusion Policy is
 measured per replanning (one DDIM sampling of a chunk, 10 and 100 steps) and
 per control step (a replanning every ``action_horizon`` steps).
 
+closed_loop: one env of UR5eGrasp-v1 with both cameras at the resolution
+(rgbd), BVCF (freshly initialised) acting on the wrist images: the
+closed-loop rate (simulation, rendering and the policy together, the loop
+of ``bvcf.evaluate``, no recording) next to the bare env's steps/s with
+random actions and the policy's own rate on the same observations, measured
+in the same run. Target: >= 100 closed-loop steps/s at 128 x 128.
+
 web_open: seconds for the web app to open a 3000-step recording (read it
 and put its first step in the scene, plots and images), next to reading the
 same file's arrays with h5py alone. Target: <= 3 s.
@@ -209,6 +216,41 @@ def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
     return results
 
 
+def bench_closed_loop(resolution: int = 128, steps: int = 200) -> dict[str, float]:
+    import torch
+
+    from bvcf.envs import ManiSkillTorchRLEnv
+    from bvcf.evaluate import run_episode
+    from bvcf.model.policy import BVCFPolicy
+
+    task = "UR5eGrasp-v1"
+    print(f"\n== closed_loop: {task}, one env, rgbd {resolution}x{resolution}, BVCF on the wrist camera's "
+          f"images, {torch.get_num_threads()} threads ==")
+    bare = env_steps_per_second(task, "rgbd", steps, 1, "physx_cpu", camera_width=resolution,
+                                camera_height=resolution)
+    torch.manual_seed(0)
+    policy = BVCFPolicy().eval()
+    env = ManiSkillTorchRLEnv(task, camera_size=resolution, seed=0)
+
+    done, wall, timings, seed = 0, 0.0, {}, 0
+    run_episode(env, policy, seed, timings={})  # warm-up
+    while done < steps:
+        seed += 1
+        start = time.perf_counter()
+        _, _, ran = run_episode(env, policy, seed, timings=timings)
+        wall += time.perf_counter() - start
+        done += ran
+    env.close()
+    closed = done / wall
+    policy_hz = done / timings["policy_s"]
+    print(f"{'closed loop steps/s':<28}{closed:>8.1f}")
+    print(f"{'bare env steps/s (random)':<28}{bare:>8.1f}   closed loop x{closed / bare:.2f}")
+    print(f"{'policy act Hz (in the loop)':<28}{policy_hz:>8.1f}   share of the loop's time "
+          f"{timings['policy_s'] / wall:.0%}")
+    print(f"target: >= 100 closed-loop steps/s  ->  measured {closed:.0f}")
+    return dict(closed_loop_steps_per_s=closed, env_steps_per_s=bare, policy_hz=policy_hz)
+
+
 def bench_methods(resolution: int = 64, repeats: int = 20) -> dict[str, float]:
     import torch
 
@@ -345,7 +387,7 @@ def bench_web_open(steps: int = 3000, repeats: int = 3) -> dict[str, float]:
 
 @dataclass
 class BenchConfig:
-    only: Optional[Literal["capture", "env_steps", "policy", "methods", "web_open"]] = None
+    only: Optional[Literal["capture", "env_steps", "policy", "methods", "closed_loop", "web_open"]] = None
     """run one section only"""
     resolution: int = 128
     repeats: int = 100
@@ -360,6 +402,7 @@ def main(cfg: BenchConfig) -> None:
                 "env_steps": lambda: bench_env_steps(cfg.resolution, cfg.steps, cfg.num_envs, cfg.sim_backend),
                 "policy": lambda: bench_policy(64, cfg.repeats),
                 "methods": lambda: bench_methods(64),
+                "closed_loop": lambda: bench_closed_loop(cfg.resolution, cfg.steps),
                 "web_open": lambda: bench_web_open()}
     for name, run in sections.items():
         if cfg.only in (None, name):

@@ -247,3 +247,17 @@ def test_without_a_lateral_offset_the_servo_aims_straight_above_the_visual_targe
         across = (step["target"] - step["estimate"])[:, :2]
         assert bool((across.abs() < 1e-7).all()) == exact
         assert bool(((step["target"] - step["estimate"])[:, 2] > 0.15).all())  # the height offset stays
+
+
+@pytest.mark.parametrize("gat_tf", [True, False])
+def test_act_step_by_step_equals_the_training_forward_over_the_same_window(gat_tf):
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig(gat_tf=gat_tf)).eval()
+    window = fake_batch(b=2, t=5)["observation"]
+    window["hold_latched"] = torch.zeros(2, 5, dtype=torch.bool)
+    window["hold_position"] = torch.zeros(2, 5, 3)
+    with torch.no_grad():
+        expected, *_ = policy.forward(window)
+        policy.reset()
+        stepped = [policy.act(window[:, k])["action"] for k in range(5)]
+    torch.testing.assert_close(torch.stack(stepped, 1), expected, atol=1e-5, rtol=1e-5)

@@ -152,9 +152,13 @@ class WristFTSensor:
             wrench[:, 3:] += torch.cross(lever, force, dim=-1)
         return wrench
 
-    def ideal_wrench(self) -> torch.Tensor:
-        """(N, 6) noise-free wrench on the flange in the flange frame, gravity-compensated if configured."""
-        incoming = self.robot.get_link_incoming_joint_forces()[:, self._flange_index].to(self.device).float()
+    def _incoming_force(self) -> torch.Tensor:
+        """(N, 6) PhysX's spatial force of the wrist on the flange link, in the joint's child frame."""
+        return self.robot.get_link_incoming_joint_forces()[:, self._flange_index].to(self.device).float()
+
+    def _wrench_of(self, incoming: torch.Tensor) -> torch.Tensor:
+        """The wrench the tool exerts on the flange, in the flange frame, from PhysX's incoming joint force (a
+        linear map, so it may be applied to a mean of forces), gravity-compensated if configured."""
         # PhysX gives the spatial force the parent (the wrist) exerts on the
         # flange link, in the joint's child frame; turn it into the flange
         # link's frame. The tool exerts the opposite on the sensor.
@@ -165,10 +169,17 @@ class WristFTSensor:
             wrench = wrench - self.tool_gravity_wrench()
         return wrench
 
+    def ideal_wrench(self) -> torch.Tensor:
+        """(N, 6) noise-free wrench on the flange in the flange frame, gravity-compensated if configured."""
+        return self._wrench_of(self._incoming_force())
+
     def accumulate(self) -> None:
-        """Add the current ideal wrench to the running mean of this control step."""
-        wrench = self.ideal_wrench()
-        self._sum = wrench if self._sum is None else self._sum + wrench
+        """Add the current incoming joint force to the running mean of this control step. (The gravity
+        compensation is applied once, to the mean, at the pose of the reading: the tool turns by well under a
+        degree within a control step, and computing it at every sub-step cost as much as the rest of the
+        sensor.)"""
+        incoming = self._incoming_force()
+        self._sum = incoming if self._sum is None else self._sum + incoming
         self._count += 1
 
     def _control_step_mean(self) -> torch.Tensor:
@@ -176,7 +187,7 @@ class WristFTSensor:
             return self.ideal_wrench()
         mean = self._sum / self._count
         self._sum, self._count = None, 0
-        return mean
+        return self._wrench_of(mean)
 
     def reset(self, env_idx: Optional[torch.Tensor] = None) -> None:
         """Start the given environments (all if None) afresh: the reading is the bias alone, the low-pass

@@ -17,10 +17,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-
-
 NODE_NAMES = ("visual", "joint", "force", "control")
 """the graph's nodes, in the order of the attention matrices' rows and columns"""
+
 
 class GraphAttention(nn.Module):
     """Multi-head graph attention over a complete graph of ``num_nodes`` nodes (eq. 15-16)."""
@@ -60,11 +59,24 @@ class GATTemporalFusion(nn.Module):
         else:
             self.mlp = nn.Sequential(nn.Linear(num_nodes * dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
 
+    def attend(self, nodes: torch.Tensor) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
+        """One time step's graph attention: nodes (B, N, dim) -> (the updated nodes flattened (B, N * heads *
+        head_dim), attention (B, heads, N, N)); without GAT-TF, the nodes flattened and no attention. A step's
+        update depends on that step alone, so a rollout computes it once per step (``BVCFPolicy.act``)."""
+        if not self.enabled:
+            return nodes.flatten(1), None
+        updated, alpha = self.attention(nodes)
+        return updated.flatten(1), alpha
+
+    def recur(self, updated: torch.Tensor, state: Optional[tuple[torch.Tensor, torch.Tensor]] = None):
+        """The updated nodes over time (B, T, F) -> (out (B, T, hidden), new LSTM state) (eq. 17)."""
+        if not self.enabled:
+            return self.mlp(updated), None
+        return self.lstm(updated, state)
+
     def forward(self, nodes: torch.Tensor, state: Optional[tuple[torch.Tensor, torch.Tensor]] = None):
         """nodes (B, T, N, dim) -> (out (B, T, hidden), attention (B, T, heads, N, N) or None, new LSTM state)."""
         b, t, n, d = nodes.shape
-        if not self.enabled:
-            return self.mlp(nodes.reshape(b, t, n * d)), None, None
-        updated, alpha = self.attention(nodes.reshape(b * t, n, d))
-        out, state = self.lstm(updated.reshape(b, t, -1), state)  # eq. 17
-        return out, alpha.view(b, t, self.heads, n, n), state
+        updated, alpha = self.attend(nodes.reshape(b * t, n, d))
+        out, state = self.recur(updated.view(b, t, -1), state)
+        return out, None if alpha is None else alpha.view(b, t, self.heads, n, n), state

@@ -153,7 +153,7 @@ class BVCFPolicy(nn.Module):
         self._latched: Optional[torch.Tensor] = None  # (B,) bool
         self._latch_point: Optional[torch.Tensor] = None  # (B, 3)
         self._last_gripper: Optional[torch.Tensor] = None  # (B,) the previous gripper command
-        self._history: Optional[torch.Tensor] = None  # (B, memory, nodes, dim) of the last steps
+        self._history: Optional[torch.Tensor] = None  # (B, memory, features): the last steps' attended nodes
         self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset
 
     # one time step, flattened over (B*T) ---------------------------------------
@@ -251,22 +251,17 @@ class BVCFPolicy(nn.Module):
         obs = obs.clone(False)
         obs["hold_latched"], obs["hold_position"] = self._latched, self._latch_point
         step = self._step_features(obs)
-        nodes = step["nodes"]
+        updated, attention = self.temporal.attend(step["nodes"])  # this step's graph attention, computed once
         if self._history is None:
-            self._history = nodes.new_zeros(b, self.config.memory, *nodes.shape[1:])
-            self._count = torch.zeros(b, dtype=torch.long, device=nodes.device)
-        self._history = torch.cat([self._history[:, 1:], nodes[:, None]], 1)
+            self._history = updated.new_zeros(b, self.config.memory, updated.shape[-1])
+            self._count = torch.zeros(b, dtype=torch.long, device=updated.device)
+        self._history = torch.cat([self._history[:, 1:], updated[:, None]], 1)
         self._count = (self._count + 1).clamp(max=self.config.memory)
-        out = nodes.new_zeros(b, self.temporal.hidden)
-        attention = None
+        out = updated.new_zeros(b, self.temporal.hidden)
         for count in self._count.unique().tolist():
             envs = (self._count == count).nonzero()[:, 0]
-            seq, alpha, _ = self.temporal(self._history[envs, -count:])
+            seq, _ = self.temporal.recur(self._history[envs, -count:])
             out[envs] = seq[:, -1]
-            if alpha is not None:
-                if attention is None:
-                    attention = alpha.new_zeros(b, *alpha.shape[2:])
-                attention[envs] = alpha[:, -1]
         action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["latched"])
         self._last_gripper = action[:, 6].clone()
         per, ctrl = step["per"], step["ctrl"]
