@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -36,9 +37,10 @@ import torch
 from tqdm import tqdm
 
 from bvcf.data.recording import EpisodeRecorder, Recording, recording_name
-from bvcf.files import append_jsonl, atomic_write_json, read_jsonl
+from bvcf.files import append_jsonl, atomic_write_json, read_jsonl, temporary_path
 from bvcf.registry import is_trainable
 from bvcf.tasks import TASK_IDS
+from bvcf.tasks.base import time_aligned_error
 
 TABLE1_METHODS = ("bvcf", "ibvs", "dvs", "rl_ppo", "static_attention", "diffusion_policy", "vla_fusion")
 TABLE2_METHODS = ("bvcf", "bvcf-no_uaaf", "bvcf-no_gat_tf", "bvcf-no_e2e", "static_attention")
@@ -75,12 +77,13 @@ class PrivilegedExpertPolicy:
 
 def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[EpisodeRecorder] = None,
                 on_step: Optional[Callable[[int], None]] = None, should_stop: Optional[Callable[[], bool]] = None,
-                timings: Optional[dict] = None):
+                timings: Optional[dict] = None, positions: Optional[list] = None):
     """One episode of ``policy`` on a :class:`bvcf.envs.ManiSkillTorchRLEnv` from ``seed``.
 
     Returns (success, steps to first success or None, steps run). ``on_step(t)`` is called after each
     recorded step; ``should_stop()`` ends the episode early when it returns True. ``timings``, when given,
-    gains ``policy_s`` (in ``act``) and ``record_s`` (in the recorder), seconds summed over the episode."""
+    gains ``policy_s`` (in ``act``) and ``record_s`` (in the recorder), seconds summed over the episode;
+    ``positions`` receives the TCP position (3,) before each step's action."""
     timer = {"policy_s": 0.0, "record_s": 0.0} if timings is None else timings
     timer.setdefault("policy_s", 0.0)
     timer.setdefault("record_s", 0.0)
@@ -94,6 +97,8 @@ def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[
     steps = 0
     with torch.no_grad():
         for t in range(max_steps):
+            if positions is not None:
+                positions.append(td["tcp_pose"][0, :3].cpu().numpy().copy())
             start = time.perf_counter()
             out = policy.act(td.to(device)).to(env.device)
             timer["policy_s"] += time.perf_counter() - start
@@ -292,6 +297,28 @@ def make_policy(label: str, task: str, checkpoints: dict):
     return policy, path
 
 
+def reference(out: Path, task: str, level: str, seed: int):
+    """The privileged expert's TCP trajectory on (task, level, seed), computed once per evaluation folder and
+    shared by every method (``references/*.npy``)."""
+    import numpy as np
+
+    from bvcf.tasks.experts import expert_reference
+
+    path = out / "references" / f"{task}__{level}__seed{seed}.npy"
+    if path.is_file():
+        try:
+            return np.load(path, allow_pickle=False)
+        except (OSError, ValueError):
+            pass  # a torn file of a killed run: computed again
+    positions = expert_reference(task, seed, None if level == "default" else level)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temporary_path(path)
+    with open(tmp, "wb") as f:
+        np.save(f, positions, allow_pickle=False)
+    os.replace(tmp, path)
+    return positions
+
+
 def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoints: dict,
              progress: Optional[tqdm] = None) -> dict:
     """The trials of one (method, task, level) not yet on disk; returns what happened to the cell."""
@@ -325,14 +352,17 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
             recorder = EpisodeRecorder(env, dict(method=label, task=task, disturbance=level_name, seed=seed,
                                                  checkpoint=str(checkpoint) if checkpoint else None),
                                        image_stride=config.image_stride)
-        start, timings = time.perf_counter(), {}
-        success, first, steps = run_episode(env, policy, seed, recorder=recorder, timings=timings)
+        start, timings, positions = time.perf_counter(), {}, []
+        success, first, steps = run_episode(env, policy, seed, recorder=recorder, timings=timings,
+                                            positions=positions)
         wall = time.perf_counter() - start
         info = env.maniskill_env.unwrapped.get_info()
         metric = lambda key: float(info[key].reshape(-1)[0]) if key in info else math.nan  # noqa: E731
         record = dict(method=label, task=task, level=level, disturbance=level_name, seed=seed,
                       trial=seed - config.seed_start, success=success, steps=steps,
-                      completion_time=metric("completion_time"), trajectory_error=metric("trajectory_error"),
+                      completion_time=metric("completion_time"),
+                      trajectory_error=time_aligned_error(positions, reference(out, task, level, seed)),
+                      path_deviation=metric("trajectory_error"),
                       peak_contact_force=metric("peak_contact_force"), wall_s=wall,
                       steps_per_s=steps / max(wall - timings["record_s"], 1e-9),
                       policy_hz=steps / max(timings["policy_s"], 1e-9))

@@ -50,12 +50,16 @@ class UR5eTableEnv(BaseEnv):
 
     - ``success`` (bool).
     - ``completion_time``: s from reset to the first step with success, ``nan`` before.
-    - ``trajectory_error``: mm, the mean over the control steps so far of the
-      distance from the TCP position to the episode's *reference path*: the
-      polyline through the task's waypoints computed at reset from the seed's
-      initial state (start TCP position, then each waypoint a scripted expert
-      heads for; each task lists its waypoints). It measures how directly a
-      policy moves, not whether it succeeds.
+    - ``trajectory_error``: mm, the *path deviation*: the mean over the
+      control steps so far of the distance from the TCP position to the
+      episode's *reference path*, the polyline through the task's waypoints
+      computed at reset from the seed's initial state (start TCP position,
+      then each waypoint a scripted expert heads for; each task lists its
+      waypoints). It measures how directly a policy moves, not whether it
+      gets anywhere: a policy that stands still scores 0 on it. The
+      evaluation's tables therefore report the *trajectory error* of
+      :func:`time_aligned_error` (time-aligned to the privileged expert's own
+      trajectory on the same seed), with this path deviation beside it.
     - ``peak_contact_force``: N, the largest task contact force so far (each
       task says which contact).
 
@@ -278,6 +282,19 @@ def sample_planar_pose(rng, count: int, center, half, yaw_range: float) -> tuple
     yaw = torch.as_tensor(rng.uniform(-yaw_range, yaw_range), dtype=torch.float32).reshape(count)
     zero = torch.zeros(count)
     return xy, torch.stack([torch.cos(yaw / 2), zero, zero, torch.sin(yaw / 2)], dim=1)
+
+
+def time_aligned_error(positions, reference) -> float:
+    """The trajectory error of an episode, mm: the mean over its control steps t of the distance from the TCP
+    position at t (``positions``, (T, 3) m, before each step's action) to where the privileged scripted expert's
+    TCP is at t on the same seed and disturbance draws (``reference``, (R, 3) m), its last position once it has
+    finished (:func:`bvcf.tasks.experts.expert_reference`). A policy that stands still or wanders scores the
+    distance the expert covers; one that does what the expert does, when it does it, scores 0."""
+    positions, reference = np.asarray(positions, dtype=np.float64), np.asarray(reference, dtype=np.float64)
+    if len(positions) == 0 or len(reference) == 0:
+        return float("nan")
+    aligned = reference[np.minimum(np.arange(len(positions)), len(reference) - 1)]
+    return float(1000.0 * np.linalg.norm(positions - aligned, axis=1).mean())
 
 
 def distance_to_polyline(points: torch.Tensor, path: torch.Tensor) -> torch.Tensor:

@@ -104,6 +104,9 @@ def test_the_expert_is_a_reference_row_of_table_1(tmp_path):
                                       trials=2, runs=tmp_path, out=tmp_path / "out", camera_size=32, record=False))
     expert = [t for t in results["trials"] if t["method"] == "expert"]
     assert len(expert) == 2 and all(t["success"] for t in expert)
+    # the trajectory error is time-aligned to the expert's own trajectory on each seed: about 0 for the expert
+    assert all(t["trajectory_error"] < 10.0 for t in expert)
+    assert all(t["trajectory_error"] > 0.0 and "path_deviation" in t for t in results["trials"] if t["method"] == "ibvs")
     table = (tmp_path / "out" / "table1.md").read_text()
     row = next(line for line in table.splitlines() if "privileged expert" in line)
     assert "(not compared)" in row and "100 [" in row

@@ -99,3 +99,19 @@ def test_the_report_renders_fixed_trials_byte_for_byte(tmp_path):
     assert (tmp_path / "table1.csv").read_text() == (EXPECTED / "table1.csv").read_text()
     report = (tmp_path / "report.md").read_text()
     assert "over the 2 comparisons of this table" in report and "Wilson" in report
+
+
+@pytest.mark.parametrize("task", ["UR5eGrasp-v1", "UR5ePegInsertion-v1", "UR5eDynamicOps-v1"])
+def test_the_trajectory_error_is_large_for_standing_still_and_small_for_the_expert(task):
+    import numpy as np
+
+    from bvcf.tasks.base import time_aligned_error
+    from bvcf.tasks.experts import expert_reference
+
+    reference = expert_reference(task, 100_000)
+    still = np.repeat(reference[:1], len(reference) + 20, axis=0)  # a policy that does nothing
+    assert time_aligned_error(still, reference) > 40.0
+    again = expert_reference(task, 100_000)  # the expert once more on the same seed and disturbance draws
+    assert time_aligned_error(again, reference) < 10.0
+    wander = reference + np.array([0.0, 0.05, 0.0])  # the expert's motion, 5 cm to the side
+    assert time_aligned_error(wander, reference) == pytest.approx(50.0, abs=0.01)

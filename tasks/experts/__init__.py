@@ -38,4 +38,30 @@ def run_expert_episode(env, expert, seed: int, max_steps: int | None = None, act
     return info
 
 
-__all__ = ["EXPERTS", "run_expert_episode", "GraspExpert", "PegInsertionExpert", "PickPlaceExpert"]
+def expert_reference(task: str, seed: int, disturbance=None, **kwargs):
+    """(R, 3) TCP positions of the task's privileged expert on ``seed`` (and the disturbance level's draws), one
+    per control step before its action, up to the step it succeeds or the time limit: the reference of
+    :func:`bvcf.tasks.base.time_aligned_error`. Runs without cameras (``state_dict``)."""
+    import numpy as np
+
+    from bvcf.tasks import make_task
+
+    if disturbance is not None:
+        kwargs["disturbance"] = disturbance
+    env = make_task(task, obs_mode="state_dict", control_mode="pd_ee_delta_pose", **kwargs)
+    expert = EXPERTS[task](env)
+    positions = []
+    try:
+        env.reset(seed=seed)
+        expert.reset()
+        for _ in range(env._max_episode_steps):
+            positions.append(env.unwrapped.agent.tcp_pose.p[0].cpu().numpy().copy())
+            *_, info = env.step(expert.act())
+            if bool(info["success"][0]):
+                break
+    finally:
+        env.close()
+    return np.stack(positions)
+
+
+__all__ = ["EXPERTS", "expert_reference", "run_expert_episode", "GraspExpert", "PegInsertionExpert", "PickPlaceExpert"]
