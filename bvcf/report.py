@@ -20,9 +20,11 @@ from __future__ import annotations
 import csv
 import functools
 import io
+import json
 import math
 import os
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
@@ -31,13 +33,14 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+import tyro  # noqa: E402
 
 from bvcf.data.recording import Recording, RecordingError, load_recording  # noqa: E402
 from bvcf.files import atomic_write_text, temporary_path  # noqa: E402
 from bvcf.stats import (bonferroni, bootstrap_ci, cliffs_delta, cliffs_magnitude, iqm, mcnemar_exact_p,  # noqa: E402
                         rank_sum_p, ratio_interval, wilson_interval)
 
-from bvcf.evaluate import EXPERT_LABEL, TABLE1_ROWS as TABLE1, TABLE2_METHODS as TABLE2  # noqa: E402
+from bvcf.evaluate import EXPERT_LABEL, TABLE1_ROWS as TABLE1, TABLE2_METHODS as TABLE2, read_trials  # noqa: E402
 REFERENCE = "bvcf"
 EVENT_COLORS = {"object_push": "tab:red", "arm_push": "tab:orange", "occluded": "0.6"}
 
@@ -351,3 +354,37 @@ def write_report(out: Path, results: dict) -> Path:
     path = out / "report.md"
     atomic_write_text(path, "\n".join(sections))
     return path
+
+
+@dataclass
+class ReportConfig:
+    folder: tyro.conf.Positional[Path]
+    """an evaluation folder: its trials/*.jsonl (and results.json, for the command, versions and checkpoints)"""
+
+
+def regenerate(folder: Path) -> Path:
+    """Every table and figure of ``folder`` again, from its trial files alone (``results.json`` adds the
+    command, versions and checkpoints where it exists); returns the report's path."""
+    folder = Path(folder)
+    trials = read_trials(folder)
+    if not trials:
+        raise FileNotFoundError(f"{folder}: no trial files (trials/*.jsonl); run python -m bvcf.evaluate "
+                                f"--out {folder} first")
+    saved = json.loads((folder / "results.json").read_text()) if (folder / "results.json").is_file() else {}
+    config = dict(saved.get("config", {}))
+    config.setdefault("trials", max(t["trial"] for t in trials) + 1)
+    config.setdefault("seed_start", min(t["seed"] - t["trial"] for t in trials))
+    results = dict(command=saved.get("command", f"python -m bvcf.report {folder}"), config=config,
+                   versions=saved.get("versions", {}), checkpoints=saved.get("checkpoints", {}),
+                   missing=saved.get("missing", []), trials=trials)
+    return write_report(folder, results)
+
+
+def main(config: ReportConfig) -> None:
+    print(f"report: {regenerate(config.folder)}")
+
+
+if __name__ == "__main__":
+    from bvcf.cli import run_command
+
+    run_command(main, ReportConfig)

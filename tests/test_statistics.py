@@ -115,3 +115,21 @@ def test_the_trajectory_error_is_large_for_standing_still_and_small_for_the_expe
     assert time_aligned_error(again, reference) < 10.0
     wander = reference + np.array([0.0, 0.05, 0.0])  # the expert's motion, 5 cm to the side
     assert time_aligned_error(wander, reference) == pytest.approx(50.0, abs=0.01)
+
+
+def test_python_m_bvcf_report_regenerates_the_tables_from_the_trial_files_alone(tmp_path):
+    import subprocess
+    import sys
+
+    from bvcf.files import append_jsonl
+
+    for t in two_task_trials():
+        append_jsonl(tmp_path / "trials" / f"{t['method']}__{t['task']}__default.jsonl", t)
+    result = subprocess.run([sys.executable, "-m", "bvcf.report", str(tmp_path)], capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert (tmp_path / "table1.md").read_text() == (EXPECTED / "table1.md").read_text()
+    assert (tmp_path / "figure2_success_vs_trials.png").stat().st_size > 0
+    empty = subprocess.run([sys.executable, "-m", "bvcf.report", str(tmp_path / "nothing")], capture_output=True,
+                           text=True, timeout=300)
+    assert empty.returncode == 1 and "no trial files" in empty.stderr
