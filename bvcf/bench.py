@@ -18,9 +18,10 @@ batch 1 and 64, against a 3-layer MLP on the same proprioceptive input as
 the floor, and training samples/s (16 windows x 8 steps per step).
 
 methods: inference latency of every registered method side by side (median
-ms at batch 1 and 64, 64 x 64 RGB-D), as ratios to BVCF. Diffusion Policy is
-measured per replanning (one DDIM sampling of a chunk, 10 and 100 steps) and
-per control step (a replanning every ``action_horizon`` steps).
+ms at batch 1 and 64, 64 x 64 RGB-D), as ratios to BVCF. A method that
+plans action chunks (``replan_every`` > 1: Diffusion Policy) is measured per
+replanning (one sampling of a chunk) and per control step (a replanning
+every ``replan_every`` steps).
 
 closed_loop: one env of UR5eGrasp-v1 with both cameras at the resolution
 (rgbd), BVCF (freshly initialised) acting on the wrist images: the
@@ -174,11 +175,12 @@ def _observation_batch(batch: int, size: int):
 def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
     import torch
 
+    from bvcf.envs import PROPRIO_SIZES, state_size
     from bvcf.model.policy import BVCFPolicy
 
     torch.manual_seed(0)
     policy = BVCFPolicy().eval()
-    mlp = torch.nn.Sequential(torch.nn.Linear(29, 256), torch.nn.ReLU(), torch.nn.Linear(256, 256), torch.nn.ReLU(),
+    mlp = torch.nn.Sequential(torch.nn.Linear(state_size(PROPRIO_SIZES), 256), torch.nn.ReLU(), torch.nn.Linear(256, 256), torch.nn.ReLU(),
                               torch.nn.Linear(256, 7))
     results = {}
     print(f"\n== policy: inference, {resolution}x{resolution} RGB-D, median of {repeats}, "
@@ -274,15 +276,17 @@ def bench_methods(resolution: int = 64, repeats: int = 20) -> dict[str, float]:
         except ImportError as error:  # an optional extra that is not installed
             print(f"{name}: skipped ({error})")
             continue
-        if name == "diffusion_policy":
-            horizon = policy.config.action_horizon
-            for steps in (10, 100):
-                def make(batch, policy=policy, steps=steps):
-                    window = _observation_batch(batch * policy.config.obs_horizon, resolution).reshape(
-                        batch, policy.config.obs_horizon)
-                    return lambda: policy.sample(window, inference_steps=steps)
-                rows.append((f"{name} DDIM {steps}, per replanning", make, 1.0))
-                rows.append((f"{name} DDIM {steps}, per step", make, 1.0 / horizon))
+        if policy.replan_every > 1:  # an action chunk: one inference serves replan_every steps
+            def make(batch, policy=policy):
+                obs = _observation_batch(batch, resolution)
+
+                def replan():
+                    policy.reset()  # an empty queue: this act infers a chunk
+                    return policy.act(obs)
+                return replan
+            rows.append((f"{name}, per replanning", make, 1.0))
+            rows.append((f"{name}, per step (1/{policy.replan_every} of a replanning)", make,
+                         1.0 / policy.replan_every))
         else:
             rows.append((name, stepper(policy), 1.0))
     results = {}

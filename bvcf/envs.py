@@ -23,6 +23,20 @@ WRIST, SCENE = "wrist_camera", "scene_camera"
 PROPRIO_SIZES = dict(qpos=8, qvel=8, tcp_pose=7, ft_wrench=6)
 """the proprioceptive and F/T observation keys and their sizes (UR5e: 6 arm + 2 finger joints; TCP position +
 wxyz; flange force + torque)"""
+ESTIMATE_SIZE = 7
+"""``object_estimate``: position + wxyz"""
+GOAL_SIZE = 3
+"""``goal_position``"""
+OBS_KEYS = ("rgb", "depth", "intrinsic", "extrinsic", "qpos", "qvel", "tcp_pose", "ft_wrench")
+"""what the vision-based policies read: the wrist camera's RGB-D, intrinsics and extrinsics, joint state, TCP pose,
+wrist wrench"""
+ACTION_DIM = 7
+"""``pd_ee_delta_pose``: 3 translation, 3 rotation, gripper, each in [-1, 1]"""
+
+
+def state_size(keys) -> int:
+    """The length of the proprioceptive / F/T keys' vectors concatenated."""
+    return sum(PROPRIO_SIZES[key] for key in keys)
 
 
 def flatten_observation(obs: dict) -> dict[str, torch.Tensor]:

@@ -1,33 +1,24 @@
-"""Method name -> policy constructor: train, evaluate, bench and web build every policy from here.
+"""Method name -> policy: train, evaluate, bench and web build every policy from here.
 
-A constructor takes the method's config (a dataclass) and returns a module
-with ``reset(env_ids)``, ``act(obs) -> TensorDict`` and, if trainable,
-``loss(batch) -> TensorDict``.
+Every method is a :class:`bvcf.policy.Policy` registered under its name with its config dataclass
+(:func:`bvcf.policy.register_policy`); importing this module loads them all. Here too: the ablations
+and the label of a trained policy.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import difflib
-from typing import Any, Callable
+from typing import Any
 
-from bvcf.baselines.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
-from bvcf.baselines.dvs import DVSConfig, DVSPolicy
-from bvcf.baselines.ibvs import IBVSConfig, IBVSPolicy
-from bvcf.baselines.rl_ppo import RLPPOConfig, RLPPOPolicy
-from bvcf.baselines.vla_fusion import VLAFusionConfig, VLAFusionPolicy
-from bvcf.model.policy import BVCFConfig, BVCFPolicy, StaticAttentionConfig
-
-METHODS: dict[str, tuple[type, Callable[[Any], Any]]] = {
-    "bvcf": (BVCFConfig, BVCFPolicy),
-    "static_attention": (StaticAttentionConfig, BVCFPolicy),
-    "dvs": (DVSConfig, DVSPolicy),
-    "diffusion_policy": (DiffusionPolicyConfig, DiffusionPolicy),
-    "vla_fusion": (VLAFusionConfig, VLAFusionPolicy),
-    "ibvs": (IBVSConfig, IBVSPolicy),
-    "rl_ppo": (RLPPOConfig, RLPPOPolicy),
-}
-"""name -> (config class, constructor)"""
+# the methods register themselves as their modules load: this order is the order they are listed in
+from bvcf.model.policy import BVCFConfig, BVCFPolicy, StaticAttentionConfig  # noqa: F401
+from bvcf.baselines.dvs import DVSConfig, DVSPolicy  # noqa: F401
+from bvcf.baselines.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig  # noqa: F401
+from bvcf.baselines.vla_fusion import VLAFusionConfig, VLAFusionPolicy  # noqa: F401
+from bvcf.baselines.ibvs import IBVSConfig, IBVSPolicy  # noqa: F401
+from bvcf.baselines.rl_ppo import RLPPOConfig, RLPPOPolicy  # noqa: F401
+from bvcf.policy import METHODS, Policy, build
 
 ABLATIONS = {"no_uaaf": dict(uaaf=False), "no_gat_tf": dict(gat_tf=False), "no_e2e": dict(e2e=False)}
 """ablation switch -> the BVCF config fields it sets"""
@@ -45,16 +36,16 @@ def method_config(method: str, **fields) -> Any:
 def is_trainable(method: str) -> bool:
     """Whether the method learns (from demonstrations through a ``loss``, or online); IBVS, for one, does not."""
     method_config(method)  # the error for an unknown name
-    return hasattr(METHODS[method][1], "loss") or learns_online(method)
+    return METHODS[method][1].learns != "none"
 
 
 def learns_online(method: str) -> bool:
     """Whether the method trains in the simulator (RL) rather than on demonstrations."""
-    return bool(getattr(METHODS[method][1], "learns_online", False))
+    return METHODS[method][1].learns == "online"
 
 
-def build_policy(method: str, config: Any):
-    return METHODS[method][1](config)
+def build_policy(method: str, config: Any) -> Policy:
+    return build(method, config)
 
 
 def method_label(method: str, policy_fields: dict) -> str:

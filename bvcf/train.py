@@ -247,7 +247,7 @@ def train(config: TrainConfig) -> dict:
 
     torch.manual_seed(config.seed + rank)
     policy = build_policy(config.method, policy_config).to(config.device)
-    missing = [k for k in getattr(policy, "required_keys", ()) if k not in steps["observation"].keys()]
+    missing = [k for k in policy.required_keys if k not in steps["observation"].keys()]
     if missing:
         raise ValueError(f"{config.method} needs the observation keys {', '.join(missing)}, which {path} lacks; "
                          f"it has {', '.join(sorted(steps['observation'].keys()))}")
@@ -255,11 +255,10 @@ def train(config: TrainConfig) -> dict:
     if world > 1:
         # static: the same parameters take part in every step, some of them never (a switched-off term's)
         loss_module = nn.parallel.DistributedDataParallel(loss_module, static_graph=True)
-    if hasattr(policy, "fit_to_data"):  # dataset statistics the method keeps (action ranges, bins)
-        policy.fit_to_data(steps)
+    policy.fit_to_data(steps)  # dataset statistics the method keeps (normalisation, action ranges, bins)
     optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=config.lr)
     augment_generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
-    window = getattr(policy, "window", config.window)  # a method may need longer windows (action chunks)
+    window = policy.window or config.window  # a method may need longer windows (action chunks)
     step = 0
     if config.resume and checkpoint_path.exists():
         checkpoint = resume_checkpoint(checkpoint_path, identity)
@@ -291,7 +290,7 @@ def train(config: TrainConfig) -> dict:
             labelled["episode"] += int(datasets[-1]["episode"].max()) + 1
             datasets.append(labelled)
         aggregated = torch.cat(datasets) if len(datasets) > 1 else steps
-        buffer = window_buffer(pad_episodes(aggregated, *getattr(policy, "padding", (0, 0))), window,
+        buffer = window_buffer(pad_episodes(aggregated, *policy.padding), window,
                                config.batch_size)
         steps_per_epoch = max(1, len(aggregated) // (config.batch_size * window))
         phase_steps = (config.epochs if phase == 0 else config.dagger_epochs) * steps_per_epoch
@@ -312,8 +311,7 @@ def train(config: TrainConfig) -> dict:
             optimizer.zero_grad()
             terms["loss"].backward()
             optimizer.step()
-            if hasattr(policy, "after_optimizer_step"):  # e.g. an EMA of the weights
-                policy.after_optimizer_step()
+            policy.after_optimizer_step()  # e.g. an EMA of the weights
             step += 1
             if main_rank:
                 scalars = {k: float(v.detach()) for k, v in terms.items()}

@@ -25,7 +25,7 @@ def overfit(policy, batch, steps=60, lr=1e-3):
 def test_learned_baselines_fit_a_tiny_dataset_and_act_in_the_action_layout(method):
     torch.manual_seed(0)
     policy = build_policy(method, method_config(method))
-    batch = fake_batch(b=2, t=getattr(policy, "window", 3))
+    batch = fake_batch(b=2, t=policy.window or 3)
     batch["action"] = 0.5 * batch["action"][:, :1].expand_as(batch["action"]).clone()  # one chunk per sample
     # the denoising loss is noisy (random noise and diffusion step per sample): more steps, longer means
     steps, span = (300, 50) if method == "diffusion_policy" else (60, 5)
@@ -207,3 +207,21 @@ def test_ibvs_grasps_from_the_wrist_camera_and_has_nothing_to_train(tmp_path):
     assert success
     with pytest.raises(ValueError, match="nothing to train"):
         train(TrainConfig(method="ibvs", run_dir=tmp_path))
+
+
+def test_every_registered_method_is_a_policy_that_declares_the_interface():
+    import dataclasses
+
+    from bvcf.policy import Policy, register_policy
+    from bvcf.registry import METHODS, is_trainable, learns_online
+
+    for name, (config_class, cls) in METHODS.items():
+        assert issubclass(cls, Policy) and dataclasses.is_dataclass(config_class), name
+        assert cls.learns in ("offline", "online", "none"), name
+        assert is_trainable(name) == (cls.learns != "none") and learns_online(name) == (cls.learns == "online")
+    assert METHODS["ibvs"][1].learns == "none" and METHODS["rl_ppo"][1].learns == "online"
+    assert METHODS["static_attention"][1].name == "bvcf"  # one class, two registered configs
+    with pytest.raises(TypeError, match="not a bvcf.policy.Policy"):
+        register_policy("plain", object)(type("Plain", (), {}))
+    with pytest.raises(ValueError, match="registered already"):
+        register_policy("dvs", object)(type("Another", (Policy,), {}))

@@ -37,9 +37,10 @@ from torch import nn
 from bvcf.data.normalization import ObservationNormalizer
 from bvcf.envs import PROPRIO_SIZES
 from bvcf.model.perception import VisualPerception
-from bvcf.model.policy import ACTION_DIM
+from bvcf.envs import ACTION_DIM
+from bvcf.policy import Policy, register_policy
 
-from .dvs import conv_encoder
+from bvcf.layers import conv_encoder
 
 
 @dataclass
@@ -150,7 +151,8 @@ class ObservationEncoder(nn.Module):
         return torch.cat([features, self.normalizer.cat(flat, STATE_KEYS)], -1).reshape(b, -1)
 
 
-class DiffusionPolicy(nn.Module):
+@register_policy("diffusion_policy", DiffusionPolicyConfig)
+class DiffusionPolicy(Policy):
     required_keys = ("rgb", "depth", "qpos", "tcp_pose")
 
     def __init__(self, config: Optional[DiffusionPolicyConfig] = None):
@@ -180,6 +182,11 @@ class DiffusionPolicy(nn.Module):
         """Consecutive steps each training sample needs: the chunk, which begins with the observation history
         (Chi et al.: chunk[k] is the action at t - obs_horizon + 1 + k, so chunk[obs_horizon - 1] is now's)."""
         return self.config.pred_horizon
+
+    @property
+    def replan_every(self) -> int:
+        """Control steps one sampled chunk serves: the action horizon."""
+        return self.config.action_horizon
 
     @property
     def padding(self) -> tuple[int, int]:

@@ -19,9 +19,10 @@ from tensordict import TensorDict
 from torch import nn
 
 from bvcf.data.normalization import ObservationNormalizer
-from bvcf.envs import PROPRIO_SIZES
+from bvcf.envs import ACTION_DIM, PROPRIO_SIZES
 from bvcf.model.perception import VisualPerception
-from bvcf.model.policy import ACTION_DIM, weighted_action_error
+from bvcf.layers import conv_encoder, weighted_action_error
+from bvcf.policy import Policy, register_policy
 
 
 @dataclass
@@ -31,22 +32,12 @@ class DVSConfig:
     translation_weight: float = 10.0
 
 
-def conv_encoder(channels: int) -> nn.Sequential:
-    """RGB-D (B, 4, H, W) -> (B, 2 * channels) features: four strided convolutions, then global average pooling."""
-    c = channels
-    return nn.Sequential(
-        nn.Conv2d(4, c, 5, stride=2, padding=2), nn.GroupNorm(4, c), nn.ReLU(),
-        nn.Conv2d(c, 2 * c, 3, stride=2, padding=1), nn.GroupNorm(4, 2 * c), nn.ReLU(),
-        nn.Conv2d(2 * c, 2 * c, 3, stride=2, padding=1), nn.GroupNorm(4, 2 * c), nn.ReLU(),
-        nn.Conv2d(2 * c, 2 * c, 3, stride=1, padding=1), nn.GroupNorm(4, 2 * c), nn.ReLU(),
-        nn.AdaptiveAvgPool2d(1), nn.Flatten())
-
-
 STATE_KEYS = ("qpos", "tcp_pose")
 """the arm's state appended to the image features"""
 
 
-class DVSPolicy(nn.Module):
+@register_policy("dvs", DVSConfig)
+class DVSPolicy(Policy):
     required_keys = ("rgb", "depth", "qpos", "tcp_pose")
 
     def __init__(self, config: Optional[DVSConfig] = None):

@@ -51,7 +51,8 @@ from torch import nn
 
 from bvcf.model.control import normalize_pixels, point_interaction_matrix
 from bvcf.model.perception import back_project, camera_to_world, pixel_grid
-from bvcf.model.policy import ACTION_DIM
+from bvcf.envs import ACTION_DIM
+from bvcf.policy import Policy, register_policy
 from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 
 SERVO, DESCEND, CLOSE, LIFT, CARRY, LOWER, OPEN, RISE, INSERTED = range(9)
@@ -189,8 +190,11 @@ def _wrap_quarter(angle: float, period: float) -> float:
     return (angle + period / 2) % period - period / 2
 
 
-class IBVSPolicy(nn.Module):
+@register_policy("ibvs", IBVSConfig)
+class IBVSPolicy(Policy):
     """Batched over envs by a loop; per env a phase machine around the IBVS law."""
+
+    learns = "none"
 
     required_keys = ("rgb", "depth", "intrinsic", "extrinsic", "tcp_pose", "ft_wrench")
 

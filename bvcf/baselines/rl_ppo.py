@@ -29,7 +29,8 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequ
 from torch import nn
 from tqdm import tqdm
 
-from bvcf.model.policy import ACTION_DIM
+from bvcf.envs import ACTION_DIM, ESTIMATE_SIZE, GOAL_SIZE, PROPRIO_SIZES, state_size
+from bvcf.policy import Policy, register_policy
 
 RL_SEED_BASE = 1_000_000
 """training episodes' seeds start here (x the run's seed + 1), far from the evaluation's"""
@@ -74,8 +75,9 @@ class StateVector(nn.Module):
         return torch.cat([p.float() for p in parts], -1)
 
 
-class RLPPOPolicy(nn.Module):
-    learns_online = True
+@register_policy("rl_ppo", RLPPOConfig)
+class RLPPOPolicy(Policy):
+    learns = "online"
 
     def __init__(self, config: Optional[RLPPOConfig] = None):
         super().__init__()
@@ -83,7 +85,7 @@ class RLPPOPolicy(nn.Module):
 
         self.config = c = config or RLPPOConfig()
         keys = list(self.required_keys)
-        dim = 8 + 8 + 7 + 6 + 7 + (3 if c.goal else 0)
+        dim = state_size(PROPRIO_SIZES) + ESTIMATE_SIZE + (GOAL_SIZE if c.goal else 0)
         self.state = TensorDictModule(StateVector(), in_keys=keys, out_keys=["observation"])
         self.actor_net = nn.Sequential(_mlp(dim, c.hidden, 2 * ACTION_DIM), NormalParamExtractor())
         self.critic_net = _mlp(dim, c.hidden, 1)

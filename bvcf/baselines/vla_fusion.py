@@ -34,7 +34,8 @@ from torch import nn
 from bvcf.data.normalization import ObservationNormalizer
 from bvcf.envs import PROPRIO_SIZES
 from bvcf.model.perception import VisualPerception
-from bvcf.model.policy import ACTION_DIM
+from bvcf.envs import ACTION_DIM
+from bvcf.policy import Policy, register_policy
 
 SENTENCE_DIM = 384  # all-MiniLM-L6-v2
 
@@ -109,7 +110,8 @@ STATE_KEYS = ("qpos", "tcp_pose")
 """the proprioception token's inputs"""
 
 
-class VLAFusionPolicy(nn.Module):
+@register_policy("vla_fusion", VLAFusionConfig)
+class VLAFusionPolicy(Policy):
     required_keys = ("rgb", "depth", "qpos", "tcp_pose")
 
     def __init__(self, config: Optional[VLAFusionConfig] = None):

@@ -52,6 +52,9 @@ from torch import nn
 from bvcf.agents.ur5e.kinematics import position_jacobian
 
 from bvcf.data.normalization import ObservationNormalizer
+from bvcf.envs import ACTION_DIM, OBS_KEYS, state_size  # noqa: F401  (OBS_KEYS: the keys it requires)
+from bvcf.layers import weighted_action_error
+from bvcf.policy import Policy, register_policy
 
 from .control import (SlidingModeImpedance, lyapunov, lyapunov_hinge, normalize_pixels, visual_error_correction,
                       wrench_to_world)
@@ -60,16 +63,6 @@ from .gat_tf import GATTemporalFusion
 from .hold import step_latch
 from .perception import VisualPerception
 
-OBS_KEYS = ("rgb", "depth", "intrinsic", "extrinsic", "qpos", "qvel", "tcp_pose", "ft_wrench")
-ACTION_DIM = 7
-
-
-def weighted_action_error(action: torch.Tensor, target: torch.Tensor, translation_weight: float) -> torch.Tensor:
-    """Mean squared error of normalised actions, the three translation dimensions weighted (see
-    ``BVCFConfig.translation_weight``): the behaviour-cloning term every method trained on demonstrations uses."""
-    weight = torch.ones(action.shape[-1], device=action.device)
-    weight[:3] = translation_weight
-    return (weight * (action - target) ** 2).mean()
 
 
 @dataclass
@@ -127,7 +120,9 @@ class StaticAttentionConfig(BVCFConfig):
     gat_tf: bool = False
 
 
-class BVCFPolicy(nn.Module):
+@register_policy("static_attention", StaticAttentionConfig)
+@register_policy("bvcf", BVCFConfig)
+class BVCFPolicy(Policy):
     required_keys = OBS_KEYS
 
     def __init__(self, config: Optional[BVCFConfig] = None):
@@ -136,15 +131,15 @@ class BVCFPolicy(nn.Module):
         self.perception = VisualPerception(c.num_keypoints, c.channels, c.feature_dim)
         self.target_weights = nn.Linear(c.feature_dim, c.num_keypoints)
         # where to go relative to the target depends on the phase, which the arm and gripper state tell
-        self.target_offset = nn.Sequential(nn.Linear(c.feature_dim + 8 + 7, c.feature_dim), nn.ReLU(),
+        self.target_offset = nn.Sequential(nn.Linear(c.feature_dim + state_size(("qpos", "tcp_pose")), c.feature_dim), nn.ReLU(),
                                            nn.Linear(c.feature_dim, 3))
         self.desired_features = nn.Parameter(torch.zeros(c.num_keypoints, 2))  # s_v* of eq. 11
         self.control = SlidingModeImpedance(dt=c.control_dt, feature_dim=c.feature_dim, max_yield=c.impedance_yield)
         control_dim = 3 + 3 + 3 + 1  # u, s, e_f, V
         mode = "learned" if c.static_fusion else ("uncertainty" if c.uaaf else "equal")
         self.uaaf = UAAF(c.feature_dim, control_dim, c.feature_dim, c.beta, mode=mode)
-        self.joint_encoder = nn.Sequential(nn.Linear(16 + 7, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
-        self.force_encoder = nn.Sequential(nn.Linear(6, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
+        self.joint_encoder = nn.Sequential(nn.Linear(state_size(("qpos", "qvel", "tcp_pose")), c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
+        self.force_encoder = nn.Sequential(nn.Linear(state_size(("ft_wrench",)), c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
         self.temporal = GATTemporalFusion(c.feature_dim, 4, c.heads, c.head_dim, c.hidden, enabled=c.gat_tf)
         self.head = nn.Sequential(nn.Linear(c.hidden + c.feature_dim, c.hidden), nn.ReLU(), nn.Linear(c.hidden, ACTION_DIM))
         self.decoder = nn.Sequential(nn.Conv2d(c.channels, c.channels, 3, padding=1), nn.ReLU(), nn.Conv2d(c.channels, 4, 1))
