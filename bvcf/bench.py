@@ -222,8 +222,8 @@ def bench_closed_loop(resolution: int = 128, steps: int = 200) -> dict[str, floa
     import torch
 
     from bvcf.envs import ManiSkillTorchRLEnv
-    from bvcf.evaluate import run_episode
     from bvcf.model.policy import BVCFPolicy
+    from bvcf.rollout import run_episode
 
     task = "UR5eGrasp-v1"
     print(f"\n== closed_loop: {task}, one env, rgbd {resolution}x{resolution}, BVCF on the wrist camera's "
@@ -315,7 +315,7 @@ def long_recording(path, steps: int = 3000, recorded: int = 60):
 
     from bvcf.data.recording import CameraImages, EpisodeRecorder, recording_name
     from bvcf.envs import ManiSkillTorchRLEnv
-    from bvcf.evaluate import run_episode
+    from bvcf.rollout import run_episode
 
     class Descend:
         def reset(self, env_ids=None):

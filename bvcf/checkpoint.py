@@ -11,6 +11,7 @@ what was trained; evaluation finds checkpoints by it and resuming checks it.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from pathlib import Path
 from typing import Any
@@ -18,12 +19,18 @@ from typing import Any
 import torch
 
 from bvcf.files import remove_stale_temporaries, temporary_path
+from bvcf.registry import build_policy, method_config, method_label, parse_label
 
 CHECKPOINT_NAME = "checkpoint.pt"
 
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, unsafe, truncated or not ours; the message names the file."""
+
+
+def plain_config(config) -> dict:
+    """The config's fields as plain data (paths as strings), as a checkpoint stores them."""
+    return {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(config).items()}
 
 
 def atomic_save(obj: dict, path: Path) -> None:
@@ -72,7 +79,6 @@ def discover_checkpoints(root: Path, explicit: tuple[str, ...] = ()) -> tuple[di
 
     The newest checkpoint under ``root`` for each label and task, then the explicit ``label=path`` ones,
     which must load and be of the label they are given for."""
-    from bvcf.registry import method_label, parse_label
 
     pairs = []
     for item in explicit:
@@ -117,7 +123,6 @@ def resume_checkpoint(path: Path, identity: dict) -> dict:
 
 def load_policy(path: Path, device: str = "cpu") -> tuple[Any, dict]:
     """(policy in eval mode, the checkpoint's identity: method, task, camera_size, policy config)."""
-    from bvcf.registry import build_policy, method_config
 
     checkpoint = load_checkpoint(path, map_location=device)
     identity = checkpoint["identity"]

@@ -1,12 +1,7 @@
 """Closed-loop evaluation: ``python -m bvcf.evaluate`` measures the paper's Tables 1-2 and Figures 2-5.
 
-:func:`run_episode` is the one rollout loop (training's evaluation, this
-harness and the web app's live mode use it): reset with a seed,
-``policy.act`` on each observation, step, until the episode ends; it can
-feed an :class:`bvcf.data.recording.EpisodeRecorder` as it goes.
-:func:`evaluate_policy` runs held-out seeds and reports the success rate.
-
-The harness runs methods x tasks x disturbance levels x trials. Every
+Rollouts (:func:`bvcf.rollout.run_episode`, :func:`bvcf.rollout.record_episode`)
+live in :mod:`bvcf.rollout`. The harness runs methods x tasks x disturbance levels x trials. Every
 method sees the same seeds (``seed_start`` on, disjoint from every training
 seed: demonstrations use 0, 1, ..., RL training episodes start at
 :data:`bvcf.baselines.rl_ppo.RL_SEED_BASE`), and the disturbances draw from
@@ -31,127 +26,26 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Optional
 
 import torch
 from tqdm import tqdm
 
-from bvcf.data.recording import EpisodeRecorder, Recording, recording_name
+from bvcf import rollout
+from bvcf.checkpoint import discover_checkpoints, load_policy
+from bvcf.cli import run_command
+from bvcf.envs import ManiSkillTorchRLEnv
 from bvcf.files import append_jsonl, atomic_write_json, read_jsonl, temporary_path
-from bvcf.registry import is_trainable
+from bvcf.registry import (EXPERT_LABEL, TABLE1_METHODS, TABLE1_ROWS, TABLE2_METHODS, ablation_flag,  # noqa: F401
+                           build_policy, is_trainable, method_config, parse_label)
+from bvcf.report import read_trials, write_report
+from bvcf.rollout import PrivilegedExpertPolicy
+from bvcf.tasks.disturbances import PRESETS
+from bvcf.tasks.experts import EXPERTS, expert_reference
 from bvcf.tasks import TASK_IDS
 from bvcf.tasks.base import time_aligned_error
 
-TABLE1_METHODS = ("bvcf", "ibvs", "dvs", "rl_ppo", "static_attention", "diffusion_policy", "vla_fusion")
-TABLE2_METHODS = ("bvcf", "bvcf-no_uaaf", "bvcf-no_gat_tf", "bvcf-no_e2e", "static_attention")
 EVAL_SEED_START = 100_000
-EXPERT_LABEL = "expert"
-"""the privileged scripted expert, evaluated as a reference row: it reads the true state, so it is what is
-achievable on the task and level, not a competitor (no p-value against it)"""
-
-
-TABLE1_ROWS = (*TABLE1_METHODS, EXPERT_LABEL)
-"""Table 1's rows: the paper's seven methods, then the privileged expert as a reference row"""
-
-
-class PrivilegedExpertPolicy:
-    """The task's scripted expert (:mod:`bvcf.tasks.experts`) behind the policy interface: it ignores the
-    observation and acts on the true state of ``env`` (a :class:`bvcf.envs.ManiSkillTorchRLEnv`)."""
-
-    def __init__(self, env):
-        from bvcf.tasks.experts import EXPERTS
-
-        self.expert = EXPERTS[env.task](env.maniskill_env)
-
-    def reset(self, env_ids=None) -> None:
-        self.expert.reset(env_ids)
-
-    def act(self, obs):
-        from tensordict import TensorDict
-
-        return TensorDict(action=self.expert.act().to(obs.device), batch_size=obs.batch_size)
-
-    def eval(self):
-        return self
-
-
-def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[EpisodeRecorder] = None,
-                on_step: Optional[Callable[[int], None]] = None, should_stop: Optional[Callable[[], bool]] = None,
-                timings: Optional[dict] = None, positions: Optional[list] = None):
-    """One episode of ``policy`` on a :class:`bvcf.envs.ManiSkillTorchRLEnv` from ``seed``.
-
-    Returns (success, steps to first success or None, steps run). ``on_step(t)`` is called after each
-    recorded step; ``should_stop()`` ends the episode early when it returns True. ``timings``, when given,
-    gains ``policy_s`` (in ``act``) and ``record_s`` (in the recorder), seconds summed over the episode;
-    ``positions`` receives the TCP position (3,) before each step's action."""
-    timer = {"policy_s": 0.0, "record_s": 0.0} if timings is None else timings
-    timer.setdefault("policy_s", 0.0)
-    timer.setdefault("record_s", 0.0)
-    env.set_seed(seed)
-    td = env.reset()
-    policy.reset()
-    if recorder is not None:
-        recorder.start()
-    max_steps = env.maniskill_env._max_episode_steps
-    first_success = None
-    steps = 0
-    with torch.no_grad():
-        for t in range(max_steps):
-            if positions is not None:
-                positions.append(td["tcp_pose"][0, :3].cpu().numpy().copy())
-            start = time.perf_counter()
-            out = policy.act(td.to(device)).to(env.device)
-            timer["policy_s"] += time.perf_counter() - start
-            td["action"] = out["action"]
-            result = env.step(td)["next"]
-            steps = t + 1
-            if recorder is not None:
-                start = time.perf_counter()
-                recorder.record(td, out, out["action"], result["success"])
-                timer["record_s"] += time.perf_counter() - start
-            if on_step is not None:
-                on_step(t)
-            if first_success is None and bool(result["success"].any()):
-                first_success = t + 1
-            td = result.exclude("done", "terminated", "truncated", "reward")
-            if bool(result["done"].all()) or (should_stop is not None and should_stop()):
-                break
-    return first_success is not None, first_success, steps
-
-
-def evaluate_policy(policy, task: str, episodes: int, seed_start: int, camera_size: int, device: str = "cpu",
-                    progress: bool = True, record_dir: Optional[Path] = None, meta: Optional[dict] = None,
-                    disturbance: Optional[str] = None, image_stride: int = 5, task_options: Optional[dict] = None) -> dict:
-    """Success rate of ``policy`` over ``episodes`` seeds from ``seed_start`` (the task's default disturbance
-    unless one is given; ``task_options``: gym.make kwargs of a narrowed setting). With ``record_dir``, each
-    episode's :class:`Recording` is written there."""
-    from bvcf.envs import ManiSkillTorchRLEnv
-
-    env = ManiSkillTorchRLEnv(task, camera_size=camera_size, seed=seed_start, disturbance=disturbance,
-                              **(task_options or {}))
-    level = disturbance or env.maniskill_env.unwrapped.default_disturbance
-    successes, times = [], []
-    policy.eval()
-    for k in tqdm(range(episodes), desc="evaluate", leave=False, disable=not progress):
-        seed = seed_start + k
-        recorder = None
-        if record_dir is not None:
-            recorder = EpisodeRecorder(env, dict(meta or {}, task=task, disturbance=level, seed=seed),
-                                       image_stride=image_stride)
-        success, first, _ = run_episode(env, policy, seed, device, recorder)
-        successes.append(success)
-        if first is not None:
-            times.append(first)
-        if recorder is not None:
-            recording: Recording = recorder.finish()
-            method = recording.meta.get("method", "policy")
-            recording.save(Path(record_dir) / recording_name(method, task, level, seed))
-    env.close()
-    policy.train()
-    rate = sum(successes) / len(successes)
-    return dict(success_rate=rate, successes=sum(successes), episodes=len(successes),
-                mean_steps_to_success=(sum(times) / len(times)) if times else math.nan)
-
 
 # the harness --------------------------------------------------------------------------------------------------
 
@@ -188,8 +82,6 @@ def resolved(config: EvaluateConfig) -> EvaluateConfig:
     ``--quick`` applied: 5 trials at the default level, of UR5eGrasp-v1 unless tasks were named."""
     import dataclasses
 
-    from bvcf.registry import parse_label
-    from bvcf.tasks.disturbances import PRESETS
 
     for label in config.methods:
         if label != EXPERT_LABEL:
@@ -257,7 +149,6 @@ def check_settings(config: EvaluateConfig, checkpoint_hashes: dict[str, str]) ->
 
 
 def train_command(label: str, task: str) -> str:
-    from bvcf.registry import ablation_flag, parse_label
 
     method, switches = parse_label(label)
     flags = "".join(f" {ablation_flag(s)}" for s in switches)
@@ -276,15 +167,8 @@ def _cell_file(out: Path, label: str, task: str, level: str) -> Path:
     return out / "trials" / f"{label}__{task}__{level}.jsonl"
 
 
-def read_trials(out: Path) -> list[dict]:
-    """Every finished trial under ``out``."""
-    return [t for path in sorted((Path(out) / "trials").glob("*.jsonl")) for t in read_jsonl(path)]
-
-
 def make_policy(label: str, task: str, checkpoints: dict):
     """The policy evaluated as ``label`` on ``task``; raises LookupError naming how to train it."""
-    from bvcf.checkpoint import load_policy
-    from bvcf.registry import build_policy, is_trainable, method_config, parse_label
 
     method, _ = parse_label(label)
     if not is_trainable(method):
@@ -302,7 +186,6 @@ def reference(out: Path, task: str, level: str, seed: int):
     shared by every method (``references/*.npy``)."""
     import numpy as np
 
-    from bvcf.tasks.experts import expert_reference
 
     path = out / "references" / f"{task}__{level}__seed{seed}.npy"
     if path.is_file():
@@ -322,7 +205,6 @@ def reference(out: Path, task: str, level: str, seed: int):
 def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoints: dict,
              progress: Optional[tqdm] = None) -> dict:
     """The trials of one (method, task, level) not yet on disk; returns what happened to the cell."""
-    from bvcf.envs import ManiSkillTorchRLEnv
 
     out = Path(config.out)
     cell_file = _cell_file(out, label, task, level)
@@ -343,20 +225,20 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
     env = ManiSkillTorchRLEnv(task, camera_size=config.camera_size, seed=todo[0], disturbance=disturbance)
     if label == EXPERT_LABEL:
         policy = PrivilegedExpertPolicy(env)
-    level_name = level if level != "default" else env.maniskill_env.unwrapped.default_disturbance
+    level_name = rollout.level_name(env, disturbance)
     cell_file.parent.mkdir(parents=True, exist_ok=True)
     policy.eval()
     for seed in todo:
-        recorder = None
-        if config.record:
-            recorder = EpisodeRecorder(env, dict(method=label, task=task, disturbance=level_name, seed=seed,
-                                                 checkpoint=str(checkpoint) if checkpoint else None),
-                                       image_stride=config.image_stride)
         start, timings, positions = time.perf_counter(), {}, []
-        success, first, steps = run_episode(env, policy, seed, recorder=recorder, timings=timings,
-                                            positions=positions)
+        if config.record:
+            meta = dict(method=label, task=task, checkpoint=str(checkpoint) if checkpoint else None)
+            success, first, steps, path, info = rollout.record_episode(
+                env, policy, seed, out / "recordings", meta, disturbance, config.image_stride, timings=timings,
+                positions=positions)
+        else:
+            success, first, steps = rollout.run_episode(env, policy, seed, timings=timings, positions=positions)
+            info, path = env.maniskill_env.unwrapped.get_info(), None
         wall = time.perf_counter() - start
-        info = env.maniskill_env.unwrapped.get_info()
         metric = lambda key: float(info[key].reshape(-1)[0]) if key in info else math.nan  # noqa: E731
         record = dict(method=label, task=task, level=level, disturbance=level_name, seed=seed,
                       trial=seed - config.seed_start, success=success, steps=steps,
@@ -366,9 +248,7 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
                       peak_contact_force=metric("peak_contact_force"), wall_s=wall,
                       steps_per_s=steps / max(wall - timings["record_s"], 1e-9),
                       policy_hz=steps / max(timings["policy_s"], 1e-9))
-        if recorder is not None:
-            path = out / "recordings" / recording_name(label, task, level_name, seed)
-            recorder.finish(info).save(path)
+        if path is not None:
             record["recording"] = str(path.relative_to(out))
         append_jsonl(cell_file, record)  # on disk before the next trial starts
         if progress is not None:
@@ -398,8 +278,6 @@ def versions() -> dict:
 
 def evaluate(config: EvaluateConfig) -> dict:
     """Run (or finish) the evaluation and write ``results.json`` and the report; returns the results."""
-    from bvcf.checkpoint import discover_checkpoints
-    from bvcf.report import write_report
 
     config = resolved(config)
     out = Path(config.out)
@@ -447,6 +325,4 @@ def main(config: EvaluateConfig) -> None:
 
 
 if __name__ == "__main__":
-    from bvcf.cli import run_command
-
     run_command(main, EvaluateConfig)

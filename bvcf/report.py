@@ -40,7 +40,10 @@ from bvcf.files import atomic_write_text, temporary_path  # noqa: E402
 from bvcf.stats import (bonferroni, bootstrap_ci, cliffs_delta, cliffs_magnitude, iqm, mcnemar_exact_p,  # noqa: E402
                         rank_sum_p, ratio_interval, wilson_interval)
 
-from bvcf.evaluate import EXPERT_LABEL, TABLE1_ROWS as TABLE1, TABLE2_METHODS as TABLE2, read_trials  # noqa: E402
+from bvcf.cli import run_command  # noqa: E402
+from bvcf.files import read_jsonl  # noqa: E402
+from bvcf.model.gat_tf import NODE_NAMES  # noqa: E402
+from bvcf.registry import EXPERT_LABEL, TABLE1_ROWS as TABLE1, TABLE2_METHODS as TABLE2  # noqa: E402
 REFERENCE = "bvcf"
 EVENT_COLORS = {"object_push": "tab:red", "arm_push": "tab:orange", "occluded": "0.6"}
 
@@ -59,6 +62,11 @@ def _trials(trials: list[dict], method: str, task: Optional[str] = None, level: 
 
 def _fmt(value: float, digits: int = 1) -> str:
     return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+
+
+def read_trials(out: Path) -> list[dict]:
+    """Every finished trial of an evaluation folder (``trials/*.jsonl``, a file per cell)."""
+    return [t for path in sorted((Path(out) / "trials").glob("*.jsonl")) for t in read_jsonl(path)]
 
 
 def _cell_seed(*names: str) -> int:
@@ -281,8 +289,6 @@ def key_moments(recording: Recording, count: int = 4) -> list[int]:
 
 
 def figure_attention(out: Path, trials, task: str, level: str, path: Path) -> None:
-    from bvcf.model.gat_tf import NODE_NAMES
-
     recording = _first_recordings(out, trials, (REFERENCE,), task, level).get(REFERENCE)
     attention = None if recording is None else recording.diagnostics.get("attention")
     if attention is None:
@@ -385,6 +391,4 @@ def main(config: ReportConfig) -> None:
 
 
 if __name__ == "__main__":
-    from bvcf.cli import run_command
-
     run_command(main, ReportConfig)

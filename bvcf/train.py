@@ -34,11 +34,12 @@ from tqdm import tqdm
 from bvcf.data.collect import CollectConfig, collect, task_options, trajectory_stem
 from bvcf.data.dagger import check_labellable, collect_round, round_file
 from bvcf.data.dataset import augment, load_demonstrations, pad_episodes, window_buffer
-from bvcf.checkpoint import atomic_save, clean_run_folder, resume_checkpoint
+from bvcf.checkpoint import atomic_save, clean_run_folder, plain_config, resume_checkpoint  # noqa: F401
 from bvcf.cli import run_command
-from bvcf.evaluate import evaluate_policy
+from bvcf.rollout import evaluate_policy
 from bvcf.files import atomic_write_json
-from bvcf.tasks import setting_suffix
+from bvcf.tasks import setting_suffix, task_class
+from bvcf.train_ppo import train_ppo
 from bvcf.registry import ABLATIONS, build_policy, is_trainable, learns_online, method_config, method_label
 
 
@@ -105,14 +106,11 @@ class TrainConfig:
 
 
 def policy_fields(config: TrainConfig) -> dict:
-    from bvcf.tasks import task_class
-
     task = task_class(config.task)
     # each method keeps the fields it has: the task's sentence (VLA), its goal input (RL), image size, ...
     fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta, memory=config.window,
                   instruction=task.instruction, image_size=config.camera_size, task=config.task,
                   goal=hasattr(task, "goal_position"), hold_latch=bool(getattr(task, "ends_holding", False)),
-                  lateral_offset=0.0 if getattr(task, "approach_above_target", False) else 0.2,
                   total_frames=config.rl_frames,
                   frames_per_batch=config.rl_frames_per_batch, minibatch=min(250, config.rl_frames_per_batch))
     for switch, changes in ABLATIONS.items():
@@ -178,15 +176,8 @@ def prepare_run_folder(config: TrainConfig) -> Path:
     return run_dir
 
 
-def plain_config(config) -> dict:
-    """The config's fields as plain data (paths as strings), as a checkpoint stores them."""
-    return {k: str(v) if isinstance(v, Path) else v for k, v in dataclasses.asdict(config).items()}
-
-
 def check_config(config: TrainConfig) -> None:
     """Every field in its valid range (ValueError naming it), before anything runs."""
-    from bvcf.tasks import task_class
-
     task_class(config.task)
     task_options(config)
     if not is_trainable(config.method):
@@ -234,8 +225,6 @@ def train(config: TrainConfig) -> dict:
         identity["dagger"] = dict(rounds=config.dagger_rounds, episodes=config.dagger_episodes,
                                   epochs=config.dagger_epochs)
     if learns_online(config.method):  # from the simulator, not from demonstrations
-        from bvcf.baselines.rl_ppo import train_ppo
-
         return train_ppo(config, run_dir, identity, policy_config)
 
     path = demo_file(config)

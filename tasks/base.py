@@ -74,10 +74,6 @@ class UR5eTableEnv(BaseEnv):
     """number of points of the reference path after the start point"""
     visual_target_actor: Optional[str] = None
     """name of the actor whose position is the task's target state for vision (recorded in env_states)"""
-    approach_above_target = False
-    """whether the TCP's horizontal target is the visual target's own position until the task's end (the
-    grasp point is the object's centre; the peg goes down the hole's axis), so a learned policy needs no
-    lateral offset from it"""
 
     SUPPORTED_ROBOTS = ["ur5e"]
     SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]

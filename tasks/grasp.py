@@ -187,7 +187,6 @@ class UR5eGraspEnv(TabletopObjectEnv):
     instruction = "pick up the object on the table and hold it still above the table"
     ends_holding = True
     """the episode ends with the grasped object held still where it was lifted to (policies may latch the hold)"""
-    approach_above_target = True
 
     reference_waypoints = 3
 

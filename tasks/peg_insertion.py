@@ -60,7 +60,6 @@ class UR5ePegInsertionEnv(UR5eTableEnv):
     visual_target_actor = "hole_fixture"
     visual_target_attribute = "fixture"
     hold_gripper = -1.0  # the peg starts in the closed gripper
-    approach_above_target = True
 
     def _load_scene(self, options: dict):
         super()._load_scene(options)

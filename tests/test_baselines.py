@@ -197,7 +197,7 @@ def test_ibvs_drives_point_features_exponentially_to_the_desired_ones():
 
 def test_ibvs_grasps_from_the_wrist_camera_and_has_nothing_to_train(tmp_path):
     from bvcf.envs import ManiSkillTorchRLEnv
-    from bvcf.evaluate import run_episode
+    from bvcf.rollout import run_episode
     from bvcf.train import TrainConfig, train
 
     env = ManiSkillTorchRLEnv("UR5eGrasp-v1", camera_size=64, seed=100_000)

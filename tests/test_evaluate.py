@@ -86,7 +86,7 @@ def test_a_tiny_run_writes_tables_figures_report_and_reports_the_missing_method(
 
 
 def test_resume_reruns_nothing_and_an_interrupted_run_keeps_its_finished_trials(runs, tmp_path, monkeypatch):
-    import bvcf.evaluate as module
+    import bvcf.rollout as module
 
     calls = []
     original = module.run_episode

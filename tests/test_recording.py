@@ -6,7 +6,7 @@ from tensordict import TensorDict
 
 from bvcf.data.recording import EpisodeRecorder, load_recording
 from bvcf.envs import ManiSkillTorchRLEnv
-from bvcf.evaluate import run_episode
+from bvcf.rollout import run_episode
 from bvcf.tasks.disturbances import EVENTS
 
 

@@ -25,7 +25,7 @@ from plotly.subplots import make_subplots
 from viser.extras import ViserUrdf
 
 from bvcf.agents.ur5e.urdf import urdf_path
-from bvcf.data.recording import Recording, RecordingError, recording_name
+from bvcf.data.recording import Recording, RecordingError
 from bvcf.model.gat_tf import NODE_NAMES
 from bvcf.tasks.disturbances import PRESETS
 
@@ -450,10 +450,11 @@ class WebApp:
         self.live_thread.start()
 
     def _live(self, checkpoint: Path, level: Optional[str], seed: int) -> None:
+        # the simulator and the policies load on the first live run: the app shows recordings without them
+        from bvcf.checkpoint import load_policy
         from bvcf.data.recording import EpisodeRecorder
         from bvcf.envs import ManiSkillTorchRLEnv
-        from bvcf.checkpoint import load_policy
-        from bvcf.evaluate import run_episode
+        from bvcf.rollout import level_name as level_of, record_episode
 
         try:
             self.live_status.content = f"loading {plain(checkpoint)} ..."
@@ -461,9 +462,8 @@ class WebApp:
             task = identity["task"]
             env = ManiSkillTorchRLEnv(task, camera_size=int(identity.get("camera_size", 64)), seed=seed,
                                       disturbance=level)
-            level_name = level or env.maniskill_env.unwrapped.default_disturbance
-            recorder = EpisodeRecorder(env, dict(method=identity["method"], task=task, disturbance=level_name,
-                                                 seed=seed, checkpoint=str(checkpoint), live=True), image_stride=1)
+            meta = dict(method=identity["method"], task=task, checkpoint=str(checkpoint), live=True)
+            recorder = EpisodeRecorder(env, dict(meta, disturbance=level_of(env, level), seed=seed), image_stride=1)
             last = [0.0]
 
             def on_step(t: int) -> None:
@@ -477,12 +477,11 @@ class WebApp:
                     self.live_status.content = (f"live: {plain(identity['method'])} on {plain(task)}, seed {seed}, "
                                                 f"step {t + 1}")
 
-            success, _, steps = run_episode(env, policy, seed, recorder=recorder, on_step=on_step,
-                                            should_stop=self.live_stop.is_set)
+            success, _, steps, out, _ = record_episode(env, policy, seed, self.runs / "live" / "recordings", meta,
+                                                       level, on_step=on_step, should_stop=self.live_stop.is_set,
+                                                       recorder=recorder)
             recording = recorder.finish()
             env.close()
-            out = self.runs / "live" / "recordings" / recording_name(identity["method"], task, level_name, seed)
-            recording.save(out)
             with self.lock:
                 self.show(recording, None, step=len(recording) - 1)
                 self.catalog.refresh()

@@ -34,7 +34,8 @@ import bvcf  # noqa: F401  registers the tasks
 from bvcf.cli import run_command
 from bvcf.data.dataset import LABEL_DATASET
 from bvcf.files import atomic_write_json
-from bvcf.tasks import make_task, setting_options
+from bvcf.tasks import TASK_IDS, make_task, setting_options
+from bvcf.tasks.disturbances import PRESETS
 from bvcf.tasks.experts import EXPERTS, run_expert_episode
 
 CONTROL_MODE = "pd_ee_delta_pose"
@@ -218,9 +219,6 @@ def store_labels(recorder, labels: list) -> None:
 
 def check_config(config: CollectConfig) -> None:
     """Every field in its valid range (ValueError naming it), before anything runs."""
-    from bvcf.tasks import TASK_IDS
-    from bvcf.tasks.disturbances import PRESETS
-
     if config.task not in TASK_IDS:
         raise ValueError(f"--task: unknown task id {config.task!r}; our tasks: {', '.join(TASK_IDS)}")
     if config.task not in EXPERTS:

@@ -1,5 +1,7 @@
 """Privileged scripted experts, batched over environments."""
 
+from bvcf.tasks import make_task
+
 from .pick_place import GraspExpert, PickPlaceExpert
 from .peg_insertion import PegInsertionExpert
 
@@ -43,8 +45,6 @@ def expert_reference(task: str, seed: int, disturbance=None, **kwargs):
     per control step before its action, up to the step it succeeds or the time limit: the reference of
     :func:`bvcf.tasks.base.time_aligned_error`. Runs without cameras (``state_dict``)."""
     import numpy as np
-
-    from bvcf.tasks import make_task
 
     if disturbance is not None:
         kwargs["disturbance"] = disturbance

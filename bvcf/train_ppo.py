@@ -1,0 +1,102 @@
+"""The RL-only baseline's trainer: torchrl PPO in the simulator (``python -m bvcf.train --method rl_ppo``).
+
+The policy (:class:`bvcf.baselines.rl_ppo.RLPPOPolicy`) learns from the task's normalised dense reward with
+torchrl's ``Collector``, ``GAE`` and ``ClipPPOLoss``, within a budget of simulator frames; checkpoints are in
+the format of :mod:`bvcf.train`, and ``--resume`` continues from the frames done.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from bvcf.baselines.rl_ppo import RLPPOConfig, RLPPOPolicy, rl_training_seed
+from bvcf.checkpoint import atomic_save, plain_config, resume_checkpoint
+from bvcf.envs import ManiSkillTorchRLEnv
+from bvcf.files import atomic_write_json
+from bvcf.rollout import evaluate_policy
+
+
+def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig) -> dict:
+    """PPO on ``config.task`` (a :class:`bvcf.train.TrainConfig`); returns what ``bvcf.train.train`` does."""
+    from torch.utils.tensorboard import SummaryWriter
+    from torchrl.collectors import Collector
+    from torchrl.data import LazyTensorStorage, ReplayBuffer
+    from torchrl.data.replay_buffers import SamplerWithoutReplacement
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    c = policy_config
+    torch.manual_seed(config.seed)
+    checkpoint_path = run_dir / "checkpoint.pt"
+    policy = RLPPOPolicy(c)
+    loss_module = ClipPPOLoss(policy.actor, policy.value, clip_epsilon=c.clip, entropy_coeff=c.entropy,
+                              critic_coeff=1.0, loss_critic_type="smooth_l1", normalize_advantage=True)
+    advantage = GAE(gamma=c.gamma, lmbda=c.gae_lambda, value_network=policy.value, average_gae=False)
+    optimizer = torch.optim.Adam(loss_module.parameters(), lr=c.lr)
+    frames = 0
+    if config.resume and checkpoint_path.exists():
+        checkpoint = resume_checkpoint(checkpoint_path, identity)
+        policy.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        torch.set_rng_state(checkpoint["rng"][0])
+        frames = checkpoint["step"]
+    env = ManiSkillTorchRLEnv(config.task, obs_mode="state", seed=rl_training_seed(config.seed, frames))
+    remaining = c.total_frames - frames
+    if config.stop_after_steps is not None:
+        remaining = min(remaining, config.stop_after_steps - frames)
+    writer = SummaryWriter(str(run_dir / "tb"))
+    progress = tqdm(total=c.total_frames, initial=frames, desc=f"train rl_ppo {config.task}", unit="frame")
+    if remaining > 0:
+        collector = Collector(env, policy.actor, frames_per_batch=c.frames_per_batch,
+                              total_frames=max(remaining, c.frames_per_batch), auto_register_policy_transforms=False)
+        buffer = ReplayBuffer(storage=LazyTensorStorage(c.frames_per_batch), sampler=SamplerWithoutReplacement(),
+                              batch_size=c.minibatch)
+        for data in collector:
+            for _ in range(c.epochs):
+                with torch.no_grad():
+                    advantage(data)
+                buffer.extend(data.reshape(-1))
+                for _ in range(max(1, c.frames_per_batch // c.minibatch)):
+                    terms = loss_module(buffer.sample())
+                    loss = terms["loss_objective"] + terms["loss_critic"] + terms["loss_entropy"]
+                    optimizer.zero_grad()
+                    loss.backward()
+                    nn.utils.clip_grad_norm_(loss_module.parameters(), 1.0)
+                    optimizer.step()
+            frames += data.numel()
+            done = data["next", "done"]
+            episodes = int(done.sum())
+            successes = int((data["next", "success"] & done).sum())
+            reward = float(data["next", "reward"].mean())
+            for name, value in dict(reward=reward, loss_objective=float(terms["loss_objective"].detach()),
+                                    loss_critic=float(terms["loss_critic"].detach()),
+                                    loss_entropy=float(terms["loss_entropy"].detach())).items():
+                writer.add_scalar(f"train/{name}", value, frames)
+            if episodes:
+                writer.add_scalar("train/episode_success_rate", successes / episodes, frames)
+            progress.update(data.numel())
+            progress.set_postfix(reward=f"{reward:.3f}", episodes=episodes, successes=successes)
+            atomic_save(dict(identity=identity, model=policy.state_dict(), optimizer=optimizer.state_dict(),
+                             step=frames, rng=[torch.get_rng_state()],
+                             train_config=plain_config(config)), checkpoint_path)
+            if frames >= c.total_frames or (config.stop_after_steps is not None and frames >= config.stop_after_steps):
+                break
+        collector.shutdown()
+    progress.close()
+    env.close()
+    result: dict = dict(steps=frames, sample_budget=c.total_frames)
+    if config.eval_episodes > 0 and frames >= c.total_frames:
+        evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,
+                                     config.camera_size, config.device, record_dir=run_dir / "recordings",
+                                     meta=dict(method="rl_ppo", checkpoint=str(checkpoint_path)))
+        writer.add_scalar("eval/success_rate", evaluation["success_rate"], frames)
+        result.update(evaluation)
+        print(f"rl_ppo on {config.task}: success {evaluation['successes']}/{evaluation['episodes']} "
+              f"({evaluation['success_rate']:.0%}) after {frames} frames")
+    atomic_write_json(run_dir / "result.json", result)
+    writer.close()
+    return dict(result, policy=policy)
