@@ -79,11 +79,11 @@ class CollectResult:
 
 
 def _settings(config: CollectConfig) -> dict:
-    """What must match for a folder's episodes to belong to one collection."""
+    """What must match for a folder's episodes to belong to one collection (as the manifest's JSON holds it)."""
     return dict(task=config.task, obs_mode=config.obs_mode, control_mode=CONTROL_MODE,
                 disturbance=config.disturbance, camera_size=config.camera_size,
                 seed_start=config.seed_start, keep_failures=config.keep_failures, action_noise=config.action_noise,
-                **task_options(config))
+                **{k: list(v) if isinstance(v, tuple) else v for k, v in task_options(config).items()})
 
 
 def task_options(config) -> dict:
