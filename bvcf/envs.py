@@ -30,6 +30,9 @@ GOAL_SIZE = 3
 OBS_KEYS = ("rgb", "depth", "intrinsic", "extrinsic", "qpos", "qvel", "tcp_pose", "ft_wrench")
 """what the vision-based policies read: the wrist camera's RGB-D, intrinsics and extrinsics, joint state, TCP pose,
 wrist wrench"""
+POLICY_CAMERA_SIZE = 64
+"""width and height of the wrist images the learned methods train and act on by default (the tasks' cameras
+default to 128 x 128 otherwise)"""
 ACTION_DIM = 7
 """``pd_ee_delta_pose``: 3 translation, 3 rotation, gripper, each in [-1, 1]"""
 
@@ -67,7 +70,7 @@ class ManiSkillTorchRLEnv(EnvBase):
     (``pd_ee_delta_pose``), ``reward`` (the task's normalised dense reward), ``done``/``terminated``
     (success)/``truncated`` (time limit) and ``success``."""
 
-    def __init__(self, task: str = "UR5eGrasp-v1", num_envs: int = 1, camera_size: int = 64,
+    def __init__(self, task: str = "UR5eGrasp-v1", num_envs: int = 1, camera_size: int = POLICY_CAMERA_SIZE,
                  disturbance: Optional[str] = None, sim_backend: str = "physx_cpu", seed: int = 0,
                  obs_mode: str = "rgbd", **kwargs):
         if obs_mode not in ("rgbd", "state"):

@@ -32,15 +32,15 @@ import torch
 from tqdm import tqdm
 
 from bvcf import rollout
-from bvcf.checkpoint import discover_checkpoints, load_policy
+from bvcf.checkpoint import checkpoint_identity, discover_checkpoints, load_policy
 from bvcf.cli import run_command
-from bvcf.envs import ManiSkillTorchRLEnv
+from bvcf.envs import POLICY_CAMERA_SIZE, ManiSkillTorchRLEnv
 from bvcf.files import append_jsonl, atomic_write_json, read_jsonl, temporary_path
 from bvcf.registry import (EXPERT_LABEL, TABLE1_METHODS, TABLE1_ROWS, TABLE2_METHODS, ablation_flag,  # noqa: F401
                            build_policy, is_trainable, method_config, parse_label)
 from bvcf.report import read_trials, write_report
 from bvcf.rollout import PrivilegedExpertPolicy
-from bvcf.tasks.disturbances import PRESETS
+from bvcf.tasks.disturbances import DEFAULT_LEVEL, PRESETS, level_disturbance
 from bvcf.tasks.experts import EXPERTS, expert_reference
 from bvcf.tasks import TASK_IDS
 from bvcf.tasks.base import time_aligned_error
@@ -56,7 +56,7 @@ class EvaluateConfig:
     (Table 2: --methods bvcf bvcf-no_uaaf bvcf-no_gat_tf bvcf-no_e2e static_attention), and expert (the
     privileged scripted expert, a reference row)"""
     tasks: tuple[str, ...] = TASK_IDS
-    levels: tuple[str, ...] = ("default",)
+    levels: tuple[str, ...] = (DEFAULT_LEVEL,)
     """disturbance levels: default (each task's own), none, moderate, strong; none and strong give robustness"""
     trials: int = 100
     seed_start: int = EVAL_SEED_START
@@ -65,7 +65,9 @@ class EvaluateConfig:
     checkpoint: tuple[str, ...] = ()
     """explicit checkpoints, label=path (for every task it was trained on)"""
     out: Path = Path("runs/evaluation")
-    camera_size: int = 64
+    camera_size: Optional[int] = None
+    """wrist image size; default: each checkpoint's own (the size it was trained at), else
+    bvcf.envs.POLICY_CAMERA_SIZE"""
     image_stride: int = 10
     """every this many steps an image goes into the episode recordings"""
     record: bool = True
@@ -90,10 +92,10 @@ def resolved(config: EvaluateConfig) -> EvaluateConfig:
         if task not in TASK_IDS:
             raise ValueError(f"--tasks: unknown task {task!r}; our tasks: {', '.join(TASK_IDS)}")
     for level in config.levels:
-        if level not in ("default", *PRESETS):
-            raise ValueError(f"--levels: unknown level {level!r}; valid: default, {', '.join(PRESETS)}")
+        if level not in (DEFAULT_LEVEL, *PRESETS):
+            raise ValueError(f"--levels: unknown level {level!r}; valid: {DEFAULT_LEVEL}, {', '.join(PRESETS)}")
     for name, low in (("trials", 1), ("camera_size", 8), ("image_stride", 1), ("workers", 1)):
-        if getattr(config, name) < low:
+        if getattr(config, name) is not None and getattr(config, name) < low:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(config, name)}")
     if config.seed_start < 0:
         raise ValueError(f"--seed-start must be >= 0, got {config.seed_start}")
@@ -104,7 +106,7 @@ def resolved(config: EvaluateConfig) -> EvaluateConfig:
                              f"{', '.join(trained)}; python -m bvcf.train writes them under runs/)")
     if config.quick:
         tasks = ("UR5eGrasp-v1",) if tuple(config.tasks) == TASK_IDS else config.tasks
-        return dataclasses.replace(config, tasks=tasks, levels=("default",), trials=min(config.trials, 5))
+        return dataclasses.replace(config, tasks=tasks, levels=(DEFAULT_LEVEL,), trials=min(config.trials, 5))
     return config
 
 
@@ -181,6 +183,16 @@ def make_policy(label: str, task: str, checkpoints: dict):
     return policy, path
 
 
+def camera_size_of(config: EvaluateConfig, checkpoint: Optional[Path]) -> int:
+    """The wrist image size a cell runs at: ``--camera-size`` if given, else the checkpoint's own (the size it
+    was trained at), else :data:`bvcf.envs.POLICY_CAMERA_SIZE`."""
+    if config.camera_size is not None:
+        return config.camera_size
+    if checkpoint is not None:
+        return int(checkpoint_identity(checkpoint).get("camera_size", POLICY_CAMERA_SIZE))
+    return POLICY_CAMERA_SIZE
+
+
 def reference(out: Path, task: str, level: str, seed: int):
     """The privileged expert's TCP trajectory on (task, level, seed), computed once per evaluation folder and
     shared by every method (``references/*.npy``)."""
@@ -193,7 +205,7 @@ def reference(out: Path, task: str, level: str, seed: int):
             return np.load(path, allow_pickle=False)
         except (OSError, ValueError):
             pass  # a torn file of a killed run: computed again
-    positions = expert_reference(task, seed, None if level == "default" else level)
+    positions = expert_reference(task, seed, level_disturbance(level))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temporary_path(path)
     with open(tmp, "wb") as f:
@@ -221,8 +233,9 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
         if progress is not None:
             progress.update(len(todo))
         return dict(label=label, task=task, level=level, ran=0, missing=str(error))
-    disturbance = None if level == "default" else level
-    env = ManiSkillTorchRLEnv(task, camera_size=config.camera_size, seed=todo[0], disturbance=disturbance)
+    disturbance = level_disturbance(level)
+    env = ManiSkillTorchRLEnv(task, camera_size=camera_size_of(config, checkpoint), seed=todo[0],
+                              disturbance=disturbance)
     if label == EXPERT_LABEL:
         policy = PrivilegedExpertPolicy(env)
     level_name = rollout.level_name(env, disturbance)

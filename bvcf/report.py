@@ -37,6 +37,7 @@ import tyro  # noqa: E402
 
 from bvcf.data.recording import Recording, RecordingError, load_recording  # noqa: E402
 from bvcf.files import atomic_write_text, temporary_path  # noqa: E402
+from bvcf.tasks.disturbances import DEFAULT_LEVEL  # noqa: E402
 from bvcf.stats import (bonferroni, bootstrap_ci, cliffs_delta, cliffs_magnitude, iqm, mcnemar_exact_p,  # noqa: E402
                         rank_sum_p, ratio_interval, wilson_interval)
 
@@ -319,8 +320,8 @@ def write_report(out: Path, results: dict) -> Path:
     out = Path(out)
     trials = results["trials"]
     tasks = list(dict.fromkeys(t["task"] for t in trials)) or list(results["config"].get("tasks", []))
-    levels = list(dict.fromkeys(t["level"] for t in trials)) or ["default"]
-    level = "default" if "default" in levels else levels[0]
+    levels = list(dict.fromkeys(t["level"] for t in trials)) or [DEFAULT_LEVEL]
+    level = DEFAULT_LEVEL if DEFAULT_LEVEL in levels else levels[0]
     sections = [f"# Evaluation report\n\n`{results['command']}`\n",
                 f"Trials per cell: up to {results['config'].get('trials')}; seeds from "
                 f"{results['config'].get('seed_start')} (held out from training); level `{level}` in the tables. "

@@ -36,6 +36,7 @@ from bvcf.data.dagger import check_labellable, collect_round, round_file
 from bvcf.data.dataset import augment, load_demonstrations, pad_episodes, window_buffer
 from bvcf.checkpoint import atomic_save, clean_run_folder, plain_config, resume_checkpoint  # noqa: F401
 from bvcf.cli import run_command
+from bvcf.envs import POLICY_CAMERA_SIZE
 from bvcf.rollout import evaluate_policy
 from bvcf.files import atomic_write_json
 from bvcf.tasks import setting_suffix, task_class
@@ -53,7 +54,7 @@ class TrainConfig:
     """ablation: concatenation MLP instead of graph attention + LSTM"""
     no_e2e: bool = False
     """ablation: visual features detached from the control loss"""
-    camera_size: int = 64
+    camera_size: int = POLICY_CAMERA_SIZE
     objects: Optional[tuple[str, ...]] = None
     """tabletop-object tasks: draw the object from these only (a narrowed setting, for quick experiments; default:
     all), in demonstrations, DAgger rounds and the evaluation alike"""

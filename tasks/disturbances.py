@@ -132,6 +132,16 @@ PRESETS: dict[str, DisturbanceConfig] = {
 }
 
 
+DEFAULT_LEVEL = "default"
+"""the evaluation level that means each task's own preset (``default_disturbance``: none for grasp and peg
+insertion, moderate for dynamic operations)"""
+
+
+def level_disturbance(level: str) -> Optional[str]:
+    """The ``disturbance`` kwarg of an evaluation level: None (the task's own) for :data:`DEFAULT_LEVEL`."""
+    return None if level == DEFAULT_LEVEL else level
+
+
 def resolve_disturbance(disturbance: Union[str, DisturbanceConfig, None] = "none", **overrides) -> DisturbanceConfig:
     """A preset name or a config, with any fields overridden."""
     if disturbance is None:

@@ -27,7 +27,7 @@ from viser.extras import ViserUrdf
 from bvcf.agents.ur5e.urdf import urdf_path
 from bvcf.data.recording import Recording, RecordingError
 from bvcf.model.gat_tf import NODE_NAMES
-from bvcf.tasks.disturbances import PRESETS
+from bvcf.tasks.disturbances import DEFAULT_LEVEL, PRESETS, level_disturbance
 
 from .catalog import Catalog, Entry
 from .colors import attention_strip, depth_image, upscale, weight_colors
@@ -41,7 +41,8 @@ PLOT_REFRESH_S = 0.3  # the plots' cursor follows playback at most this often
 EVENT_STYLE = {"object_push": "rgba(214,39,40,0.9)", "arm_push": "rgba(255,127,14,0.25)",
                "occluded": "rgba(120,120,120,0.18)"}
 NO_COMPARISON = "(none)"
-LIVE_LEVELS = ("task default", *PRESETS)
+LIVE_LEVELS = (DEFAULT_LEVEL, *PRESETS)
+"""the live run's disturbance choices: the task's own preset first"""
 
 
 def _series(recording: Recording, name: str) -> Optional[np.ndarray]:
@@ -443,7 +444,7 @@ class WebApp:
         if self.live_level.value not in LIVE_LEVELS:
             self.live_status.content = "refused: unknown disturbance level"
             return
-        level = None if self.live_level.value == LIVE_LEVELS[0] else self.live_level.value
+        level = level_disturbance(self.live_level.value)
         self.live_stop.clear()
         self.live_thread = threading.Thread(target=self._live, args=(Path(checkpoint), level, int(self.live_seed.value)),
                                             daemon=True, name="live")
@@ -453,14 +454,14 @@ class WebApp:
         # the simulator and the policies load on the first live run: the app shows recordings without them
         from bvcf.checkpoint import load_policy
         from bvcf.data.recording import EpisodeRecorder
-        from bvcf.envs import ManiSkillTorchRLEnv
+        from bvcf.envs import POLICY_CAMERA_SIZE, ManiSkillTorchRLEnv
         from bvcf.rollout import level_name as level_of, record_episode
 
         try:
             self.live_status.content = f"loading {plain(checkpoint)} ..."
             policy, identity = load_policy(checkpoint)
             task = identity["task"]
-            env = ManiSkillTorchRLEnv(task, camera_size=int(identity.get("camera_size", 64)), seed=seed,
+            env = ManiSkillTorchRLEnv(task, camera_size=int(identity.get("camera_size", POLICY_CAMERA_SIZE)), seed=seed,
                                       disturbance=level)
             meta = dict(method=identity["method"], task=task, checkpoint=str(checkpoint), live=True)
             recorder = EpisodeRecorder(env, dict(meta, disturbance=level_of(env, level), seed=seed), image_stride=1)
