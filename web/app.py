@@ -461,8 +461,8 @@ class WebApp:
             self.live_status.content = f"loading {plain(checkpoint)} ..."
             policy, identity = load_policy(checkpoint)
             task = identity["task"]
-            env = ManiSkillTorchRLEnv(task, camera_size=int(identity.get("camera_size", POLICY_CAMERA_SIZE)), seed=seed,
-                                      disturbance=level)
+            env = ManiSkillTorchRLEnv(task, camera_size=int(identity.get("camera_size", POLICY_CAMERA_SIZE)),
+                                      seed=seed, disturbance=level)
             meta = dict(method=identity["method"], task=task, checkpoint=str(checkpoint), live=True)
             recorder = EpisodeRecorder(env, dict(meta, disturbance=level_of(env, level), seed=seed), image_stride=1)
             last = [0.0]

@@ -1,0 +1,51 @@
+"""The policy section: BVCF inference latency at batch 1 and 64 against an MLP floor, and training samples/s."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+from bvcf.envs import PROPRIO_SIZES, state_size
+from bvcf.model.policy import BVCFPolicy
+
+from .timing import median_seconds, observation_batch
+
+
+def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
+    torch.manual_seed(0)
+    policy = BVCFPolicy().eval()
+    mlp = torch.nn.Sequential(torch.nn.Linear(state_size(PROPRIO_SIZES), 256), torch.nn.ReLU(), torch.nn.Linear(256, 256), torch.nn.ReLU(),
+                              torch.nn.Linear(256, 7))
+    results = {}
+    print(f"\n== policy: inference, {resolution}x{resolution} RGB-D, median of {repeats}, "
+          f"{torch.get_num_threads()} threads ==")
+    print(f"{'batch':>6}{'BVCF ms':>10}{'Hz':>9}{'MLP ms':>9}{'x MLP':>8}")
+    for batch in (1, 64):
+        obs = observation_batch(batch, resolution)
+        state = torch.cat([obs["qpos"], obs["qvel"], obs["tcp_pose"], obs["ft_wrench"]], -1)
+
+        policy.reset()
+        with torch.no_grad():  # warm-up fills the LSTM's memory window: the steady state of a rollout
+            bvcf = median_seconds(lambda: policy.act(obs), repeats, warmup=policy.config.memory + 2)
+            floor = median_seconds(lambda: mlp(state), repeats)
+        results[f"act_ms_batch{batch}"] = bvcf * 1e3
+        print(f"{batch:>6}{bvcf * 1e3:>10.2f}{batch / bvcf:>9.0f}{floor * 1e3:>9.3f}{bvcf / floor:>8.0f}")
+
+    policy.train()
+    optimizer = torch.optim.Adam(policy.parameters(), lr=3e-4)
+    windows, steps = 16, 8
+    obs = observation_batch(windows * steps, resolution).reshape(windows, steps)
+    batch = TensorDict(observation=obs, action=torch.rand(windows, steps, 7) * 2 - 1, batch_size=[windows, steps])
+
+    def train_step():
+        loss = policy.loss(batch)["loss"]
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+
+    seconds = median_seconds(train_step, max(5, repeats // 5), warmup=2)
+    results["train_samples_per_s"] = windows * steps / seconds
+    print(f"training: {windows * steps / seconds:.0f} samples/s ({seconds * 1e3:.0f} ms per step of "
+          f"{windows}x{steps})")
+    print(f"target: >= 500 Hz at batch 1  ->  measured {1e3 / results['act_ms_batch1']:.0f} Hz")
+    return results
