@@ -22,7 +22,7 @@ def setting_options(task_id: str, objects=None, pose_scale: float = 1.0) -> dict
     """The ``gym.make`` kwargs of a narrowed setting of a tabletop-object task (``UR5eGrasp-v1``,
     ``UR5eDynamicOps-v1``): ``objects`` (names to draw from) and ``pose_scale`` (of the placement ranges), each
     only when it differs from the task's own; ValueError for another task or a bad value."""
-    from .grasp import TabletopObjectEnv
+    from .tabletop import TabletopObjectEnv
 
     options = {}
     if objects:

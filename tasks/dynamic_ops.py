@@ -12,7 +12,7 @@ import torch
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
-from .grasp import APPROACH_HEIGHT, GRASP_MIN_HEIGHT, OBJECTS, WORKSPACE_CENTER, WORKSPACE_HALF, TabletopObjectEnv
+from .tabletop import APPROACH_HEIGHT, GRASP_MIN_HEIGHT, OBJECTS, WORKSPACE_CENTER, WORKSPACE_HALF, TabletopObjectEnv
 
 NUM_SUBGOALS = 3
 PLACE_TOLERANCE = 0.025  # m, horizontal distance of the object's centre to the goal

@@ -12,7 +12,7 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
 from .base import UR5eTableEnv, sample_planar_pose
-from .grasp import OBJECT_DENSITY
+from .tabletop import OBJECT_DENSITY
 
 PEG_HALF_WIDTH = 0.0125  # m, a 25 mm square peg
 PEG_HALF_LENGTH = 0.045  # m, 90 mm long

@@ -20,7 +20,7 @@ import torch
 
 from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 
-from ..grasp import APPROACH_HEIGHT, GRASP_MIN_HEIGHT
+from ..tabletop import APPROACH_HEIGHT, GRASP_MIN_HEIGHT
 from .in_flight import InFlight
 
 LIFT = 0.12  # m above the grasp point
