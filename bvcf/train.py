@@ -41,7 +41,7 @@ from bvcf.rollout import evaluate_policy
 from bvcf.files import atomic_write_json
 from bvcf.tasks import setting_suffix, task_class
 from bvcf.train_ppo import train_ppo
-from bvcf.registry import ABLATIONS, build_policy, is_trainable, learns_online, method_config, method_label
+from bvcf.registry import ABLATIONS, METHODS, build_policy, is_trainable, learns_online, method_config, method_label
 
 
 @dataclass
@@ -120,6 +120,37 @@ def policy_fields(config: TrainConfig) -> dict:
     return fields
 
 
+METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta", "rl_frames": "total_frames",
+                  "rl_frames_per_batch": "frames_per_batch"}
+"""options of one method family -> the method config field each sets (an option applies to the methods whose config
+has the field)"""
+DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_action_noise", "epochs", "batch_size", "window", "augment_shift",
+                         "dagger_rounds", "dagger_episodes", "dagger_epochs")
+"""options of learning from demonstrations, which a method that learns in the simulator has no use for"""
+
+
+def check_options_apply(config: TrainConfig) -> None:
+    """A ValueError for an option set away from its default that the chosen method does not use (``--method dvs
+    --beta 2`` would otherwise change nothing)."""
+    defaults = TrainConfig()
+    changed = [name for name in (*METHOD_OPTIONS, *ABLATIONS, *DEMONSTRATION_OPTIONS)
+               if getattr(config, name) != getattr(defaults, name)]
+    fields = {f.name for f in dataclasses.fields(method_config(config.method).__class__)}
+    for name in changed:
+        users = None
+        if name in METHOD_OPTIONS and METHOD_OPTIONS[name] not in fields:
+            users = [m for m in METHODS if METHOD_OPTIONS[name] in {f.name for f in dataclasses.fields(METHODS[m][0])}]
+        elif name in ABLATIONS and config.method != "bvcf":
+            users = ["bvcf"]
+        elif name in DEMONSTRATION_OPTIONS and learns_online(config.method):
+            raise ValueError(f"--{name.replace('_', '-')}: {config.method} learns in the simulator from rewards, "
+                             f"not from demonstrations; the option is for "
+                             f"{', '.join(m for m in METHODS if METHODS[m][1].learns == 'offline')}")
+        if users is not None:
+            raise ValueError(f"--{name.replace('_', '-')} does not apply to --method {config.method}; it is an "
+                             f"option of {', '.join(users)}")
+
+
 class LossModule(nn.Module):
     """Wraps ``policy.loss`` as a forward call, so that DDP sees the computation it must synchronise."""
 
@@ -183,6 +214,7 @@ def check_config(config: TrainConfig) -> None:
     task_options(config)
     if not is_trainable(config.method):
         raise ValueError(f"{config.method} has nothing to train (no learned parameters); evaluate it directly")
+    check_options_apply(config)
     for name, low in (("camera_size", 8), ("demos", 1), ("epochs", 1), ("batch_size", 1), ("window", 1),
                       ("checkpoint_every", 1), ("rl_frames", 1), ("rl_frames_per_batch", 1)):
         if getattr(config, name) < low:

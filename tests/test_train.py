@@ -152,3 +152,16 @@ def test_rl_ppo_trains_in_the_simulator_checkpoints_resumes_and_acts_without_ima
     action = policy.act(obs)["action"]
     env.close()
     assert action.shape == (1, 7) and bool((action.abs() <= 1).all())
+
+
+def test_an_option_of_another_method_is_refused_naming_who_uses_it():
+    from bvcf.train import TrainConfig, check_config
+
+    for changes, message in ((dict(method="dvs", beta=2.0), "--beta does not apply to --method dvs.*bvcf"),
+                             (dict(method="diffusion_policy", no_gat_tf=True), "--no-gat-tf does not apply"),
+                             (dict(method="bvcf", rl_frames=5), "--rl-frames does not apply.*rl_ppo"),
+                             (dict(method="rl_ppo", epochs=3), "--epochs: rl_ppo learns in the simulator")):
+        with pytest.raises(ValueError, match=message):
+            check_config(TrainConfig(**changes))
+    check_config(TrainConfig(method="static_attention", beta=2.0))  # its config has the field
+    check_config(TrainConfig(method="rl_ppo", rl_frames=400))
