@@ -20,18 +20,18 @@ from bvcf.baselines.ibvs import IBVSConfig, IBVSPolicy  # noqa: F401
 from bvcf.baselines.rl_ppo import RLPPOConfig, RLPPOPolicy  # noqa: F401
 from bvcf.policy import METHODS, Policy, build
 
+ABLATIONS = {"no_uaaf": dict(uaaf=False), "no_gat_tf": dict(gat_tf=False), "no_e2e": dict(e2e=False)}
+"""ablation switch -> the BVCF config fields it sets"""
+
 TABLE1_METHODS = ("bvcf", "ibvs", "dvs", "rl_ppo", "static_attention", "diffusion_policy", "vla_fusion")
 """the paper's Table 1: BVCF and its six baselines"""
-TABLE2_METHODS = ("bvcf", "bvcf-no_uaaf", "bvcf-no_gat_tf", "bvcf-no_e2e", "static_attention")
+TABLE2_METHODS = ("bvcf", *(f"bvcf-{switch}" for switch in ABLATIONS), "static_attention")
 """the paper's Table 2: BVCF, its ablations and static attention fusion"""
 EXPERT_LABEL = "expert"
 """the privileged scripted expert, evaluated as a reference row: it reads the true state, so it is what is
 achievable on the task and level, not a competitor (no p-value against it)"""
 TABLE1_ROWS = (*TABLE1_METHODS, EXPERT_LABEL)
 """Table 1's rows: the paper's seven methods, then the privileged expert as a reference row"""
-
-ABLATIONS = {"no_uaaf": dict(uaaf=False), "no_gat_tf": dict(gat_tf=False), "no_e2e": dict(e2e=False)}
-"""ablation switch -> the BVCF config fields it sets"""
 
 
 def method_config(method: str, **fields) -> Any:

@@ -165,3 +165,17 @@ def test_an_option_of_another_method_is_refused_naming_who_uses_it():
             check_config(TrainConfig(**changes))
     check_config(TrainConfig(method="static_attention", beta=2.0))  # its config has the field
     check_config(TrainConfig(method="rl_ppo", rl_frames=400))
+
+
+def test_every_ablation_of_the_one_table_is_a_train_flag_a_label_and_a_table_2_row():
+    import dataclasses
+
+    from bvcf.registry import ABLATIONS, TABLE2_METHODS, ablation_flag, method_label, parse_label
+    from bvcf.train import TrainConfig, policy_fields
+
+    flags = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    for switch in ABLATIONS:
+        assert flags[switch].type in (bool, "bool") and flags[switch].default is False, switch
+        label = method_label("bvcf", policy_fields(TrainConfig(**{switch: True})))
+        assert label == f"bvcf-{switch}" and parse_label(label) == ("bvcf", (switch,))
+        assert label in TABLE2_METHODS and ablation_flag(switch) == "--" + switch.replace("_", "-")
