@@ -225,3 +225,19 @@ def test_every_registered_method_is_a_policy_that_declares_the_interface():
         register_policy("plain", object)(type("Plain", (), {}))
     with pytest.raises(ValueError, match="registered already"):
         register_policy("dvs", object)(type("Another", (Policy,), {}))
+
+
+def test_the_shared_image_encoder_keeps_where_a_feature_is():
+    from bvcf.layers import SpatialSoftArgmax, conv_encoder
+
+    maps = torch.full((1, 1, 8, 8), -20.0)
+    maps[0, 0, 1, 6] = 20.0  # one bright cell: row 1 (near the top), column 6 (right)
+    x, y = SpatialSoftArgmax()(maps)[0].tolist()
+    assert x == pytest.approx(-1 + 2 * 6 / 7, abs=1e-3) and y == pytest.approx(-1 + 2 * 1 / 7, abs=1e-3)
+    torch.manual_seed(0)
+    encoder = conv_encoder(8)
+    image = torch.zeros(2, 4, 32, 32)
+    image[0, :, 4:8, 4:8] = 1.0  # the same blob in two places
+    image[1, :, 24:28, 24:28] = 1.0
+    features = encoder(image)
+    assert features.shape == (2, 16) and not torch.allclose(features[0], features[1], atol=1e-3)
