@@ -112,7 +112,8 @@ def record_episode(env, policy, seed: int, folder: Path, meta: dict, disturbance
 
 def evaluate_policy(policy, task: str, episodes: int, seed_start: int, camera_size: int, device: str = "cpu",
                     progress: bool = True, record_dir: Optional[Path] = None, meta: Optional[dict] = None,
-                    disturbance: Optional[str] = None, image_stride: int = 5, task_options: Optional[dict] = None) -> dict:
+                    disturbance: Optional[str] = None, image_stride: int = 5,
+                    task_options: Optional[dict] = None) -> dict:
     """Success rate of ``policy`` over ``episodes`` seeds from ``seed_start`` (the task's default disturbance
     unless one is given; ``task_options``: gym.make kwargs of a narrowed setting). With ``record_dir``, each
     episode's :class:`Recording` is written there."""

@@ -66,6 +66,8 @@ class TrainConfig:
     """default: demos/<task>-<camera_size>[-noise<n>]/trajectory.rgbd.pd_ee_delta_pose.physx_cpu.h5"""
     demo_action_noise: float = 0.05
     """noise on the expert's commands while collecting (see bvcf.collect --action-noise)"""
+    demo_hold_steps: int = 0
+    """steps recorded after the expert's first success while collecting (see bvcf.collect --hold-steps)"""
     epochs: int = 100
     """passes over the demonstration steps"""
     batch_size: int = 16
@@ -124,8 +126,8 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "rl_frames_per_batch": "frames_per_batch"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
-DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_action_noise", "epochs", "batch_size", "window", "augment_shift",
-                         "dagger_rounds", "dagger_episodes", "dagger_epochs")
+DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_action_noise", "demo_hold_steps", "epochs", "batch_size",
+                         "window", "augment_shift", "dagger_rounds", "dagger_episodes", "dagger_epochs")
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
 
 
@@ -168,8 +170,10 @@ def demo_file(config: TrainConfig) -> Path:
     collect_config = CollectConfig(task=config.task, episodes=config.demos, obs_mode="rgbd",
                                    camera_size=config.camera_size)
     noise = f"-noise{config.demo_action_noise:g}" if config.demo_action_noise > 0 else ""
-    setting = setting_suffix(task_options(config))
-    return Path("demos") / f"{config.task}-{config.camera_size}{noise}{setting}" / f"{trajectory_stem(collect_config)}.h5"
+    hold = f"-hold{config.demo_hold_steps}" if config.demo_hold_steps else ""
+    setting = setting_suffix(task_options(config)) + hold
+    folder = f"{config.task}-{config.camera_size}{noise}{setting}"
+    return Path("demos") / folder / f"{trajectory_stem(collect_config)}.h5"
 
 
 def ensure_demonstrations(config: TrainConfig) -> Path:
@@ -178,7 +182,8 @@ def ensure_demonstrations(config: TrainConfig) -> Path:
     if config.demo_path is None:
         collect(CollectConfig(task=config.task, episodes=config.demos, obs_mode="rgbd",
                               camera_size=config.camera_size, out=path.parent,
-                              action_noise=config.demo_action_noise, objects=config.objects,
+                              action_noise=config.demo_action_noise, hold_steps=config.demo_hold_steps,
+                              objects=config.objects,
                               pose_scale=config.pose_scale))
     return path
 

@@ -1,4 +1,5 @@
-"""Benchmarks (``python -m bvcf.bench``), one module per section; every figure is printed next to a baseline measured in the same run.
+"""Benchmarks (``python -m bvcf.bench``), one module per section; every figure is printed next to a baseline
+measured in the same run.
 
     python -m bvcf.bench                  # all
     python -m bvcf.bench --only capture   # one section

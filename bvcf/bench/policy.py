@@ -14,7 +14,8 @@ from .timing import median_seconds, observation_batch
 def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
     torch.manual_seed(0)
     policy = BVCFPolicy().eval()
-    mlp = torch.nn.Sequential(torch.nn.Linear(state_size(PROPRIO_SIZES), 256), torch.nn.ReLU(), torch.nn.Linear(256, 256), torch.nn.ReLU(),
+    mlp = torch.nn.Sequential(torch.nn.Linear(state_size(PROPRIO_SIZES), 256), torch.nn.ReLU(),
+                              torch.nn.Linear(256, 256), torch.nn.ReLU(),
                               torch.nn.Linear(256, 7))
     results = {}
     print(f"\n== policy: inference, {resolution}x{resolution} RGB-D, median of {repeats}, "

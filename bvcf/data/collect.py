@@ -65,6 +65,9 @@ class CollectConfig:
     """replace an existing, different collection in the output folder"""
     max_attempts: Optional[int] = None
     """give up after this many episodes tried; default 2 * episodes + 10"""
+    hold_steps: int = 0
+    """steps recorded after the expert's first success (it holds still): more of the final state, which behaviour
+    cloning otherwise sees for only the task's few success steps"""
     objects: Optional[tuple[str, ...]] = None
     """tabletop-object tasks: draw the object from these only (a narrowed setting; default: all)"""
     pose_scale: float = 1.0
@@ -83,6 +86,7 @@ def _settings(config: CollectConfig) -> dict:
     return dict(task=config.task, obs_mode=config.obs_mode, control_mode=CONTROL_MODE,
                 disturbance=config.disturbance, camera_size=config.camera_size,
                 seed_start=config.seed_start, keep_failures=config.keep_failures, action_noise=config.action_noise,
+                **({"hold_steps": config.hold_steps} if config.hold_steps else {}),
                 **{k: list(v) if isinstance(v, tuple) else v for k, v in task_options(config).items()})
 
 
@@ -235,6 +239,8 @@ def check_config(config: CollectConfig) -> None:
         raise ValueError(f"--camera-size must be >= 8, got {config.camera_size}")
     if config.seed_start < 0:
         raise ValueError(f"--seed-start must be >= 0, got {config.seed_start}")
+    if config.hold_steps < 0:
+        raise ValueError(f"--hold-steps must be >= 0, got {config.hold_steps}")
     task_options(config)
 
 
@@ -267,7 +273,7 @@ def collect(config: CollectConfig) -> CollectResult:
             while seed in done:
                 seed += 1
             labels: list = []
-            info = run_expert_episode(env, expert, seed, max_steps, config.action_noise, labels)
+            info = run_expert_episode(env, expert, seed, max_steps, config.action_noise, labels, config.hold_steps)
             success = bool(info["success"][0])
             keep = success or config.keep_failures
             env.flush_trajectory(save=keep)

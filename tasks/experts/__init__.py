@@ -10,7 +10,7 @@ EXPERTS = {"UR5eGrasp-v1": GraspExpert, "UR5ePegInsertion-v1": PegInsertionExper
 
 
 def run_expert_episode(env, expert, seed: int, max_steps: int | None = None, action_noise: float = 0.0,
-                       labels: list | None = None) -> dict:
+                       labels: list | None = None, hold_steps: int = 0) -> dict:
     """Reset ``env`` with ``seed``, let ``expert`` act until success or the time
     limit, and return the last step's info (num_envs == 1).
 
@@ -20,13 +20,16 @@ def run_expert_episode(env, expert, seed: int, max_steps: int | None = None, act
     noise would shake loose). The expert, closed-loop, corrects it, so
     demonstrations cover states off its own path (DART-style). ``labels``, when
     given, receives the expert's clean command of every step (the label
-    DART trains on), while the env executes the perturbed one."""
+    DART trains on), while the env executes the perturbed one. ``hold_steps``: the expert goes on acting this
+    many steps after the first success (holding still, on a task that ends holding), within the time limit;
+    the returned info is the last step's."""
     import torch
 
     env.reset(seed=seed)
     expert.reset()
     generator = torch.Generator().manual_seed(int(seed))
-    for _ in range(max_steps or env.unwrapped.spec.max_episode_steps or env._max_episode_steps):
+    succeeded_at = None
+    for step in range(max_steps or env.unwrapped.spec.max_episode_steps or env._max_episode_steps):
         action = expert.act()
         if labels is not None:
             labels.append(action.clone())
@@ -36,7 +39,10 @@ def run_expert_episode(env, expert, seed: int, max_steps: int | None = None, act
             action[..., :3] = (action[..., :3] + approaching * noise.to(action.device)).clamp(-1, 1)
         *_, info = env.step(action)
         if bool(info["success"][0]):
-            break
+            if succeeded_at is None:
+                succeeded_at = step
+            if step - succeeded_at >= hold_steps:
+                break
     return info
 
 
