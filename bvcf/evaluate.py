@@ -41,7 +41,7 @@ from bvcf.registry import (EXPERT_LABEL, TABLE1_METHODS, TABLE1_ROWS, TABLE2_MET
 from bvcf.report import read_trials, write_report
 from bvcf.rollout import PrivilegedExpertPolicy
 from bvcf.tasks.disturbances import DEFAULT_LEVEL, PRESETS, level_disturbance
-from bvcf.tasks.experts import EXPERTS, expert_reference
+from bvcf.tasks.experts import expert_reference
 from bvcf.tasks import TASK_IDS
 from bvcf.tasks.base import time_aligned_error
 

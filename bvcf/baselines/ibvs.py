@@ -47,7 +47,6 @@ import cv2
 import numpy as np
 import torch
 from tensordict import TensorDict
-from torch import nn
 
 from bvcf.model.control import normalize_pixels, point_interaction_matrix
 from bvcf.model.perception import back_project, camera_to_world, pixel_grid

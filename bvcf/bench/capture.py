@@ -5,7 +5,6 @@ from __future__ import annotations
 from typing import Callable
 
 import gymnasium as gym
-import numpy as np
 import sapien
 from mani_skill.render.shaders import PREBUILT_SHADER_CONFIGS, set_shader_pack
 from mani_skill.utils import sapien_utils

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import socket
 import tempfile
-import time
 from pathlib import Path
 
 import h5py
@@ -18,6 +17,8 @@ from bvcf.data.recording import CameraImages, EpisodeRecorder, recording_name
 from bvcf.envs import ManiSkillTorchRLEnv
 from bvcf.rollout import run_episode
 from bvcf.web.app import WebApp
+
+from .timing import median_seconds
 
 
 def long_recording(path, steps: int = 3000, recorded: int = 60):
