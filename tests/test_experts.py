@@ -110,3 +110,24 @@ def test_the_expert_is_a_reference_row_of_table_1(tmp_path):
     table = (tmp_path / "out" / "table1.md").read_text()
     row = next(line for line in table.splitlines() if "privileged expert" in line)
     assert "(not compared)" in row and "100 [" in row
+
+
+def test_the_grasp_experts_label_keeps_its_direction_while_a_policy_turns_the_jaws_away():
+    """As a DAgger labeller the expert meets jaws a policy turned: its yaw command must point back to one
+    target, not flip between +-full rate where the jaws pass a quarter turn off the object."""
+    import gymnasium as gym
+
+    from bvcf.tasks.experts import EXPERTS
+
+    env = gym.make("UR5eGrasp-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose", objects=("bar",))
+    env.reset(seed=3)
+    expert = EXPERTS["UR5eGrasp-v1"](env)
+    expert.reset()
+    signs = [float(torch.sign(expert.act()[0, 5]))]
+    turning = torch.zeros(1, 7)
+    turning[0, 5], turning[0, 6] = -signs[0], 1.0  # the policy turns the jaws away, at full rate (0.1 rad a step)
+    for _ in range(15):  # 1.5 rad: past the quarter turn, short of a half turn
+        env.step(turning)
+        signs.append(float(torch.sign(expert.act()[0, 5])))
+    env.close()
+    assert len({s for s in signs if s != 0}) == 1, signs

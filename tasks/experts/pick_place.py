@@ -35,11 +35,6 @@ REACHED = 0.006  # m
 LOST_STEPS = 3  # control steps without both pads on the object, after the grasp, before grasping again
 
 
-def _wrap_half_turn(angle: torch.Tensor) -> torch.Tensor:
-    """Angle modulo pi into [-pi/2, pi/2): a parallel gripper is symmetric under a half turn."""
-    return torch.remainder(angle + math.pi / 2, math.pi) - math.pi / 2
-
-
 def gripper_yaw(tcp_quat: torch.Tensor) -> torch.Tensor:
     """Yaw of the jaws' closing axis (the TCP's y axis) about world z, 0 along world y."""
     y_axis = quaternion_to_matrix(tcp_quat)[..., :, 1]
@@ -76,6 +71,10 @@ class PickPlaceExpert:
         self.timer = torch.zeros(n, dtype=torch.long, device=device)
         self.hold_target = torch.zeros(n, 3, device=device)
         self.grasp_height = torch.zeros(n, device=device)
+        # the half turn (0 or pi) added to the object's yaw to give the jaws' target yaw, chosen once per approach:
+        # re-choosing it every step flips the command between +-full rate where the jaws are a quarter turn off,
+        # which is where a policy that a DAgger round labels can leave them
+        self.yaw_turns = torch.full((n,), float("nan"), device=device)
         following = {ABOVE: DESCEND, DESCEND: CLOSE, CLOSE: LIFT_UP, LIFT_UP: CARRY if place else HOLD,
                      CARRY: LOWER, LOWER: OPEN, OPEN: RETREAT, RETREAT: ABOVE, HOLD: HOLD}
         self.next_phase = torch.tensor([following[p] for p in range(9)], device=device)
@@ -85,6 +84,7 @@ class PickPlaceExpert:
         self.phase[idx] = ABOVE
         self.timer[idx] = 0
         self.lost[idx] = 0
+        self.yaw_turns[idx] = float("nan")
 
     def act(self) -> torch.Tensor:
         env = self.env
@@ -110,7 +110,11 @@ class PickPlaceExpert:
             target[lower] = goal[lower]
             target[lower, 2] = self.grasp_height[lower] + PLACE_ABOVE_GRASP
         error = target - tcp_p
-        yaw_error = _wrap_half_turn(object_yaw(obj.q) - gripper_yaw(tcp.q) - turn)
+        jaws = gripper_yaw(tcp.q) + turn
+        unset = torch.isnan(self.yaw_turns)
+        nearest = torch.round((jaws - object_yaw(obj.q)) / math.pi)
+        self.yaw_turns = torch.where(unset, nearest, self.yaw_turns)
+        yaw_error = torch.remainder(object_yaw(obj.q) + math.pi * self.yaw_turns - jaws + math.pi, 2 * math.pi) - math.pi
         yaw_error = torch.where(phase <= DESCEND, yaw_error, torch.zeros_like(yaw_error))
 
         reached = torch.linalg.norm(error, dim=1) < REACHED
@@ -125,6 +129,8 @@ class PickPlaceExpert:
         self.timer = torch.where(advance, torch.zeros_like(self.timer), self.timer)
         lifting = advance & (new_phase == LIFT_UP)
         self.grasp_height = torch.where(lifting, tcp_p[:, 2], self.grasp_height)
+        self.yaw_turns = torch.where(advance & (new_phase == ABOVE), torch.full_like(self.yaw_turns, float("nan")),
+                                     self.yaw_turns)  # the next approach chooses its half turn afresh
         rising = advance & ((new_phase == LIFT_UP) | (new_phase == RETREAT))
         self.hold_target[rising] = tcp_p[rising] + torch.tensor([0.0, 0.0, LIFT], device=env.device)
         self.phase = new_phase
@@ -148,6 +154,7 @@ class PickPlaceExpert:
         self.lost = torch.where(missing, self.lost + 1, torch.zeros_like(self.lost))
         dropped = self.lost >= LOST_STEPS
         self.phase = torch.where(dropped, torch.full_like(self.phase, ABOVE), self.phase)
+        self.yaw_turns = torch.where(dropped, torch.full_like(self.yaw_turns, float("nan")), self.yaw_turns)
         self.timer = torch.where(dropped, torch.zeros_like(self.timer), self.timer)
         self.lost = torch.where(dropped, torch.zeros_like(self.lost), self.lost)
 
