@@ -36,8 +36,8 @@ from bvcf.checkpoint import checkpoint_identity, discover_checkpoints, load_poli
 from bvcf.cli import run_command
 from bvcf.envs import POLICY_CAMERA_SIZE, ManiSkillTorchRLEnv
 from bvcf.files import append_jsonl, atomic_write_json, read_jsonl, temporary_path
-from bvcf.registry import (EXPERT_LABEL, TABLE1_METHODS, TABLE1_ROWS, TABLE2_METHODS, ablation_flag,  # noqa: F401
-                           build_policy, is_trainable, method_config, parse_label)
+from bvcf.registry import (EXPERT_LABEL, TABLE1_ROWS, ablation_flag, build_policy, is_trainable, method_config,
+                           parse_label)
 from bvcf.report import read_trials, write_report
 from bvcf.rollout import PrivilegedExpertPolicy
 from bvcf.tasks.disturbances import DEFAULT_LEVEL, PRESETS, level_disturbance

@@ -51,9 +51,7 @@ def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[
     recorded step; ``should_stop()`` ends the episode early when it returns True. ``timings``, when given,
     gains ``policy_s`` (in ``act``) and ``record_s`` (in the recorder), seconds summed over the episode;
     ``positions`` receives the TCP position (3,) before each step's action."""
-    timer = {"policy_s": 0.0, "record_s": 0.0} if timings is None else timings
-    timer.setdefault("policy_s", 0.0)
-    timer.setdefault("record_s", 0.0)
+    policy_s = record_s = 0.0
     env.set_seed(seed)
     td = env.reset()
     policy.reset()
@@ -68,14 +66,14 @@ def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[
                 positions.append(td["tcp_pose"][0, :3].cpu().numpy().copy())
             start = time.perf_counter()
             out = policy.act(td.to(device)).to(env.device)
-            timer["policy_s"] += time.perf_counter() - start
+            policy_s += time.perf_counter() - start
             td["action"] = out["action"]
             result = env.step(td)["next"]
             steps = t + 1
             if recorder is not None:
                 start = time.perf_counter()
                 recorder.record(td, out, out["action"], result["success"])
-                timer["record_s"] += time.perf_counter() - start
+                record_s += time.perf_counter() - start
             if on_step is not None:
                 on_step(t)
             if first_success is None and bool(result["success"].any()):
@@ -83,6 +81,9 @@ def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[
             td = result.exclude("done", "terminated", "truncated", "reward")
             if bool(result["done"].all()) or (should_stop is not None and should_stop()):
                 break
+    if timings is not None:
+        timings["policy_s"] = timings.get("policy_s", 0.0) + policy_s
+        timings["record_s"] = timings.get("record_s", 0.0) + record_s
     return first_success is not None, first_success, steps
 
 

@@ -217,11 +217,11 @@ class WristFTSensor:
         idx = slice(None) if env_idx is None else env_idx
         reading = torch.as_tensor(state["reading"], dtype=torch.float32, device=self.device).reshape(-1, 6)
         memory = torch.as_tensor(state["filter"], dtype=torch.float32, device=self.device).reshape(-1, 6)
-        self._reading[idx] = reading[idx] if reading.shape[0] == self._reading.shape[0] else reading
+        self._reading[idx] = reading[idx]
         if self.config.lowpass_cutoff_hz is not None:
             if self._filtered is None:
                 self._filtered = torch.full_like(self._reading, float("nan"))
-            self._filtered[idx] = memory[idx] if memory.shape[0] == self._filtered.shape[0] else memory
+            self._filtered[idx] = memory[idx]
         self._sum, self._count = None, 0
 
     def read(self, generators: Optional[Sequence[torch.Generator]] = None) -> torch.Tensor:
