@@ -131,3 +131,45 @@ def test_the_grasp_experts_label_keeps_its_direction_while_a_policy_turns_the_ja
         signs.append(float(torch.sign(expert.act()[0, 5])))
     env.close()
     assert len({s for s in signs if s != 0}) == 1, signs
+
+
+def _learner_that_never_turns(follow_state: bool, seed: int = 2) -> tuple[list[float], bool]:
+    """A learner that executes the grasp labeller's labels without their rotation, on an object turned
+    0.04 rad from the jaws (inside the labeller's funnel, outside the expert's own 0.03 rad alignment).
+    Returns the gripper labels and whether the episode succeeded."""
+    from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_quaternion
+
+    from bvcf.tasks.experts.pick_place import gripper_yaw
+
+    env = gym.make("UR5eGrasp-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose", disturbance="none",
+                   objects=("cube_small",))
+    env.reset(seed=seed)
+    u = env.unwrapped
+    pose = u.obj.pose.raw_pose.clone()
+    yaw = float(gripper_yaw(u.agent.tcp_pose.q)[0]) + 0.04  # the yaw the expert aligns the jaws to, 0.04 off
+    pose[0, 3:] = axis_angle_to_quaternion(torch.tensor([[0.0, 0.0, yaw]]))[0]
+    u.obj.set_pose(pose)
+    expert = EXPERTS["UR5eGrasp-v1"](env, follow_state=follow_state)
+    expert.reset()
+    gripper, success = [], False
+    for _ in range(100):
+        label = expert.act()
+        gripper.append(float(label[0, 6]))
+        executed = label.clone()
+        executed[0, 3:6] = 0.0  # the learner never turns the jaws
+        *_, info = env.step(executed)
+        success = bool(info["success"][0])
+        if success:
+            break
+    env.close()
+    return gripper, success
+
+
+def test_a_labeller_that_follows_the_state_closes_where_the_learner_brings_the_jaws():
+    """DAgger's labeller meets states its own timeline never reaches: the learner descends with the jaws a
+    little off the object's yaw. Following the state it labels the close, the lift and the hold; the expert's
+    own phase machine waits above the object for an alignment that never comes and labels 'open' throughout."""
+    own_timeline, stuck = _learner_that_never_turns(follow_state=False)
+    assert min(own_timeline) > 0 and not stuck
+    following, success = _learner_that_never_turns(follow_state=True)
+    assert min(following) < 0 and success

@@ -7,9 +7,13 @@ episodes and records them in ManiSkill's trajectory format, exactly as
 :mod:`bvcf.data.collect` records demonstrations: ``actions`` are the
 policy's commands (what was executed), ``expert_actions`` the expert's
 command in the same state, which training uses as the label. The expert
-acts on the true state, so it labels any state the policy reaches; its
-phase machine follows the episode (it grasps again when the policy loses
-the object) and compensates the action delay (:mod:`bvcf.tasks.experts`).
+acts on the true state, so it labels any state the policy reaches. It runs
+with ``follow_state=True``: its approach phases are read from the state the
+policy left (above the object, in the descent funnel, jaws at the grasp
+point), not from its own timeline, which waits for an alignment only its
+own motion gives; after the grasp its phases go on as in a demonstration
+(it grasps again when the policy loses the object). It compensates the
+action delay (:mod:`bvcf.tasks.experts`).
 
 A round's folder is complete once ``round.json`` is in it (written last,
 atomically); a folder without it is a round that was interrupted and is
@@ -77,7 +81,7 @@ def collect_round(policy, task: str, run_dir: Path, round_index: int, episodes: 
     env = RecordEpisode(make_task(task, **kwargs), str(path.parent), trajectory_name=TRAJECTORY_NAME,
                         save_video=False, save_on_reset=False, source_type="dagger",
                         source_desc=f"bvcf policy rollouts labelled by {EXPERTS[task].__name__}")
-    expert = EXPERTS[task](env)
+    expert = EXPERTS[task](env, follow_state=True)
     max_steps = env.max_episode_steps
     successes = 0
     was_training = policy.training

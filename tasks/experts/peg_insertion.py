@@ -5,6 +5,12 @@ to the hole's yaw, then descend slowly while correcting the tip's horizontal
 error. The peg is held rigidly, so a TCP displacement moves the tip alike and
 each step commands the tip's remaining error, clipped. Under an action delay
 it acts on the tip pose its command will meet (:mod:`.in_flight`). Batched.
+
+As a DAgger labeller (``follow_state=True``) the phase is read from the state
+at every step: descend where the tip is lined up over the hole (within
+FOLLOW_ALIGN and FOLLOW_YAW) or already in it, line up otherwise; the
+expert's own timeline would never leave lining up unless the learner lined
+the peg up to its own tight tolerance.
 """
 
 from __future__ import annotations
@@ -22,6 +28,9 @@ YAW_TOLERANCE = 0.02  # rad
 MAX_STEP = 0.02  # m per control step in free space
 DESCENT_STEP = 0.004  # m per control step once lined up
 EXTRA_DEPTH = 0.006  # m below the success depth the descent aims for
+FOLLOW_ALIGN = 0.002  # m, a labeller that follows the state descends within this tip-to-axis error ...
+FOLLOW_YAW = 0.04  # rad ... and this yaw error
+IN_HOLE = 0.003  # m of tip-to-axis error below the rim: the tip is in the hole
 
 
 def _wrap_quarter_turn(angle: torch.Tensor) -> torch.Tensor:
@@ -32,12 +41,13 @@ def _wrap_quarter_turn(angle: torch.Tensor) -> torch.Tensor:
 class PegInsertionExpert:
     """Batched phase machine: 0 line up above the hole, 1 descend into it."""
 
-    def __init__(self, env):
+    def __init__(self, env, follow_state: bool = False):
         self.env = env.unwrapped
         if self.env.agent.control_mode != "pd_ee_delta_pose":
             raise ValueError(f"PegInsertionExpert drives pd_ee_delta_pose, the env uses {self.env.agent.control_mode!r}")
         arm = self.env.agent.controller.controllers["arm"].config
         self.pos_scale, self.rot_scale = float(arm.pos_upper), float(arm.rot_upper)
+        self.follow_state = follow_state
         self.in_flight = InFlight(self.env, self.pos_scale, self.rot_scale)
         self.phase = torch.zeros(self.env.num_envs, dtype=torch.long, device=self.env.device)
         self.target_yaw = torch.full((self.env.num_envs,), float("nan"), device=self.env.device)
@@ -51,16 +61,22 @@ class PegInsertionExpert:
         env = self.env
         shift, turn = self.in_flight.motion()
         tip, hole = env.peg_tip() + shift, env.fixture.pose  # the peg moves with the TCP
-        target = hole.p.clone()
-        target[:, 2] = torch.where(self.phase == 0, HOLE_DEPTH + APPROACH_CLEARANCE,
-                                   torch.full_like(target[:, 2], HOLE_DEPTH - INSERT_DEPTH - EXTRA_DEPTH))
-        error = target - tip
         # The peg fits the hole at four yaws. Pick the nearest once per episode:
         # re-picking each step chatters between two when the peg starts halfway.
         peg_yaw = object_yaw(env.peg.pose.q) + turn
         unset = torch.isnan(self.target_yaw)
         self.target_yaw[unset] = (peg_yaw + _wrap_quarter_turn(object_yaw(hole.q) - peg_yaw))[unset]
         yaw_error = torch.remainder(self.target_yaw - peg_yaw + math.pi, 2 * math.pi) - math.pi
+        if self.follow_state:
+            across = torch.linalg.norm(tip[:, :2] - hole.p[:, :2], dim=1)
+            lined_up = (across < FOLLOW_ALIGN) & (yaw_error.abs() < FOLLOW_YAW) \
+                & (tip[:, 2] < HOLE_DEPTH + APPROACH_CLEARANCE + 0.01)
+            in_hole = (across < IN_HOLE) & (tip[:, 2] < HOLE_DEPTH)
+            self.phase = (lined_up | in_hole).long()
+        target = hole.p.clone()
+        target[:, 2] = torch.where(self.phase == 0, HOLE_DEPTH + APPROACH_CLEARANCE,
+                                   torch.full_like(target[:, 2], HOLE_DEPTH - INSERT_DEPTH - EXTRA_DEPTH))
+        error = target - tip
         lined_up = (torch.linalg.norm(error[:, :2], dim=1) < ALIGN_TOLERANCE) & (yaw_error.abs() < YAW_TOLERANCE) \
             & (error[:, 2].abs() < 0.004)
         self.phase = torch.where((self.phase == 0) & lined_up, torch.ones_like(self.phase), self.phase)

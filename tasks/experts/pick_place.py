@@ -10,6 +10,14 @@ TCP pose its command will meet (:mod:`.in_flight`), and waits the delay
 out before counting the gripper's closing and opening time. When the
 object is lost after the grasp (knocked out of the jaws, dropped), it opens
 and grasps again. All state is batched over environments.
+
+As a DAgger labeller (``follow_state=True``) someone else moves the arm, so
+the approach phases are read from the state at every step instead of from
+the expert's own timeline, which would wait at the approach height for an
+alignment the learner's motion never gives: jaws open and away from the
+object: above; inside the descent funnel over it: descend; jaws at the
+grasp point, or the object already between closed jaws: close (then lift
+and hold, as the expert's own phases go on).
 """
 
 from __future__ import annotations
@@ -33,6 +41,12 @@ MAX_STEP = 0.025  # m per control step
 FEEDBACK_GAIN = 0.5
 REACHED = 0.006  # m
 LOST_STEPS = 3  # control steps without both pads on the object, after the grasp, before grasping again
+# the descent funnel of a labeller that follows the state: the horizontal error it descends with, growing
+# with the height above the grasp point (the expert's own descents start within REACHED, 0.1 m up)
+FUNNEL_BASE, FUNNEL_SLOPE = 0.006, 0.1
+FUNNEL_YAW = 0.1  # rad
+AT_OBJECT_HEIGHT = 0.008  # m of height error within which the jaws are at the grasp point
+AT_OBJECT_YAW = 0.05  # rad
 
 
 def gripper_yaw(tcp_quat: torch.Tensor) -> torch.Tensor:
@@ -55,7 +69,7 @@ class PickPlaceExpert:
     """Batched phase machine: above, descend, close, lift, then hold (``place=False``)
     or carry, lower, open, retreat and start over for the env's next goal."""
 
-    def __init__(self, env, place: bool = True):
+    def __init__(self, env, place: bool = True, follow_state: bool = False):
         self.env = env.unwrapped
         if self.env.agent.control_mode != "pd_ee_delta_pose":
             raise ValueError(f"{type(self).__name__} drives pd_ee_delta_pose, the env uses {self.env.agent.control_mode!r}")
@@ -63,7 +77,7 @@ class PickPlaceExpert:
             raise ValueError(f"{type(self.env).__name__} has no goal_position to place at")
         arm = self.env.agent.controller.controllers["arm"].config
         self.pos_scale, self.rot_scale = float(arm.pos_upper), float(arm.rot_upper)
-        self.place = place
+        self.place, self.follow_state = place, follow_state
         self.in_flight = InFlight(self.env, self.pos_scale, self.rot_scale)
         n, device = self.env.num_envs, self.env.device
         self.lost = torch.zeros(n, dtype=torch.long, device=device)
@@ -109,12 +123,18 @@ class PickPlaceExpert:
             lower = phase == LOWER
             target[lower] = goal[lower]
             target[lower, 2] = self.grasp_height[lower] + PLACE_ABOVE_GRASP
-        error = target - tcp_p
         jaws = gripper_yaw(tcp.q) + turn
         unset = torch.isnan(self.yaw_turns)
         nearest = torch.round((jaws - object_yaw(obj.q)) / math.pi)
         self.yaw_turns = torch.where(unset, nearest, self.yaw_turns)
         yaw_error = torch.remainder(object_yaw(obj.q) + math.pi * self.yaw_turns - jaws + math.pi, 2 * math.pi) - math.pi
+        if self.follow_state:
+            phase = self._approach_phase_from_state(tcp_p, grasp_point, yaw_error)
+            target[phase == DESCEND] = grasp_point[phase == DESCEND]
+            above = phase == ABOVE
+            target[above, 2] = grasp_point[above, 2] + APPROACH_HEIGHT
+            target[phase == CLOSE] = tcp_p[phase == CLOSE]
+        error = target - tcp_p
         yaw_error = torch.where(phase <= DESCEND, yaw_error, torch.zeros_like(yaw_error))
 
         reached = torch.linalg.norm(error, dim=1) < REACHED
@@ -144,6 +164,23 @@ class PickPlaceExpert:
         action[:, 6] = torch.where(closed, -1.0, 1.0)
         return action.clamp(-1, 1)
 
+    def _approach_phase_from_state(self, tcp_p: torch.Tensor, grasp_point: torch.Tensor,
+                                   yaw_error: torch.Tensor) -> torch.Tensor:
+        """The phase of every env still approaching (above, descend), read from the state; sets ``self.phase``
+        and returns it."""
+        approaching = self.phase <= DESCEND
+        offset = tcp_p - grasp_point
+        across, height = torch.linalg.norm(offset[:, :2], dim=1), offset[:, 2]
+        in_funnel = (across < FUNNEL_BASE + FUNNEL_SLOPE * height.clamp(min=0)) & (yaw_error.abs() < FUNNEL_YAW) \
+            & (height < APPROACH_HEIGHT + 0.02)
+        at_object = (across < REACHED) & (height.abs() < AT_OBJECT_HEIGHT) & (yaw_error.abs() < AT_OBJECT_YAW)
+        at_object |= self.env.agent.is_grasping(self.env.obj)  # the learner closed on it: the expert would too
+        derived = torch.where(at_object, CLOSE, torch.where(in_funnel, DESCEND, ABOVE))
+        closing = approaching & (derived == CLOSE)
+        self.timer = torch.where(closing, torch.zeros_like(self.timer), self.timer)
+        self.phase = torch.where(approaching, derived, self.phase)
+        return self.phase
+
     def _regrasp_lost_objects(self) -> None:
         """Back to ABOVE (the gripper opens) where the object has been out of the jaws for LOST_STEPS
         steps in a phase that needs it there."""
@@ -162,5 +199,5 @@ class PickPlaceExpert:
 class GraspExpert(PickPlaceExpert):
     """Pick the object up and hold it (UR5eGrasp-v1)."""
 
-    def __init__(self, env):
-        super().__init__(env, place=False)
+    def __init__(self, env, follow_state: bool = False):
+        super().__init__(env, place=False, follow_state=follow_state)
