@@ -173,3 +173,32 @@ def test_a_labeller_that_follows_the_state_closes_where_the_learner_brings_the_j
     assert min(own_timeline) > 0 and not stuck
     following, success = _learner_that_never_turns(follow_state=True)
     assert min(following) < 0 and success
+
+
+@pytest.mark.parametrize("follow_state", [False, True])
+def test_the_peg_labeller_that_follows_the_state_descends_where_the_learner_lines_the_peg_up(follow_state):
+    """The learner never turns the peg, which meets a hole turned 0.03 rad from it: inside the labeller's
+    funnel (FOLLOW_YAW), outside the expert's own 0.02 rad. Following the state, the labels insert the peg; the
+    expert's own timeline holds it above the hole to the time limit."""
+    from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_quaternion
+
+    from bvcf.tasks.experts.pick_place import object_yaw
+
+    env = gym.make("UR5ePegInsertion-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose", disturbance="none")
+    env.reset(seed=1)
+    u = env.unwrapped
+    pose = u.fixture.pose.raw_pose.clone()
+    pose[0, 3:] = axis_angle_to_quaternion(torch.tensor([[0.0, 0.0, float(object_yaw(u.peg.pose.q)[0]) + 0.03]]))[0]
+    u.fixture.set_pose(pose)
+    expert = EXPERTS["UR5ePegInsertion-v1"](env, follow_state=follow_state)
+    expert.reset()
+    success = False
+    for _ in range(100):
+        executed = expert.act().clone()
+        executed[0, 3:6] = 0.0
+        *_, info = env.step(executed)
+        success = bool(info["success"][0])
+        if success:
+            break
+    env.close()
+    assert success == follow_state
