@@ -30,7 +30,9 @@ WORKSPACE_HALF = (0.08, 0.12)
 @dataclass(frozen=True)
 class GraspObject:
     """One graspable shape. ``half_height`` is the resting height of its centre;
-    ``grasp_width`` the width the jaws close across along the object's y axis."""
+    ``grasp_width`` the width the jaws close across along the object's y axis; ``yaw_period`` the turn about
+    the vertical that gives the same grasp (pi/2 for a cube, pi for a bar, 0 for a body of revolution, which
+    any yaw grasps alike)."""
 
     name: str
     kind: str  # box | cylinder | sphere | mesh
@@ -38,6 +40,7 @@ class GraspObject:
     half_height: float
     grasp_width: float
     rgb: tuple[float, float, float]
+    yaw_period: float
 
 
 def _hex_prism() -> trimesh.Trimesh:
@@ -52,13 +55,14 @@ def _lying_capsule() -> trimesh.Trimesh:
 MESH_SHAPES = {"hex_prism": _hex_prism, "capsule": _lying_capsule}
 
 OBJECTS: tuple[GraspObject, ...] = (
-    GraspObject("cube_small", "box", (0.018, 0.018, 0.018), 0.018, 0.036, (0.85, 0.25, 0.2)),
-    GraspObject("cube_large", "box", (0.028, 0.028, 0.028), 0.028, 0.056, (0.2, 0.55, 0.85)),
-    GraspObject("bar", "box", (0.05, 0.016, 0.022), 0.022, 0.032, (0.95, 0.7, 0.15)),
-    GraspObject("cylinder", "cylinder", (0.022, 0.04), 0.04, 0.044, (0.3, 0.75, 0.35)),
-    GraspObject("sphere", "sphere", (0.024,), 0.024, 0.048, (0.75, 0.35, 0.8)),
-    GraspObject("hex_prism", "mesh", (), 0.03, 0.0416, (0.9, 0.5, 0.3)),
-    GraspObject("capsule", "mesh", (), 0.018, 0.036, (0.35, 0.8, 0.8)),
+    GraspObject("cube_small", "box", (0.018, 0.018, 0.018), 0.018, 0.036, (0.85, 0.25, 0.2), math.pi / 2),
+    GraspObject("cube_large", "box", (0.028, 0.028, 0.028), 0.028, 0.056, (0.2, 0.55, 0.85), math.pi / 2),
+    GraspObject("bar", "box", (0.05, 0.016, 0.022), 0.022, 0.032, (0.95, 0.7, 0.15), math.pi),
+    GraspObject("cylinder", "cylinder", (0.022, 0.04), 0.04, 0.044, (0.3, 0.75, 0.35), 0.0),
+    GraspObject("sphere", "sphere", (0.024,), 0.024, 0.048, (0.75, 0.35, 0.8), 0.0),
+    # trimesh's hexagon has corners on x: the jaws close across two flats along y, and again every 60 degrees
+    GraspObject("hex_prism", "mesh", (), 0.03, 0.0416, (0.9, 0.5, 0.3), math.pi / 3),
+    GraspObject("capsule", "mesh", (), 0.018, 0.036, (0.35, 0.8, 0.8), math.pi),
 )
 
 
@@ -146,6 +150,7 @@ class TabletopObjectEnv(UR5eTableEnv):
         self.add_to_state_dict_registry(self.obj)
         self.disturbed_object = self.obj
         self.object_half_heights = torch.tensor([s.half_height for s in self.object_specs], device=self.device)
+        self.object_yaw_periods = torch.tensor([s.yaw_period for s in self.object_specs], device=self.device)
 
     def place_object(self, env_idx: torch.Tensor, xy: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
         """Set the objects of ``env_idx`` resting on the table at xy with orientation q; returns their centres."""

@@ -77,7 +77,8 @@ def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
                 label = torch.from_numpy(group[LABEL_DATASET][:]).float() if LABEL_DATASET in group else executed
                 steps = len(executed)
                 td = TensorDict({k: v[:steps] for k, v in obs.items()}, batch_size=[steps])
-                td["hold_latched"], td["hold_position"] = hold_latch(executed[:, -1], td["tcp_pose"][:, :3].float())
+                td["hold_latched"], td["hold_position"], td["hold_steps"] = hold_latch(executed[:, -1],
+                                                                                     td["tcp_pose"][:, :3].float())
                 episode_td = TensorDict(observation=td, action=label, executed_action=executed,
                                         episode=torch.full((steps,), index, dtype=torch.long),
                                         step=torch.arange(steps), batch_size=[steps])

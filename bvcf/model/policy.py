@@ -108,6 +108,9 @@ class BVCFConfig:
     """after the gripper closes, servo to a world-frame point latched there (see the module docstring); on for
     tasks that end holding the object still (``ends_holding``: UR5eGrasp-v1), where carrying or inserting
     does not follow the grasp"""
+    hold_wait: int = 6
+    """latched steps at the latch point before the target rises by the learned hold offset: the gripper's
+    closing time, which the expert waits out before lifting (its CLOSE_STEPS)"""
 
 
 @dataclass
@@ -146,6 +149,7 @@ class BVCFPolicy(Policy):
         self.hold_offset = nn.Parameter(torch.zeros(3))  # the latched point's offset: the lift
         self._latched: Optional[torch.Tensor] = None  # (B,) bool
         self._latch_point: Optional[torch.Tensor] = None  # (B, 3)
+        self._latch_steps: Optional[torch.Tensor] = None  # (B,) steps latched so far
         self._last_gripper: Optional[torch.Tensor] = None  # (B,) the previous gripper command
         self._history: Optional[torch.Tensor] = None  # (B, memory, features): the last steps' attended nodes
         self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset
@@ -166,7 +170,8 @@ class BVCFPolicy(Policy):
         target = estimate + reach * offset  # x_d the control branch servoes to: up to 20 cm above the target
         latched = self._latch_of(obs)
         if latched is not None:
-            target = torch.where(latched[:, None], obs["hold_position"].float() + self.hold_offset, target)
+            rise = (obs["hold_steps"].reshape(-1, 1) >= c.hold_wait).float() if "hold_steps" in obs.keys() else 1.0
+            target = torch.where(latched[:, None], obs["hold_position"].float() + rise * self.hold_offset, target)
         x_dot = (position_jacobian(qpos[:, :6]).float() @ qvel[:, :6, None])[..., 0]
         force = obs["ft_wrench"].float()
         force_world = wrench_to_world(force[:, :3], tcp[:, 3:7])
@@ -228,6 +233,7 @@ class BVCFPolicy(Policy):
         self._count[env_ids] = 0
         self._latched[env_ids] = False
         self._latch_point[env_ids] = 0.0
+        self._latch_steps[env_ids] = 0
         self._last_gripper[env_ids] = 1.0
 
     @torch.no_grad()
@@ -239,11 +245,12 @@ class BVCFPolicy(Policy):
             self._history = None
             self._latched = torch.zeros(b, dtype=torch.bool, device=obs.device)
             self._latch_point = torch.zeros(b, 3, device=obs.device)
+            self._latch_steps = torch.zeros(b, dtype=torch.long, device=obs.device)
             self._last_gripper = torch.ones(b, device=obs.device)
-        self._latched, self._latch_point = step_latch(self._latched, self._latch_point, self._last_gripper,
-                                                      obs["tcp_pose"][:, :3].float())
+        self._latched, self._latch_point, self._latch_steps = step_latch(
+            self._latched, self._latch_point, self._latch_steps, self._last_gripper, obs["tcp_pose"][:, :3].float())
         obs = obs.clone(False)
-        obs["hold_latched"], obs["hold_position"] = self._latched, self._latch_point
+        obs["hold_latched"], obs["hold_position"], obs["hold_steps"] = self._latched, self._latch_point, self._latch_steps
         step = self._step_features(obs)
         updated, attention = self.temporal.attend(step["nodes"])  # this step's graph attention, computed once
         if self._history is None:

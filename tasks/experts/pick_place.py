@@ -85,9 +85,9 @@ class PickPlaceExpert:
         self.timer = torch.zeros(n, dtype=torch.long, device=device)
         self.hold_target = torch.zeros(n, 3, device=device)
         self.grasp_height = torch.zeros(n, device=device)
-        # the half turn (0 or pi) added to the object's yaw to give the jaws' target yaw, chosen once per approach:
-        # re-choosing it every step flips the command between +-full rate where the jaws are a quarter turn off,
-        # which is where a policy that a DAgger round labels can leave them
+        # the symmetric turns (multiples of the object's yaw period) added to its yaw to give the jaws' target yaw,
+        # chosen once per approach: re-choosing them every step flips the command between +-full rate where the
+        # jaws are half a period off, which is where a policy that a DAgger round labels can leave them
         self.yaw_turns = torch.full((n,), float("nan"), device=device)
         following = {ABOVE: DESCEND, DESCEND: CLOSE, CLOSE: LIFT_UP, LIFT_UP: CARRY if place else HOLD,
                      CARRY: LOWER, LOWER: OPEN, OPEN: RETREAT, RETREAT: ABOVE, HOLD: HOLD}
@@ -124,10 +124,15 @@ class PickPlaceExpert:
             target[lower] = goal[lower]
             target[lower, 2] = self.grasp_height[lower] + PLACE_ABOVE_GRASP
         jaws = gripper_yaw(tcp.q) + turn
+        # the jaws may close at any of the object's symmetric yaws (every yaw_period; any yaw where it is 0)
+        period = env.object_yaw_periods
+        turning = period > 0
+        step_of = torch.where(turning, period, torch.ones_like(period))
         unset = torch.isnan(self.yaw_turns)
-        nearest = torch.round((jaws - object_yaw(obj.q)) / math.pi)
+        nearest = torch.round((jaws - object_yaw(obj.q)) / step_of)
         self.yaw_turns = torch.where(unset, nearest, self.yaw_turns)
-        yaw_error = torch.remainder(object_yaw(obj.q) + math.pi * self.yaw_turns - jaws + math.pi, 2 * math.pi) - math.pi
+        yaw_error = torch.remainder(object_yaw(obj.q) + step_of * self.yaw_turns - jaws + math.pi, 2 * math.pi) - math.pi
+        yaw_error = torch.where(turning, yaw_error, torch.zeros_like(yaw_error))
         if self.follow_state:
             phase = self._approach_phase_from_state(tcp_p, grasp_point, yaw_error)
             target[phase == DESCEND] = grasp_point[phase == DESCEND]
@@ -148,11 +153,15 @@ class PickPlaceExpert:
         new_phase = torch.where(advance, self.next_phase[phase], phase)
         self.timer = torch.where(advance, torch.zeros_like(self.timer), self.timer)
         lifting = advance & (new_phase == LIFT_UP)
-        self.grasp_height = torch.where(lifting, tcp_p[:, 2], self.grasp_height)
+        # the lift is measured from the grasp point of the object resting on the table (where the expert's own
+        # TCP closes, within REACHED), not from the TCP when lifting starts, which a learner may have raised already
+        rest_height = env.object_half_heights.clamp(min=GRASP_MIN_HEIGHT)
+        self.grasp_height = torch.where(lifting, rest_height, self.grasp_height)
         self.yaw_turns = torch.where(advance & (new_phase == ABOVE), torch.full_like(self.yaw_turns, float("nan")),
                                      self.yaw_turns)  # the next approach chooses its half turn afresh
         rising = advance & ((new_phase == LIFT_UP) | (new_phase == RETREAT))
         self.hold_target[rising] = tcp_p[rising] + torch.tensor([0.0, 0.0, LIFT], device=env.device)
+        self.hold_target[lifting, 2] = rest_height[lifting] + LIFT
         self.phase = new_phase
 
         step = (FEEDBACK_GAIN * error).clamp(-MAX_STEP, MAX_STEP)
