@@ -9,6 +9,10 @@ timeline (slider, play/pause, speed), the cameras' RGB and depth, the GAT-TF
 attention of each head, plots over time of w_v/w_c, sigma_v/sigma_c,
 trajectory error and the wrist force with disturbance events marked and a
 cursor at the current step, and the live mode.
+
+Modules: :mod:`.scene` (one episode in the 3-D scene), :mod:`.plots` (the
+plots over time), :mod:`.live` (the live rollout), this one (the panel and
+playback), :mod:`.catalog`, :mod:`.colors` and :mod:`.markup` beside them.
 """
 
 from __future__ import annotations
@@ -21,158 +25,28 @@ from typing import Optional
 import numpy as np
 import plotly.graph_objects as go
 import viser
-from plotly.subplots import make_subplots
-from viser.extras import ViserUrdf
 
-from bvcf.agents.ur5e.urdf import urdf_path
 from bvcf.data.recording import Recording, RecordingError
 from bvcf.model.gat_tf import NODE_NAMES
 from bvcf.tasks.disturbances import DEFAULT_LEVEL, PRESETS, level_disturbance
 
 from .catalog import Catalog, Entry
-from .colors import attention_strip, depth_image, upscale, weight_colors
-from .markup import html_text, plain
+from .colors import attention_strip, depth_image, upscale
+from .live import run_live
+from .markup import plain
+from .plots import series, timeline_figure
+from .scene import SLOT_OFFSET, EpisodeView
 
-SLOT_OFFSET = np.array([0.0, 1.4, 0.0])  # m between the two episodes of a side-by-side view
-PLOT_POINTS = 1500  # at most this many points per plotted series
 IMAGE_PIXELS = 192  # camera images are shown at least this wide, pixels kept sharp
 PLAY_TICK_S = 0.05
 PLOT_REFRESH_S = 0.3  # the plots' cursor follows playback at most this often
-EVENT_STYLE = {"object_push": "rgba(214,39,40,0.9)", "arm_push": "rgba(255,127,14,0.25)",
-               "occluded": "rgba(120,120,120,0.18)"}
 NO_COMPARISON = "(none)"
 LIVE_LEVELS = (DEFAULT_LEVEL, *PRESETS)
 """the live run's disturbance choices: the task's own preset first"""
 
 
-def _series(recording: Recording, name: str) -> Optional[np.ndarray]:
-    values = recording.diagnostics.get(name)
-    return None if values is None else np.asarray(values, dtype=np.float64).reshape(len(recording), -1)[:, 0]
-
-
 def _number(value) -> float:
     return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else float("nan")
-
-
-def cursor_shape(x: float) -> dict:
-    return dict(type="line", xref="x", yref="paper", x0=x, x1=x, y0=0, y1=1, line=dict(color="black", width=2),
-                name="cursor")
-
-
-def timeline_figure(primary: Recording, compare: Optional[Recording], step: int) -> go.Figure:
-    """Four stacked plots over time, disturbance events of ``primary`` marked, a cursor at ``step``."""
-    fig = make_subplots(rows=4, cols=1, shared_xaxes=True, vertical_spacing=0.04,
-                        subplot_titles=("fusion weights", "uncertainty", "trajectory error (mm)", "wrist force (N)"))
-    for recording, dash, tag in ((primary, "solid", ""), (compare, "dot", " (compare)")):
-        if recording is None:
-            continue
-        stride = max(1, len(recording) // PLOT_POINTS)
-        t = recording.time[::stride]
-        label = html_text(recording.meta.get("method", "?")) + tag
-        for row, names in ((1, ("w_v", "w_c")), (2, ("sigma_v", "sigma_c"))):
-            for name in names:
-                values = _series(recording, name)
-                if values is not None:
-                    fig.add_trace(go.Scatter(x=t, y=values[::stride], name=f"{name} {label}", mode="lines",
-                                             line=dict(dash=dash)), row=row, col=1)
-        fig.add_trace(go.Scatter(x=t, y=recording.trajectory_error[::stride], name=f"error {label}", mode="lines",
-                                 line=dict(dash=dash)), row=3, col=1)
-        for axis, name in enumerate("xyz"):
-            fig.add_trace(go.Scatter(x=t, y=recording.ft_wrench[::stride, axis], name=f"F{name} {label}",
-                                     mode="lines", line=dict(dash=dash)), row=4, col=1)
-    dt = float(primary.meta.get("control_dt", 0.05))
-    shapes = []  # laid out at once: plotly's add_vrect/add_vline cost ~0.5 s each on stacked subplots
-    for name, color in EVENT_STYLE.items():
-        for start, end in primary.event_intervals(name):
-            if name == "object_push":
-                shapes.append(dict(type="line", xref="x", yref="paper", x0=start * dt, x1=start * dt, y0=0, y1=1,
-                                   line=dict(color=color, width=1, dash="dash")))
-            else:
-                shapes.append(dict(type="rect", xref="x", yref="paper", x0=start * dt, x1=end * dt, y0=0, y1=1,
-                                   fillcolor=color, line_width=0, layer="below"))
-    shapes.append(cursor_shape(primary.clamp_step(step) * dt))
-    fig.update_layout(shapes=shapes)
-    fig.update_layout(height=620, margin=dict(l=40, r=10, t=30, b=30), legend=dict(font=dict(size=9)),
-                      showlegend=True)
-    fig.update_xaxes(title_text="time (s)", row=4, col=1)
-    return fig
-
-
-class EpisodeView:
-    """One recording in the 3-D scene, under ``/slot<k>``, shifted by ``offset``."""
-
-    def __init__(self, server: viser.ViserServer, slot: int, offset: np.ndarray):
-        self.server, self.root, self.offset = server, f"/slot{slot}", offset
-        self._forget()
-
-    def _forget(self) -> None:
-        """No scene nodes: the state before the first ``show`` and after ``clear``."""
-        self.recording: Optional[Recording] = None
-        self.robot: Optional[ViserUrdf] = None
-        self.base = None
-        self.objects: dict[str, object] = {}
-        self.path = self.reference = self.tcp_marker = None
-        self.joint_order: list[int] = []
-
-    def show(self, recording: Recording) -> None:
-        scene = self.server.scene
-        names = sorted(o.name for o in recording.objects)
-        if self.robot is None:
-            self.base = scene.add_frame(f"{self.root}/robot", show_axes=False)
-            self.robot = ViserUrdf(self.server, Path(urdf_path()), root_node_name=f"{self.root}/robot")
-        if sorted(self.objects) != names:
-            for handle in self.objects.values():
-                handle.remove()
-            self.objects = {o.name: scene.add_mesh_simple(f"{self.root}/objects/{o.name}", o.vertices, o.faces,
-                                                          color=tuple(int(255 * c) for c in o.color[:3]),
-                                                          opacity=float(o.color[3]) if o.color[3] < 1 else None)
-                            for o in recording.objects}
-        self.base.position = recording.robot_base[:3] + self.offset
-        self.base.wxyz = recording.robot_base[3:7]
-        if self.reference is not None:
-            self.reference.remove()
-        path = recording.reference_path
-        if len(path) >= 2:
-            segments = np.stack([path[:-1], path[1:]], 1) + self.offset
-            self.reference = scene.add_line_segments(f"{self.root}/reference_path", segments,
-                                                     colors=(150, 150, 150), thickness=4, thickness_units="screen")
-        if self.tcp_marker is None:
-            self.tcp_marker = scene.add_icosphere(f"{self.root}/tcp", radius=0.008, color=(20, 20, 20))
-        names = recording.meta.get("joint_names", [])
-        self.joint_order = [names.index(j) if j in names else -1 for j in self.robot.get_actuated_joint_names()]
-        self.recording = recording
-
-    def set_step(self, step: int) -> None:
-        r = self.recording
-        if r is None:
-            return
-        t = r.clamp_step(step)
-        q = r.qpos[t]
-        self.robot.update_cfg(np.array([q[i] if i >= 0 else 0.0 for i in self.joint_order]))
-        for obj in r.objects:
-            self.objects[obj.name].position = obj.poses[t, :3] + self.offset
-            self.objects[obj.name].wxyz = obj.poses[t, 3:7]
-        self.tcp_marker.position = r.tcp[t, :3] + self.offset
-        if self.path is not None:
-            self.path.remove()
-            self.path = None
-        if t >= 1:
-            points = r.tcp[: t + 1, :3] + self.offset
-            segments = np.stack([points[:-1], points[1:]], 1)
-            w_v = _series(r, "w_v")
-            colors = weight_colors(w_v[1 : t + 1] if w_v is not None else np.full(t, np.nan))
-            self.path = self.server.scene.add_line_segments(
-                f"{self.root}/tcp_path", segments, colors=np.repeat(colors[:, None], 2, 1), thickness=6,
-                thickness_units="screen")
-
-    def clear(self) -> None:
-        for handle in [*self.objects.values(), self.path, self.reference, self.tcp_marker]:
-            if handle is not None:
-                handle.remove()
-        if self.robot is not None:
-            self.robot.remove()
-            self.base.remove()
-        self._forget()
 
 
 class WebApp:
@@ -376,7 +250,7 @@ class WebApp:
                                                f"nodes: {', '.join(NODE_NAMES)}")
             else:
                 self.attention_note.content = f"{plain(r.meta.get('method', 'this method'))} has no graph attention"
-            values = {name: _series(r, name) for name in ("w_v", "w_c", "sigma_v", "sigma_c", "V")}
+            values = {name: series(r, name) for name in ("w_v", "w_c", "sigma_v", "sigma_c", "V")}
             shown = ", ".join(f"{k} {v[t]:.3f}" for k, v in values.items() if v is not None)
             events = ", ".join(plain(name) for name, flags in r.events.items() if flags[t]) or "none"
             self.readout.content = (f"t = {r.time[t]:.2f} s (step {t} of {len(r) - 1}); {shown}; "
@@ -451,45 +325,7 @@ class WebApp:
         self.live_thread.start()
 
     def _live(self, checkpoint: Path, level: Optional[str], seed: int) -> None:
-        # the simulator and the policies load on the first live run: the app shows recordings without them
-        from bvcf.checkpoint import load_policy
-        from bvcf.data.recording import EpisodeRecorder
-        from bvcf.envs import POLICY_CAMERA_SIZE, ManiSkillTorchRLEnv
-        from bvcf.rollout import level_name as level_of, record_episode
-
-        try:
-            self.live_status.content = f"loading {plain(checkpoint)} ..."
-            policy, identity = load_policy(checkpoint)
-            task = identity["task"]
-            env = ManiSkillTorchRLEnv(task, camera_size=int(identity.get("camera_size", POLICY_CAMERA_SIZE)),
-                                      seed=seed, disturbance=level)
-            meta = dict(method=identity["method"], task=task, checkpoint=str(checkpoint), live=True)
-            recorder = EpisodeRecorder(env, dict(meta, disturbance=level_of(env, level), seed=seed), image_stride=1)
-            last = [0.0]
-
-            def on_step(t: int) -> None:
-                now = time.monotonic()
-                if now - last[0] < 0.2:
-                    return
-                last[0] = now
-                with self.lock:
-                    self.playing = False
-                    self.show(recorder.finish(), None, step=t)
-                    self.live_status.content = (f"live: {plain(identity['method'])} on {plain(task)}, seed {seed}, "
-                                                f"step {t + 1}")
-
-            success, _, steps, out, _ = record_episode(env, policy, seed, self.runs / "live" / "recordings", meta,
-                                                       level, on_step=on_step, should_stop=self.live_stop.is_set,
-                                                       recorder=recorder)
-            recording = recorder.finish()
-            env.close()
-            with self.lock:
-                self.show(recording, None, step=len(recording) - 1)
-                self.catalog.refresh()
-            self.live_status.content = (f"live run done: {'success' if success else 'failure'} after {steps} steps; "
-                                        f"saved to {plain(out)}")
-        except Exception as error:  # shown in the page; the server keeps serving
-            self.live_status.content = f"live run failed: {plain(type(error).__name__)}: {plain(error)}"
+        run_live(self, checkpoint, level, seed)
 
     def close(self) -> None:
         self.closed = True
