@@ -22,12 +22,15 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import sys
+import typing
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Annotated, Optional
 
 import torch
 import torch.distributed as dist
+import tyro
 from torch import nn
 from tqdm import tqdm
 
@@ -48,6 +51,7 @@ from bvcf.registry import ABLATIONS, METHODS, build_policy, is_trainable, learns
 class TrainConfig:
     task: str = "UR5eGrasp-v1"
     method: str = "bvcf"
+    """what to train (bvcf.registry); ``--method NAME --help`` lists the options that apply to it"""
     no_uaaf: bool = False
     """ablation: fixed fusion weights 1/2"""
     no_gat_tf: bool = False
@@ -131,26 +135,58 @@ DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_action_noise", "demo_hold_s
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
 
 
+def options_not_for(method: str) -> dict[str, list[str]]:
+    """The TrainConfig options ``method`` has no use for -> the methods they are for (empty: the methods that learn
+    from demonstrations)."""
+    fields = {f.name for f in dataclasses.fields(METHODS[method][0])}
+    hidden: dict[str, list[str]] = {}
+    for name, target in METHOD_OPTIONS.items():
+        if target not in fields:
+            hidden[name] = [m for m in METHODS if target in {f.name for f in dataclasses.fields(METHODS[m][0])}]
+    if method != "bvcf":
+        hidden.update({name: ["bvcf"] for name in ABLATIONS})
+    if learns_online(method):
+        hidden.update({name: [] for name in DEMONSTRATION_OPTIONS})
+    return hidden
+
+
 def check_options_apply(config: TrainConfig) -> None:
     """A ValueError for an option set away from its default that the chosen method does not use (``--method dvs
     --beta 2`` would otherwise change nothing)."""
     defaults = TrainConfig()
-    changed = [name for name in (*METHOD_OPTIONS, *ABLATIONS, *DEMONSTRATION_OPTIONS)
-               if getattr(config, name) != getattr(defaults, name)]
-    fields = {f.name for f in dataclasses.fields(method_config(config.method).__class__)}
-    for name in changed:
-        users = None
-        if name in METHOD_OPTIONS and METHOD_OPTIONS[name] not in fields:
-            users = [m for m in METHODS if METHOD_OPTIONS[name] in {f.name for f in dataclasses.fields(METHODS[m][0])}]
-        elif name in ABLATIONS and config.method != "bvcf":
-            users = ["bvcf"]
-        elif name in DEMONSTRATION_OPTIONS and learns_online(config.method):
+    for name, users in options_not_for(config.method).items():
+        if getattr(config, name) == getattr(defaults, name):
+            continue
+        if not users:
             raise ValueError(f"--{name.replace('_', '-')}: {config.method} learns in the simulator from rewards, "
                              f"not from demonstrations; the option is for "
                              f"{', '.join(m for m in METHODS if METHODS[m][1].learns == 'offline')}")
-        if users is not None:
-            raise ValueError(f"--{name.replace('_', '-')} does not apply to --method {config.method}; it is an "
-                             f"option of {', '.join(users)}")
+        raise ValueError(f"--{name.replace('_', '-')} does not apply to --method {config.method}; it is an "
+                         f"option of {', '.join(users)}")
+
+
+def method_command_line(method: str) -> type:
+    """TrainConfig as the command line of one method: the options it has no use for are hidden from ``--help``
+    and refused by the parser, so ``--method dvs --help`` lists what DVS takes."""
+    if method not in METHODS:
+        return TrainConfig  # check_config names the valid methods
+    hints = typing.get_type_hints(TrainConfig)
+    defaults = TrainConfig()
+    hidden = [(name, Annotated[hints[name], tyro.conf.Suppress], dataclasses.field(default=getattr(defaults, name)))
+              for name in options_not_for(method)]
+    cli = dataclasses.make_dataclass(f"TrainConfig_{method}", hidden, bases=(TrainConfig,))
+    cli.__doc__ = f"Train --method {method}: the options that apply to it."
+    return cli
+
+
+def chosen_method(args: list[str]) -> str:
+    """The ``--method`` of a command line (the default where it has none)."""
+    for k, arg in enumerate(args):
+        if arg == "--method" and k + 1 < len(args):
+            return args[k + 1]
+        if arg.startswith("--method="):
+            return arg.split("=", 1)[1]
+    return TrainConfig.method
 
 
 class LossModule(nn.Module):
@@ -396,4 +432,4 @@ def main(config: TrainConfig) -> None:
 
 
 if __name__ == "__main__":
-    run_command(main, TrainConfig)
+    run_command(main, method_command_line(chosen_method(sys.argv[1:])))

@@ -167,6 +167,29 @@ def test_an_option_of_another_method_is_refused_naming_who_uses_it():
     check_config(TrainConfig(method="rl_ppo", rl_frames=400))
 
 
+
+def test_each_methods_command_line_lists_and_takes_only_its_own_options(capsys):
+    import tyro
+
+    from bvcf.train import chosen_method, method_command_line
+
+    assert chosen_method(["--epochs", "3", "--method", "dvs"]) == "dvs"
+    assert chosen_method(["--method=rl_ppo"]) == "rl_ppo" and chosen_method([]) == "bvcf"
+
+    def help_text(method: str) -> str:
+        with pytest.raises(SystemExit):
+            tyro.cli(method_command_line(method), args=["--method", method, "--help"])
+        return capsys.readouterr().out
+
+    dvs, bvcf, ppo = help_text("dvs"), help_text("bvcf"), help_text("rl_ppo")
+    assert "--epochs" in dvs and "--beta" not in dvs and "--no-uaaf" not in dvs and "--rl-frames" not in dvs
+    assert "--beta" in bvcf and "--no-uaaf" in bvcf and "--rl-frames" not in bvcf
+    assert "--rl-frames" in ppo and "--demos" not in ppo and "--dagger-rounds" not in ppo
+    with pytest.raises(SystemExit):  # the parser refuses another method's option
+        tyro.cli(method_command_line("dvs"), args=["--method", "dvs", "--beta", "2"])
+    config = tyro.cli(method_command_line("dvs"), args=["--method", "dvs", "--epochs", "3"])
+    assert config.method == "dvs" and config.epochs == 3 and config.beta == 1.0
+
 def test_every_ablation_of_the_one_table_is_a_train_flag_a_label_and_a_table_2_row():
     import dataclasses
 
