@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.bvcf-setup-done
 RUN_DIR ?= runs/train
 
-.PHONY: run first-run test bench web evaluate setup clean
+.PHONY: run first-run test bench web evaluate reproduce setup clean
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
@@ -28,6 +28,9 @@ bench: $(STAMP)
 
 evaluate: $(STAMP)
 	$(PY) -m bvcf.evaluate --runs runs --out runs/evaluation
+
+reproduce: $(STAMP)
+	$(PY) -m bvcf.reproduce
 
 web: $(STAMP)
 	$(PY) -m bvcf.web --runs runs

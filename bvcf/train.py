@@ -407,7 +407,7 @@ def train(config: TrainConfig) -> dict:
         phase_start = phase_end
     finished = not stopped and step == total_steps and len(datasets) == config.dagger_rounds + 1
 
-    result: dict = dict(steps=step, demonstrations=str(path), demo_steps=len(steps),
+    result: dict = dict(finished=finished, steps=step, demonstrations=str(path), demo_steps=len(steps),
                         dagger_rounds=len(datasets) - 1, training_steps=sum(len(d) for d in datasets))
     if main_rank and config.eval_episodes > 0 and finished:
         evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,
