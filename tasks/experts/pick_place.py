@@ -44,7 +44,7 @@ LOST_STEPS = 3  # control steps without both pads on the object, after the grasp
 # the descent funnel of a labeller that follows the state: the horizontal error it descends with, growing
 # with the height above the grasp point (the expert's own descents start within REACHED, 0.1 m up)
 FUNNEL_BASE, FUNNEL_SLOPE = 0.006, 0.1
-FUNNEL_YAW = 0.1  # rad
+FUNNEL_YAW = 0.2  # rad; the descent goes on turning the jaws, which must be within AT_OBJECT_YAW to close
 AT_OBJECT_HEIGHT = 0.008  # m of height error within which the jaws are at the grasp point
 AT_OBJECT_YAW = 0.05  # rad
 
