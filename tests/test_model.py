@@ -261,3 +261,23 @@ def test_act_step_by_step_equals_the_training_forward_over_the_same_window(gat_t
         policy.reset()
         stepped = [policy.act(window[:, k])["action"] for k in range(5)]
     torch.testing.assert_close(torch.stack(stepped, 1), expected, atol=1e-5, rtol=1e-5)
+
+
+def test_bvcf_executes_a_binary_gripper_command():
+    """The demonstrations open (+1) or close (-1); an output between would open the jaws part way."""
+    from bvcf.model.policy import BVCFConfig, BVCFPolicy
+
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig())
+    policy.eval()
+    obs = fake_batch(b=4, t=1)["observation"][:, 0]
+    with torch.no_grad():
+        policy.head[-1].bias[6] = 0.3  # a raw output of about tanh(0.3) = 0.29 ...
+        policy.head[-1].weight[6] = 0.0
+    policy.reset()
+    gripper = policy.act(obs)["action"][:, 6]
+    assert gripper.tolist() == [1.0] * 4  # ... is executed as open
+    with torch.no_grad():
+        policy.head[-1].bias[6] = -0.3
+    policy.reset()
+    assert policy.act(obs)["action"][:, 6].tolist() == [-1.0] * 4

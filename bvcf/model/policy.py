@@ -264,6 +264,9 @@ class BVCFPolicy(Policy):
             seq, _ = self.temporal.recur(self._history[envs, -count:])
             out[envs] = seq[:, -1]
         action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["latched"])
+        # the demonstrations' gripper command is binary (open +1, close -1); a value between opens the jaws
+        # part way and lets a held object slip, so the executed command is the side the output is on
+        action[:, 6] = torch.where(action[:, 6] < 0, -1.0, 1.0)
         self._last_gripper = action[:, 6].clone()
         per, ctrl = step["per"], step["ctrl"]
         result = TensorDict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=per.sigma_v,
