@@ -260,7 +260,10 @@ def test_act_step_by_step_equals_the_training_forward_over_the_same_window(gat_t
         expected, *_ = policy.forward(window)
         policy.reset()
         stepped = [policy.act(window[:, k])["action"] for k in range(5)]
-    torch.testing.assert_close(torch.stack(stepped, 1), expected, atol=1e-5, rtol=1e-5)
+    stepped = torch.stack(stepped, 1)
+    torch.testing.assert_close(stepped[..., :6], expected[..., :6], atol=1e-5, rtol=1e-5)
+    # act executes the side of 0 the gripper output is on
+    torch.testing.assert_close(stepped[..., 6], torch.where(expected[..., 6] < 0, -1.0, 1.0))
 
 
 def test_bvcf_executes_a_binary_gripper_command():
