@@ -6,6 +6,8 @@ UR5e base stands on the table at ``ROBOT_BASE_XYZ`` looking along +x.
 
 from __future__ import annotations
 
+import contextlib
+import types
 from typing import Any, Optional, Union
 
 import numpy as np
@@ -30,6 +32,23 @@ SCENE_CAMERA_UID = "scene_camera"
 SCENE_CAMERA_EYE = (0.35, 0.7, 0.75)
 SCENE_CAMERA_TARGET = (-0.4, 0.0, 0.2)
 SCENE_CAMERA_FOVY = np.deg2rad(58.0)
+
+
+FULL_COLLECTION_EVERY = 25
+"""scene rebuilds (reconfigurations) on the CPU sim per full garbage collection (see UR5eTableEnv._clear)"""
+
+
+@contextlib.contextmanager
+def _without_full_collection():
+    """ManiSkill's module-level gc.collect() is a no-op inside (the generational collector still runs)."""
+    import mani_skill.envs.sapien_env as sapien_env
+
+    real = sapien_env.gc
+    sapien_env.gc = types.SimpleNamespace(collect=lambda *args, **kwargs: 0)
+    try:
+        yield
+    finally:
+        sapien_env.gc = real
 
 
 class UR5eTableEnv(BaseEnv):
@@ -120,6 +139,17 @@ class UR5eTableEnv(BaseEnv):
         # read by the agent's sensor configs, which ManiSkill parses after loading the agent
         self.agent.wrist_camera_width, self.agent.wrist_camera_height = self.camera_width, self.camera_height
         self.agent.configure_ft_sensor(self.ft_sensor_config)
+
+    def _clear(self):
+        # ManiSkill's _clear ends in a full gc.collect(), there to release GPU memory. On the CPU sim a full
+        # collection walks every object the process holds (torch, the policy, ...): 0.1-0.8 s, most of a reset
+        # that rebuilds the scene for the next episode's object. It runs every FULL_COLLECTION_EVERY rebuilds
+        # there, so at most that many dropped scenes wait for the collector.
+        self._rebuilds = getattr(self, "_rebuilds", 0) + 1
+        if self.device.type != "cpu" or self._rebuilds % FULL_COLLECTION_EVERY == 0:
+            return super()._clear()
+        with _without_full_collection():
+            super()._clear()
 
     def _load_scene(self, options: dict):
         self.table = self._build_static_box("table", TABLE_SIZE, (0, 0, -TABLE_SIZE[2] / 2), (0.62, 0.55, 0.46))

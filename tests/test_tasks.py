@@ -140,3 +140,23 @@ def test_expert_recovers_from_noise_on_its_approach():
     assert bool(clean["success"][0]) and bool(noisy["success"][0])
     assert float(noisy["trajectory_error"][0]) > float(clean["trajectory_error"][0])
     env.close()
+
+
+def test_scene_rebuilds_on_the_cpu_run_the_full_garbage_collection_only_now_and_then(monkeypatch):
+    """A full collection on every per-episode rebuild was most of a reset's time; it still runs every
+    FULL_COLLECTION_EVERY rebuilds, so dropped scenes do not pile up."""
+    import types
+
+    import gymnasium as gym
+    import mani_skill.envs.sapien_env as sapien_env
+
+    import bvcf  # noqa: F401
+    from bvcf.tasks.base import FULL_COLLECTION_EVERY
+
+    calls = []
+    monkeypatch.setattr(sapien_env, "gc", types.SimpleNamespace(collect=lambda *a, **k: calls.append(1) or 0))
+    env = gym.make("UR5eGrasp-v1", obs_mode="state", control_mode="pd_ee_delta_pose")
+    for seed in range(2 * FULL_COLLECTION_EVERY):
+        env.reset(seed=seed)  # one object per episode: the scene is rebuilt at every reset
+    env.close()
+    assert 1 <= len(calls) <= 3, len(calls)
