@@ -93,6 +93,10 @@ class UR5eTableEnv(BaseEnv):
     """number of points of the reference path after the start point"""
     visual_target_actor: Optional[str] = None
     """name of the actor whose position is the task's target state for vision (recorded in env_states)"""
+    visual_yaw_actors: Optional[tuple[str, str]] = None
+    """(target, held) actors whose yaw difference about the vertical, modulo ``visual_yaw_period``, the held one
+    must be turned by (recorded in env_states); None where the task asks for no turn"""
+    visual_yaw_period: float = 0.0
 
     SUPPORTED_ROBOTS = ["ur5e"]
     SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]

@@ -59,6 +59,8 @@ class UR5ePegInsertionEnv(UR5eTableEnv):
     reference_waypoints = 2
     visual_target_actor = "hole_fixture"
     visual_target_attribute = "fixture"
+    visual_yaw_actors = ("hole_fixture", "peg")
+    visual_yaw_period = math.pi / 2  # the square peg fits the hole at every quarter turn
     hold_gripper = -1.0  # the peg starts in the closed gripper
 
     def _load_scene(self, options: dict):

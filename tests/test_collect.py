@@ -112,3 +112,18 @@ def test_a_killed_collection_resumes_without_losing_or_repeating_episodes(tmp_pa
     with h5py.File(result.trajectory_path, "r") as h5:
         assert sorted(h5.keys()) == sorted(f"traj_{e['episode_id']}" for e in meta["episodes"])
     assert [p.name for p in tmp_path.glob("*.part*")] == []
+
+
+def test_peg_demonstrations_carry_the_turn_the_expert_servoes_on(tmp_path):
+    """``target_yaw_error`` (from the recorded hole and peg poses) is the turn whose fraction the expert's
+    rotation command is: what BVCF's yaw servo learns to estimate from the images."""
+    from bvcf.data.dataset import load_demonstrations
+
+    path = collect(CollectConfig(task="UR5ePegInsertion-v1", episodes=2, obs_mode="rgbd", camera_size=32,
+                                 out=tmp_path)).trajectory_path
+    steps = load_demonstrations(path, "UR5ePegInsertion-v1")
+    turn, rotation = steps["target_yaw_error"], steps["action"][:, 5]
+    assert float(turn.abs().max()) <= np.pi / 4 + 1e-6  # modulo the square peg's quarter turn
+    unclipped = (rotation.abs() > 0.05) & (rotation.abs() < 0.95)
+    assert int(unclipped.sum()) >= 2
+    torch.testing.assert_close(rotation[unclipped], -0.5 * turn[unclipped] / 0.1, atol=1e-4, rtol=0)

@@ -284,3 +284,31 @@ def test_bvcf_executes_a_binary_gripper_command():
         policy.head[-1].bias[6] = -0.3
     policy.reset()
     assert policy.act(obs)["action"][:, 6].tolist() == [-1.0] * 4
+
+
+def test_the_yaw_servo_turns_by_the_experts_law_on_its_estimate_and_learns_the_recorded_turn():
+    """With ``yaw_servo_period`` the rotation about the vertical is FEEDBACK_GAIN of the estimated turn per step
+    (what the expert commands from the true one), and the loss fits the estimate to ``target_yaw_error``."""
+    import math
+
+    from bvcf.model.policy import BVCFConfig, BVCFPolicy
+
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig(yaw_servo_period=math.pi / 2)).eval()
+    turn = 0.1  # rad
+    with torch.no_grad():
+        policy.yaw_head.weight.zero_()
+        policy.yaw_head.bias.copy_(torch.tensor([math.cos(4 * turn), math.sin(4 * turn)]))
+        policy.head[-1].weight[5] = 0.0
+        policy.head[-1].bias[5] = 0.0
+    obs = fake_batch(b=2, t=1)["observation"][:, 0]
+    policy.reset()
+    rotation = policy.act(obs)["action"][:, 5]
+    torch.testing.assert_close(rotation, torch.full((2,), -0.5 * turn / 0.1))  # the TCP's z axis points down
+    batch = fake_batch(b=2, t=3)
+    policy.train()
+    batch["target_yaw_error"] = torch.full((2, 3), turn)
+    fitted = float(policy.loss(batch)["loss_task"])
+    batch["target_yaw_error"] = torch.full((2, 3), -turn)
+    assert float(policy.loss(batch)["loss_task"]) > fitted + 0.2  # a wrong estimate costs
+    assert BVCFPolicy(BVCFConfig()).yaw_head is None  # off by default: the grasp checkpoints keep their weights

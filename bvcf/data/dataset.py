@@ -42,17 +42,35 @@ def _read(group) -> dict:
     return {k: _read(v) if isinstance(v, h5py.Group) else torch.from_numpy(np.asarray(v[:])) for k, v in group.items()}
 
 
-def visual_target_actor(env_id: str):
-    """The actor whose recorded position is the task's target state (None when the task names none)."""
+def _task_attribute(env_id: str, name: str):
     from mani_skill.utils.registration import REGISTERED_ENVS
 
     spec = REGISTERED_ENVS.get(env_id)
-    return getattr(spec.cls, "visual_target_actor", None) if spec is not None else None
+    return getattr(spec.cls, name, None) if spec is not None else None
+
+
+def visual_target_actor(env_id: str):
+    """The actor whose recorded position is the task's target state (None when the task names none)."""
+    return _task_attribute(env_id, "visual_target_actor")
+
+
+def recorded_yaw(raw_poses: np.ndarray) -> torch.Tensor:
+    """(T,) yaw about the vertical (the x axis' heading) of recorded (T, 13) actor states."""
+    from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
+
+    x_axis = quaternion_to_matrix(torch.from_numpy(np.asarray(raw_poses[:, 3:7])).double())[:, :, 0]
+    return torch.atan2(x_axis[:, 1], x_axis[:, 0])
+
+
+def wrap_yaw(angle: torch.Tensor, period: float) -> torch.Tensor:
+    """``angle`` modulo ``period`` into [-period / 2, period / 2)."""
+    return torch.remainder(angle + period / 2, period) - period / 2
 
 
 def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
-    """All steps of all episodes in ``path``: observation keys, ``action``, ``episode``, ``step``, and
-    ``target_position`` (the task's target state, from the recorded env states) where the task names one."""
+    """All steps of all episodes in ``path``: observation keys, ``action``, ``episode``, ``step``,
+    ``target_position`` (the task's target state, from the recorded env states) where the task names one, and
+    ``target_yaw_error`` (rad the held body must turn about the vertical) where it names ``visual_yaw_actors``."""
     path = Path(path)
     json_path = path.with_suffix(".json")
     if not path.exists() or not json_path.exists():
@@ -60,6 +78,8 @@ def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
     try:
         meta = json.loads(json_path.read_text())
         target_actor = visual_target_actor(meta["env_info"]["env_id"])
+        yaw_actors = _task_attribute(meta["env_info"]["env_id"], "visual_yaw_actors")
+        yaw_period = _task_attribute(meta["env_info"]["env_id"], "visual_yaw_period")
         with h5py.File(path, "r") as h5:
             unsafe = hdf5_external_reference(h5)
             if unsafe is not None:
@@ -85,6 +105,10 @@ def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
                 if target_actor is not None:
                     episode_td["target_position"] = torch.from_numpy(
                         group["env_states"]["actors"][target_actor][:steps, :3]).float()
+                if yaw_actors is not None:
+                    actors = group["env_states"]["actors"]
+                    turn = recorded_yaw(actors[yaw_actors[0]][:steps]) - recorded_yaw(actors[yaw_actors[1]][:steps])
+                    episode_td["target_yaw_error"] = wrap_yaw(turn, yaw_period).float()
                 episodes.append(episode_td)
     except DemonstrationError:
         raise

@@ -41,6 +41,8 @@ meets the control branch, the fusion or the head (only L_recon trains vision).
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from typing import Optional
 
@@ -55,6 +57,7 @@ from bvcf.data.normalization import ObservationNormalizer
 from bvcf.envs import ACTION_DIM, OBS_KEYS, state_size  # noqa: F401  (OBS_KEYS: the keys it requires)
 from bvcf.layers import weighted_action_error
 from bvcf.policy import Policy, register_policy
+from bvcf.tasks.experts.pick_place import FEEDBACK_GAIN as YAW_FEEDBACK_GAIN  # the experts' servo gain
 
 from .control import (SlidingModeImpedance, lyapunov, lyapunov_hinge, normalize_pixels, visual_error_correction,
                       wrench_to_world)
@@ -108,6 +111,12 @@ class BVCFConfig:
     """after the gripper closes, servo to a world-frame point latched there (see the module docstring); on for
     tasks that end holding the object still (``ends_holding``: UR5eGrasp-v1), where carrying or inserting
     does not follow the grasp"""
+    yaw_servo_period: float = 0.0
+    """> 0: the rotation about the vertical is a servo on a visual estimate of the turn the held body needs,
+    modulo this period (UR5ePegInsertion-v1: pi/2, the square peg's symmetry), learned against the turn the
+    demonstrations' recorded states give (see ``yaw_head``); 0: the head's rotation alone"""
+    rot_scale: float = 0.1
+    """rad per unit of the normalised rotation action"""
     hold_wait: int = 6
     """latched steps at the latch point before the target rises by the learned hold offset: the gripper's
     closing time, which the expert waits out before lifting (its CLOSE_STEPS)"""
@@ -147,6 +156,8 @@ class BVCFPolicy(Policy):
         self.decoder = nn.Sequential(nn.Conv2d(c.channels, c.channels, 3, padding=1), nn.ReLU(), nn.Conv2d(c.channels, 4, 1))
         self.normalizer = ObservationNormalizer()
         self.hold_offset = nn.Parameter(torch.zeros(3))  # the latched point's offset: the lift
+        # the turn estimate as (cos, sin) of k times the angle, k = 2 pi / period: continuous across the symmetry
+        self.yaw_head = nn.Linear(c.feature_dim, 2) if c.yaw_servo_period > 0 else None
         self._latched: Optional[torch.Tensor] = None  # (B,) bool
         self._latch_point: Optional[torch.Tensor] = None  # (B, 3)
         self._latch_steps: Optional[torch.Tensor] = None  # (B,) steps latched so far
@@ -189,9 +200,13 @@ class BVCFPolicy(Policy):
         joint = self.joint_encoder(self.normalizer.cat(obs, ("qpos", "qvel", "tcp_pose")))
         wrench = self.force_encoder(self.normalizer("ft_wrench", force))
         nodes = torch.stack([2 * w_v[:, None] * x_v, joint, wrench, 2 * w_c[:, None] * x_c], 1)
+        yaw_vector = yaw_turn = None
+        if self.yaw_head is not None:
+            yaw_vector = self.yaw_head(features)
+            yaw_turn = torch.atan2(yaw_vector[:, 1], yaw_vector[:, 0]) * c.yaw_servo_period / (2 * math.pi)
         return dict(per=per, ctrl=ctrl, x_f=x_f, w_v=w_v, w_c=w_c, nodes=nodes, x_dot=x_dot, target=target,
                     estimate=estimate, latched=latched, force_world=force_world, correction=correction,
-                    x=tcp[:, :3])
+                    x=tcp[:, :3], yaw_vector=yaw_vector, yaw_turn=yaw_turn)
 
     def _latch_of(self, obs: TensorDict) -> Optional[torch.Tensor]:
         """(B,) whether the step is latched (``hold_latched`` in the observation: the dataset adds it to
@@ -213,16 +228,24 @@ class BVCFPolicy(Policy):
         out, attention, state = self.temporal(step["nodes"].view(b, t, *step["nodes"].shape[1:]), state)
         raw = self.head(torch.cat([out, step["x_f"].view(b, t, -1)], -1))
         latched = None if step["latched"] is None else step["latched"].view(b, t)
-        return self._action(raw, step["ctrl"].v_cmd.view(b, t, 3), latched), step, attention, state
+        yaw_turn = None if step["yaw_turn"] is None else step["yaw_turn"].view(b, t)
+        return self._action(raw, step["ctrl"].v_cmd.view(b, t, 3), latched, yaw_turn), step, attention, state
 
-    def _action(self, head: torch.Tensor, v_cmd: torch.Tensor, latched: Optional[torch.Tensor]) -> torch.Tensor:
+    def _action(self, head: torch.Tensor, v_cmd: torch.Tensor, latched: Optional[torch.Tensor],
+                yaw_turn: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The control branch's velocity command as the translation step, plus the head's correction;
-        rotation and gripper from the head. Normalised to the controller's [-1, 1]. While latched the
-        arm's command is the servo's alone (no correction, no rotation)."""
+        rotation and gripper from the head, plus, with the yaw servo, a fraction of the estimated turn
+        (the expert's law: FEEDBACK_GAIN of the remaining turn per step, the TCP's z axis pointing down).
+        Normalised to the controller's [-1, 1]. While latched the arm's command is the servo's alone (no
+        correction, no rotation)."""
         c = self.config
         free = torch.ones_like(head[..., :1]) if latched is None else (~latched[..., None]).float()
         translation = v_cmd * c.control_dt / c.pos_scale + free * torch.tanh(head[..., :3])
-        return torch.cat([translation.clamp(-1, 1), free * torch.tanh(head[..., 3:6]), torch.tanh(head[..., 6:])], -1)
+        rotation = torch.tanh(head[..., 3:6])
+        if yaw_turn is not None:
+            servo = (-YAW_FEEDBACK_GAIN * yaw_turn / c.rot_scale).clamp(-1, 1)
+            rotation = torch.cat([rotation[..., :2], (rotation[..., 2] + servo)[..., None].clamp(-1, 1)], -1)
+        return torch.cat([translation.clamp(-1, 1), free * rotation, torch.tanh(head[..., 6:])], -1)
 
     # the policy interface -------------------------------------------------------
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
@@ -263,7 +286,8 @@ class BVCFPolicy(Policy):
             envs = (self._count == count).nonzero()[:, 0]
             seq, _ = self.temporal.recur(self._history[envs, -count:])
             out[envs] = seq[:, -1]
-        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["latched"])
+        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["latched"],
+                              step["yaw_turn"])
         # the demonstrations' gripper command is binary (open +1, close -1); a value between opens the jaws
         # part way and lets a held object slip, so the executed command is the side the output is on
         action[:, 6] = torch.where(action[:, 6] < 0, -1.0, 1.0)
@@ -293,6 +317,11 @@ class BVCFPolicy(Policy):
             # demonstrations record (in dm, so that a 10 cm miss costs 1)
             miss = (step["estimate"] - batch["target_position"].reshape(b * t, 3).float()) * 10.0
             loss_task = loss_task + (miss**2).sum(-1).mean()
+        if self.yaw_head is not None and "target_yaw_error" in batch.keys():
+            # the turn the recorded states give, as the (cos, sin) the head predicts
+            k = 2 * math.pi / c.yaw_servo_period
+            turn = batch["target_yaw_error"].reshape(b * t).float() * k
+            loss_task = loss_task + F.mse_loss(step["yaw_vector"], torch.stack([turn.cos(), turn.sin()], -1))
         loss_stab = self.stability_hinge(step, action.reshape(b * t, -1)).mean()
         image = self.perception.image_tensor(obs["rgb"].reshape(b * t, *obs["rgb"].shape[2:]),
                                              obs["depth"].reshape(b * t, *obs["depth"].shape[2:]))
