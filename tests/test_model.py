@@ -260,18 +260,15 @@ def test_act_step_by_step_equals_the_training_forward_over_the_same_window(gat_t
         expected, *_ = policy.forward(window)
         policy.reset()
         stepped = [policy.act(window[:, k])["action"] for k in range(5)]
-    stepped = torch.stack(stepped, 1)
-    torch.testing.assert_close(stepped[..., :6], expected[..., :6], atol=1e-5, rtol=1e-5)
-    # act executes the side of 0 the gripper output is on
-    torch.testing.assert_close(stepped[..., 6], torch.where(expected[..., 6] < 0, -1.0, 1.0))
+    torch.testing.assert_close(torch.stack(stepped, 1), expected, atol=1e-5, rtol=1e-5)
 
 
-def test_bvcf_executes_a_binary_gripper_command():
-    """The demonstrations open (+1) or close (-1); an output between would open the jaws part way."""
+def test_bvcf_executes_a_binary_gripper_command_when_asked():
+    """binary_gripper: the demonstrations open (+1) or close (-1); the output's side of 0 is executed."""
     from bvcf.model.policy import BVCFConfig, BVCFPolicy
 
     torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig())
+    policy = BVCFPolicy(BVCFConfig(binary_gripper=True))
     policy.eval()
     obs = fake_batch(b=4, t=1)["observation"][:, 0]
     with torch.no_grad():

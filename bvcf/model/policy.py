@@ -117,6 +117,11 @@ class BVCFConfig:
     demonstrations' recorded states give (see ``yaw_head``); 0: the head's rotation alone"""
     rot_scale: float = 0.1
     """rad per unit of the normalised rotation action"""
+    binary_gripper: bool = False
+    """``act`` executes the side of 0 the gripper output is on (the demonstrations' command is +1 or -1); off,
+    the output itself, which closes the jaws part way between. Measured on one UR5eGrasp-v1 checkpoint
+    (python -m bvcf.train, 100 held-out seeds): 73/100 on, 91/100 off; on, it never closed on the cylinder
+    (0/11), whose 44 mm the partly closed jaws of an output near 0 still grasp"""
     hold_wait: int = 6
     """latched steps at the latch point before the target rises by the learned hold offset: the gripper's
     closing time, which the expert waits out before lifting (its CLOSE_STEPS)"""
@@ -288,9 +293,8 @@ class BVCFPolicy(Policy):
             out[envs] = seq[:, -1]
         action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["latched"],
                               step["yaw_turn"])
-        # the demonstrations' gripper command is binary (open +1, close -1); a value between opens the jaws
-        # part way and lets a held object slip, so the executed command is the side the output is on
-        action[:, 6] = torch.where(action[:, 6] < 0, -1.0, 1.0)
+        if self.config.binary_gripper:  # the demonstrations' command is binary: open +1, close -1
+            action[:, 6] = torch.where(action[:, 6] < 0, -1.0, 1.0)
         self._last_gripper = action[:, 6].clone()
         per, ctrl = step["per"], step["ctrl"]
         result = TensorDict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=per.sigma_v,
