@@ -20,7 +20,7 @@ from bvcf.baselines.ibvs import IBVSConfig, IBVSPolicy  # noqa: F401
 from bvcf.baselines.rl_ppo import RLPPOConfig, RLPPOPolicy  # noqa: F401
 from bvcf.policy import METHODS, Policy, build
 
-ABLATIONS = {"no_uaaf": dict(uaaf=False), "no_gat_tf": dict(gat_tf=False), "no_e2e": dict(e2e=False)}
+ABLATIONS = {"no_uaaf": dict(fusion="equal"), "no_gat_tf": dict(gat_tf=False), "no_e2e": dict(e2e=False)}
 """ablation switch -> the BVCF config fields it sets"""
 
 TABLE1_METHODS = ("bvcf", "ibvs", "dvs", "rl_ppo", "static_attention", "diffusion_policy", "vla_fusion")

@@ -224,12 +224,14 @@ def test_act_returns_the_action_and_its_diagnostics_and_resets_memory():
     torch.testing.assert_close(policy.act(obs)["action"], first["action"])
 
 
-@pytest.mark.parametrize("switch", ["uaaf", "gat_tf"])
+@pytest.mark.parametrize("switch", ["no_uaaf", "no_gat_tf"])
 def test_ablation_switches(switch):
+    from bvcf.registry import ABLATIONS
+
     torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig(**{switch: False}))
+    policy = BVCFPolicy(BVCFConfig(**ABLATIONS[switch]))
     out = policy.act(fake_batch(b=1, t=1)["observation"][:, 0])
-    if switch == "uaaf":
+    if switch == "no_uaaf":
         torch.testing.assert_close(out["w_v"], torch.tensor([0.5]))
     else:
         assert "attention" not in out.keys()

@@ -58,7 +58,7 @@ def test_resume_after_a_stop_reproduces_the_uninterrupted_run(demos, tmp_path):
 
 def test_a_checkpoint_of_another_config_is_refused(demos, tmp_path):
     train(tiny(demos, tmp_path, stop_after_steps=3))
-    with pytest.raises(CheckpointError, match="uaaf"):
+    with pytest.raises(CheckpointError, match="fusion"):
         train(tiny(demos, tmp_path, no_uaaf=True, resume=True))
 
 

@@ -84,9 +84,10 @@ class BVCFConfig:
     """weight of L_recon (eq. 18)"""
     eta: float = 0.05
     """Lyapunov decrease rate of eq. 4 / 20"""
-    uaaf: bool = True
-    static_fusion: bool = False
-    """a learned, input-independent w_v in place of UAAF (the static attention fusion baseline)"""
+    fusion: str = "uncertainty"
+    """how vision and control are weighted (bvcf.model.fusion): ``uncertainty`` is UAAF (eq. 13-14); ``equal``
+    fixes w_v = w_c = 1/2 (the no-UAAF ablation); ``learned`` is one learned, input-independent w_v (the static
+    attention fusion baseline)"""
     gat_tf: bool = True
     e2e: bool = True
     control_dt: float = 0.05
@@ -132,7 +133,7 @@ class StaticAttentionConfig(BVCFConfig):
     """The static attention fusion baseline: BVCF's encoders and control branch, one learned fusion weight
     for every input (no uncertainty weighting), no temporal graph (a concatenation MLP, no LSTM)."""
 
-    static_fusion: bool = True
+    fusion: str = "learned"
     gat_tf: bool = False
 
 
@@ -152,8 +153,7 @@ class BVCFPolicy(Policy):
         self.desired_features = nn.Parameter(torch.zeros(c.num_keypoints, 2))  # s_v* of eq. 11
         self.control = SlidingModeImpedance(dt=c.control_dt, feature_dim=c.feature_dim, max_yield=c.impedance_yield)
         control_dim = 3 + 3 + 3 + 1  # u, s, e_f, V
-        mode = "learned" if c.static_fusion else ("uncertainty" if c.uaaf else "equal")
-        self.uaaf = UAAF(c.feature_dim, control_dim, c.feature_dim, c.beta, mode=mode)
+        self.uaaf = UAAF(c.feature_dim, control_dim, c.feature_dim, c.beta, mode=c.fusion)
         self.joint_encoder = nn.Sequential(nn.Linear(state_size(("qpos", "qvel", "tcp_pose")), c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
         self.force_encoder = nn.Sequential(nn.Linear(state_size(("ft_wrench",)), c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
         self.temporal = GATTemporalFusion(c.feature_dim, 4, c.heads, c.head_dim, c.hidden, enabled=c.gat_tf)
