@@ -40,6 +40,10 @@ def method_config(method: str, **fields) -> Any:
         raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
     config_class, _ = METHODS[method]
     names = {f.name for f in dataclasses.fields(config_class)}
+    if "fusion" in names and "fusion" not in fields and ({"uaaf", "static_fusion"} & set(fields)):
+        # a checkpoint written before the two switches became one choice
+        fields = dict(fields, fusion="learned" if fields.get("static_fusion") else
+                      ("uncertainty" if fields.get("uaaf", True) else "equal"))
     return config_class(**{k: v for k, v in fields.items() if k in names})
 
 

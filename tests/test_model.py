@@ -311,3 +311,12 @@ def test_the_yaw_servo_turns_by_the_experts_law_on_its_estimate_and_learns_the_r
     batch["target_yaw_error"] = torch.full((2, 3), -turn)
     assert float(policy.loss(batch)["loss_task"]) > fitted + 0.2  # a wrong estimate costs
     assert BVCFPolicy(BVCFConfig()).yaw_head is None  # off by default: the grasp checkpoints keep their weights
+
+
+def test_checkpoints_written_with_the_old_fusion_switches_keep_their_fusion():
+    from bvcf.registry import method_config, method_label
+
+    assert method_config("bvcf", uaaf=False, static_fusion=False).fusion == "equal"
+    assert method_label("bvcf", dict(uaaf=False, static_fusion=False, gat_tf=True, e2e=True)) == "bvcf-no_uaaf"
+    assert method_config("static_attention", uaaf=True, static_fusion=True).fusion == "learned"
+    assert method_config("bvcf", uaaf=True, static_fusion=False).fusion == "uncertainty"
