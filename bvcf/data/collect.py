@@ -33,6 +33,7 @@ from tqdm import tqdm
 import bvcf  # noqa: F401  registers the tasks
 from bvcf.cli import run_command
 from bvcf.data.dataset import LABEL_DATASET
+from bvcf.envs import POLICY_CAMERA_SIZE
 from bvcf.files import atomic_write_json
 from bvcf.tasks import TASK_IDS, make_task, setting_options
 from bvcf.tasks.disturbances import PRESETS
@@ -53,8 +54,8 @@ class CollectConfig:
     """output folder; default demos/<task>"""
     disturbance: Optional[str] = None
     """disturbance preset (none, moderate, strong); default: the task's own"""
-    camera_size: int = 128
-    """width and height of both cameras"""
+    camera_size: int = POLICY_CAMERA_SIZE
+    """width and height of both cameras (default: the size the policies train at, bvcf.envs)"""
     seed_start: int = 0
     keep_failures: bool = False
     """keep failed episodes too"""
