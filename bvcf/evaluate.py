@@ -150,11 +150,16 @@ def check_settings(config: EvaluateConfig, checkpoint_hashes: dict[str, str]) ->
     atomic_write_json(path, dict(current, checkpoints=merged))
 
 
-def train_command(label: str, task: str) -> str:
+def run_folder(runs: Path, label: str, task: str) -> Path:
+    """The training run folder the commands suggest for ``label`` on ``task`` under ``runs``."""
+    return Path(runs) / f"{label}-{task}"
 
+
+def train_command(label: str, task: str, runs: Path = Path("runs")) -> str:
+    """The ``bvcf.train`` command that trains ``label`` (ablation flags included) on ``task``."""
     method, switches = parse_label(label)
     flags = "".join(f" {ablation_flag(s)}" for s in switches)
-    return f"python -m bvcf.train --method {method}{flags} --task {task} --run-dir runs/{label}-{task}"
+    return f"python -m bvcf.train --method {method}{flags} --task {task} --run-dir {run_folder(runs, label, task)}"
 
 
 def sha256(path: Path) -> str:

@@ -27,8 +27,10 @@ from typing import Optional
 
 from tqdm import tqdm
 
+import bvcf.train as training
 from bvcf.cli import run_command
-from bvcf.registry import ABLATIONS, EXPERT_LABEL, TABLE1_ROWS, TABLE2_METHODS, is_trainable, parse_label
+from bvcf.evaluate import EvaluateConfig, evaluate, run_folder, train_command
+from bvcf.registry import EXPERT_LABEL, TABLE1_ROWS, TABLE2_METHODS, is_trainable, parse_label
 from bvcf.tasks import TASK_IDS, task_class
 from bvcf.tasks.disturbances import DEFAULT_LEVEL
 
@@ -61,12 +63,10 @@ def levels_of(task: str) -> tuple[str, ...]:
 def train_config(label: str, task: str, runs: Path, **budget):
     """The ``bvcf.train`` config of one training cell: the method's default budget (``budget`` overrides it,
     for quick checks), no evaluation at the end (the harness evaluates)."""
-    from bvcf.train import TrainConfig, options_not_for
-
     method, switches = parse_label(label)
-    config = TrainConfig(method=method, task=task, run_dir=Path(runs) / f"{label}-{task}", eval_episodes=0,
+    config = training.TrainConfig(method=method, task=task, run_dir=run_folder(runs, label, task), eval_episodes=0,
                          **{switch: True for switch in switches})
-    hidden = options_not_for(method)
+    hidden = training.options_not_for(method)
     return dataclasses.replace(config, **{name: value for name, value in budget.items() if name not in hidden})
 
 
@@ -102,11 +102,7 @@ def plan(config: ReproduceConfig) -> list[tuple]:
 
 def _command(cell: tuple, config: ReproduceConfig) -> str:
     if cell[0] == "train":
-        _, label, task = cell
-        method, switches = parse_label(label)
-        flags = "".join(f" --{s.replace('_', '-')}" for s in switches if s in ABLATIONS)
-        return (f"python -m bvcf.train --method {method}{flags} --task {task} --eval-episodes 0 "
-                f"--run-dir {Path(config.runs) / f'{label}-{task}'}")
+        return f"{train_command(*cell[1:], config.runs)} --eval-episodes 0"
     _, label, task, level = cell
     return (f"python -m bvcf.evaluate --methods {label} --tasks {task} --levels {level} --trials {config.trials} "
             f"--runs {config.runs} --out {config.out}")
@@ -115,13 +111,11 @@ def _command(cell: tuple, config: ReproduceConfig) -> str:
 def reproduce(config: ReproduceConfig, **budget) -> Optional[dict]:
     """Run (or finish) every cell, then write the report over all of them; returns the evaluation's results
     (None for a dry run). ``budget`` overrides training fields of every cell (quick checks and tests)."""
-    from bvcf.evaluate import EvaluateConfig, evaluate
-    from bvcf.train import train
 
     cells = plan(config)
     if config.dry_run:
         for cell in cells:
-            state = f" [{training_state(Path(config.runs) / f'{cell[1]}-{cell[2]}')}]" if cell[0] == "train" else ""
+            state = f" [{training_state(run_folder(config.runs, *cell[1:]))}]" if cell[0] == "train" else ""
             print(f"{' '.join(cell[:1])}{state}: {_command(cell, config)}")
         return None
     evaluation = dict(trials=config.trials, runs=Path(config.runs), out=Path(config.out))
@@ -134,7 +128,7 @@ def reproduce(config: ReproduceConfig, **budget) -> Optional[dict]:
                 train_cfg = train_config(label, task, config.runs, **budget)
                 state = training_state(train_cfg.run_dir)
                 if state != "done":
-                    train(dataclasses.replace(train_cfg, resume=state == "partial"))
+                    training.train(dataclasses.replace(train_cfg, resume=state == "partial"))
             else:
                 _, label, task, level = cell
                 evaluate(EvaluateConfig(methods=(label,), tasks=(task,), levels=(level,), **evaluation))

@@ -118,6 +118,7 @@ class UR5eTableEnv(BaseEnv):
             if not isinstance(value, int) or not 8 <= value <= 4096:
                 raise ValueError(f"{name} must be an integer in [8, 4096], got {value!r}")
         self.camera_width, self.camera_height = camera_width, camera_height
+        self._rebuilds = 0  # scene rebuilds so far (see _clear)
         overrides = {k: kwargs.pop(k) for k in list(kwargs) if k in FIELD_NAMES}
         self.disturbance = resolve_disturbance(disturbance or self.default_disturbance, **overrides)
         self.ft_sensor_config = ft_sensor or FTSensorConfig(force_noise_std=self.disturbance.ft_force_noise_std,
@@ -149,7 +150,7 @@ class UR5eTableEnv(BaseEnv):
         # collection walks every object the process holds (torch, the policy, ...): 0.1-0.8 s, most of a reset
         # that rebuilds the scene for the next episode's object. It runs every FULL_COLLECTION_EVERY rebuilds
         # there, so at most that many dropped scenes wait for the collector.
-        self._rebuilds = getattr(self, "_rebuilds", 0) + 1
+        self._rebuilds += 1
         if self.device.type != "cpu" or self._rebuilds % FULL_COLLECTION_EVERY == 0:
             return super()._clear()
         with _without_full_collection():

@@ -24,6 +24,7 @@ from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 
 from bvcf.envs import flatten_observation
 from bvcf.files import hdf5_external_reference
+from bvcf.tasks.experts.pick_place import object_yaw, wrap_angle
 from bvcf.model.hold import hold_latch
 
 LABEL_DATASET = "expert_actions"
@@ -52,19 +53,6 @@ def _task_attribute(env_id: str, name: str):
 def visual_target_actor(env_id: str):
     """The actor whose recorded position is the task's target state (None when the task names none)."""
     return _task_attribute(env_id, "visual_target_actor")
-
-
-def recorded_yaw(raw_poses: np.ndarray) -> torch.Tensor:
-    """(T,) yaw about the vertical (the x axis' heading) of recorded (T, 13) actor states."""
-    from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
-
-    x_axis = quaternion_to_matrix(torch.from_numpy(np.asarray(raw_poses[:, 3:7])).double())[:, :, 0]
-    return torch.atan2(x_axis[:, 1], x_axis[:, 0])
-
-
-def wrap_yaw(angle: torch.Tensor, period: float) -> torch.Tensor:
-    """``angle`` modulo ``period`` into [-period / 2, period / 2)."""
-    return torch.remainder(angle + period / 2, period) - period / 2
 
 
 def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
@@ -106,9 +94,10 @@ def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
                     episode_td["target_position"] = torch.from_numpy(
                         group["env_states"]["actors"][target_actor][:steps, :3]).float()
                 if yaw_actors is not None:
-                    actors = group["env_states"]["actors"]
-                    turn = recorded_yaw(actors[yaw_actors[0]][:steps]) - recorded_yaw(actors[yaw_actors[1]][:steps])
-                    episode_td["target_yaw_error"] = wrap_yaw(turn, yaw_period).float()
+                    target, held = (torch.from_numpy(group["env_states"]["actors"][name][:steps, 3:7]).double()
+                                    for name in yaw_actors)
+                    turn = wrap_angle(object_yaw(target) - object_yaw(held), yaw_period)
+                    episode_td["target_yaw_error"] = turn.float()
                 episodes.append(episode_td)
     except DemonstrationError:
         raise

@@ -21,7 +21,7 @@ import torch
 
 from ..peg_insertion import APPROACH_CLEARANCE, HOLE_DEPTH, INSERT_DEPTH
 from .in_flight import InFlight
-from .pick_place import FEEDBACK_GAIN, object_yaw
+from .pick_place import FEEDBACK_GAIN, object_yaw, wrap_angle
 
 ALIGN_TOLERANCE = 0.0008  # m of tip-to-axis error before descending
 YAW_TOLERANCE = 0.02  # rad
@@ -31,11 +31,6 @@ EXTRA_DEPTH = 0.006  # m below the success depth the descent aims for
 FOLLOW_ALIGN = 0.002  # m, a labeller that follows the state descends within this tip-to-axis error ...
 FOLLOW_YAW = 0.04  # rad ... and this yaw error
 IN_HOLE = 0.003  # m of tip-to-axis error below the rim: the tip is in the hole
-
-
-def _wrap_quarter_turn(angle: torch.Tensor) -> torch.Tensor:
-    """Angle modulo pi/2 into [-pi/4, pi/4): a square peg fits every quarter turn."""
-    return torch.remainder(angle + math.pi / 4, math.pi / 2) - math.pi / 4
 
 
 class PegInsertionExpert:
@@ -61,12 +56,12 @@ class PegInsertionExpert:
         env = self.env
         shift, turn = self.in_flight.motion()
         tip, hole = env.peg_tip() + shift, env.fixture.pose  # the peg moves with the TCP
-        # The peg fits the hole at four yaws. Pick the nearest once per episode:
+        # The peg fits the hole at four yaws (every quarter turn). Pick the nearest once per episode:
         # re-picking each step chatters between two when the peg starts halfway.
         peg_yaw = object_yaw(env.peg.pose.q) + turn
         unset = torch.isnan(self.target_yaw)
-        self.target_yaw[unset] = (peg_yaw + _wrap_quarter_turn(object_yaw(hole.q) - peg_yaw))[unset]
-        yaw_error = torch.remainder(self.target_yaw - peg_yaw + math.pi, 2 * math.pi) - math.pi
+        self.target_yaw[unset] = (peg_yaw + wrap_angle(object_yaw(hole.q) - peg_yaw, math.pi / 2))[unset]
+        yaw_error = wrap_angle(self.target_yaw - peg_yaw)
         if self.follow_state:
             across = torch.linalg.norm(tip[:, :2] - hole.p[:, :2], dim=1)
             lined_up = (across < FOLLOW_ALIGN) & (yaw_error.abs() < FOLLOW_YAW) \

@@ -55,6 +55,11 @@ def gripper_yaw(tcp_quat: torch.Tensor) -> torch.Tensor:
     return torch.atan2(y_axis[..., 1], y_axis[..., 0]) - math.pi / 2
 
 
+def wrap_angle(angle: torch.Tensor, period: float = 2 * math.pi) -> torch.Tensor:
+    """``angle`` modulo ``period`` into [-period / 2, period / 2)."""
+    return torch.remainder(angle + period / 2, period) - period / 2
+
+
 def object_yaw(obj_quat: torch.Tensor) -> torch.Tensor:
     x_axis = quaternion_to_matrix(obj_quat)[..., :, 0]
     return torch.atan2(x_axis[..., 1], x_axis[..., 0])
@@ -106,9 +111,21 @@ class PickPlaceExpert:
         shift, turn = self.in_flight.motion()
         tcp_p = tcp.p + shift  # where the TCP will be when this command executes
         self._regrasp_lost_objects()
-        phase = self.phase
         grasp_point = obj.p.clone()
         grasp_point[:, 2] = torch.clamp(obj.p[:, 2], min=GRASP_MIN_HEIGHT)
+        jaws = gripper_yaw(tcp.q) + turn
+        # the jaws may close at any of the object's symmetric yaws (every yaw_period; any yaw where it is 0)
+        period = env.object_yaw_periods
+        turning = period > 0
+        step_of = torch.where(turning, period, torch.ones_like(period))
+        unset = torch.isnan(self.yaw_turns)
+        nearest = torch.round((jaws - object_yaw(obj.q)) / step_of)
+        self.yaw_turns = torch.where(unset, nearest, self.yaw_turns)
+        yaw_error = wrap_angle(object_yaw(obj.q) + step_of * self.yaw_turns - jaws)
+        yaw_error = torch.where(turning, yaw_error, torch.zeros_like(yaw_error))
+        if self.follow_state:
+            self._approach_phase_from_state(tcp_p, grasp_point, yaw_error)
+        phase = self.phase
         target = grasp_point.clone()
         target[phase == ABOVE, 2] += APPROACH_HEIGHT
         holding = (phase == LIFT_UP) | (phase == HOLD) | (phase == RETREAT)
@@ -123,22 +140,6 @@ class PickPlaceExpert:
             lower = phase == LOWER
             target[lower] = goal[lower]
             target[lower, 2] = self.grasp_height[lower] + PLACE_ABOVE_GRASP
-        jaws = gripper_yaw(tcp.q) + turn
-        # the jaws may close at any of the object's symmetric yaws (every yaw_period; any yaw where it is 0)
-        period = env.object_yaw_periods
-        turning = period > 0
-        step_of = torch.where(turning, period, torch.ones_like(period))
-        unset = torch.isnan(self.yaw_turns)
-        nearest = torch.round((jaws - object_yaw(obj.q)) / step_of)
-        self.yaw_turns = torch.where(unset, nearest, self.yaw_turns)
-        yaw_error = torch.remainder(object_yaw(obj.q) + step_of * self.yaw_turns - jaws + math.pi, 2 * math.pi) - math.pi
-        yaw_error = torch.where(turning, yaw_error, torch.zeros_like(yaw_error))
-        if self.follow_state:
-            phase = self._approach_phase_from_state(tcp_p, grasp_point, yaw_error)
-            target[phase == DESCEND] = grasp_point[phase == DESCEND]
-            above = phase == ABOVE
-            target[above, 2] = grasp_point[above, 2] + APPROACH_HEIGHT
-            target[phase == CLOSE] = tcp_p[phase == CLOSE]
         error = target - tcp_p
         yaw_error = torch.where(phase <= DESCEND, yaw_error, torch.zeros_like(yaw_error))
 
@@ -174,9 +175,8 @@ class PickPlaceExpert:
         return action.clamp(-1, 1)
 
     def _approach_phase_from_state(self, tcp_p: torch.Tensor, grasp_point: torch.Tensor,
-                                   yaw_error: torch.Tensor) -> torch.Tensor:
-        """The phase of every env still approaching (above, descend), read from the state; sets ``self.phase``
-        and returns it."""
+                                   yaw_error: torch.Tensor) -> None:
+        """Sets ``self.phase`` of every env still approaching (above, descend) from the state."""
         approaching = self.phase <= DESCEND
         offset = tcp_p - grasp_point
         across, height = torch.linalg.norm(offset[:, :2], dim=1), offset[:, 2]
@@ -188,7 +188,6 @@ class PickPlaceExpert:
         closing = approaching & (derived == CLOSE)
         self.timer = torch.where(closing, torch.zeros_like(self.timer), self.timer)
         self.phase = torch.where(approaching, derived, self.phase)
-        return self.phase
 
     def _regrasp_lost_objects(self) -> None:
         """Back to ABOVE (the gripper opens) where the object has been out of the jaws for LOST_STEPS
