@@ -97,6 +97,15 @@ class UR5eTableEnv(BaseEnv):
     """(target, held) actors whose yaw difference about the vertical, modulo ``visual_yaw_period``, the held one
     must be turned by (recorded in env_states); None where the task asks for no turn"""
     visual_yaw_period: float = 0.0
+    visual_held_actor: Optional[str] = None
+    """the held actor whose working point (:meth:`held_point`) must meet the target within millimetres, so that a
+    policy refines its estimate of the TCP position that puts it there (``BVCFConfig.refine_target``); None
+    where the TCP itself is what meets the target"""
+
+    @staticmethod
+    def held_point(pose: torch.Tensor) -> torch.Tensor:
+        """(N, 3) the working point of ``visual_held_actor`` from its (N, 7) pose (position, wxyz)."""
+        return pose[:, :3]
 
     SUPPORTED_ROBOTS = ["ur5e"]
     SUPPORTED_REWARD_MODES = ["normalized_dense", "dense", "sparse", "none"]

@@ -8,6 +8,7 @@ from typing import Any
 import sapien
 import torch
 
+from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 
@@ -61,6 +62,13 @@ class UR5ePegInsertionEnv(UR5eTableEnv):
     visual_target_attribute = "fixture"
     visual_yaw_actors = ("hole_fixture", "peg")
     visual_yaw_period = math.pi / 2  # the square peg fits the hole at every quarter turn
+    visual_held_actor = "peg"  # its tip must meet the hole's axis within 1 mm; the peg tilts in the jaws by ~2 mm
+
+    @staticmethod
+    def held_point(pose: torch.Tensor) -> torch.Tensor:
+        """(N, 3) centre of the peg's lower face (its tip), from its (N, 7) pose."""
+        axis = quaternion_to_matrix(pose[:, 3:7])[:, :3, 2]
+        return pose[:, :3] - PEG_HALF_LENGTH * axis
     hold_gripper = -1.0  # the peg starts in the closed gripper
 
     def _load_scene(self, options: dict):
@@ -114,9 +122,7 @@ class UR5ePegInsertionEnv(UR5eTableEnv):
 
     def peg_tip(self) -> torch.Tensor:
         """(N, 3) centre of the peg's lower face."""
-        pose = self.peg.pose
-        axis = pose.to_transformation_matrix()[:, :3, 2]
-        return pose.p - PEG_HALF_LENGTH * axis
+        return self.held_point(self.peg.pose.raw_pose)
 
     def _evaluate_task(self, fresh: torch.Tensor) -> dict[str, Any]:
         tip = self.peg_tip()

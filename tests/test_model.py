@@ -320,3 +320,42 @@ def test_checkpoints_written_with_the_old_fusion_switches_keep_their_fusion():
     assert method_label("bvcf", dict(uaaf=False, static_fusion=False, gat_tf=True, e2e=True)) == "bvcf-no_uaaf"
     assert method_config("static_attention", uaaf=True, static_fusion=True).fusion == "learned"
     assert method_config("bvcf", uaaf=True, static_fusion=False).fusion == "uncertainty"
+
+
+def test_the_refined_target_is_the_world_estimate_plus_a_correction_in_the_tcps_heading_frame():
+    """With ``refine_target`` the servo aims straight at the keypoints' estimate plus the head's correction,
+    which is expressed along the TCP's heading (the camera turns with it), and a miss costs millimetres."""
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig(refine_target=True)).eval()
+    batch = fake_batch(b=2, t=1)
+    obs = batch["observation"][:, 0]
+    heading = 0.7  # rad: the TCP (z down) turned about the vertical
+    obs["tcp_pose"][:, 3:] = torch.tensor([0.0, math.cos(heading / 2), math.sin(heading / 2), 0.0])
+    with torch.no_grad():
+        policy.refine_head[-1].weight.zero_()
+        policy.refine_head[-1].bias.zero_()
+        plain = policy._step_features(obs)
+        policy.refine_head[-1].bias.copy_(torch.tensor([0.5, 0.0]))  # 5 mm ahead along the heading
+        refined = policy._step_features(obs)
+    shift = torch.tensor([0.005 * math.cos(heading), 0.005 * math.sin(heading), 0.0]).expand(2, 3)
+    torch.testing.assert_close(refined["estimate"] - plain["estimate"], shift)
+    torch.testing.assert_close(refined["target"][:, :2], refined["estimate"][:, :2])  # no learned lateral offset
+    assert refined["correction"][:, :2].abs().max() == 0  # nor eq. 11's visual term across
+    with torch.no_grad():
+        policy.head[-1].bias[:3] = 2.0
+    v_cmd = refined["ctrl"].v_cmd[:, None]
+    action = policy._action(policy.head(torch.zeros(2, 1, policy.head[0].in_features)), v_cmd, None)
+    torch.testing.assert_close(action[..., :2], (v_cmd[..., :2] * 0.05 / 0.1).clamp(-1, 1))  # the servo's alone
+
+    with torch.no_grad():
+        estimate = policy._step_features(batch["observation"].reshape(-1))["estimate"].reshape(2, 1, 3)
+    batch["target_position"] = estimate + torch.tensor([0.03, 0.0, 0.0])  # the hole: not what the TCP aims at
+
+    def miss_cost(miss):
+        batch["held_target_position"] = estimate + torch.tensor([miss, 0.0, 0.0])  # where the TCP puts the peg in
+        with torch.no_grad():
+            return float(policy.loss(batch)["loss_task"])
+
+    rise = miss_cost(0.01) - miss_cost(0.0)  # 1 cm off
+    torch.testing.assert_close(rise, 0.01 + 0.01 * (10 - 0.5) / 2, atol=1e-4, rtol=0)  # dm-scale L2 + mm Huber
+    assert BVCFPolicy(BVCFConfig()).refine_head is None  # off by default

@@ -58,7 +58,9 @@ def visual_target_actor(env_id: str):
 def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
     """All steps of all episodes in ``path``: observation keys, ``action``, ``episode``, ``step``,
     ``target_position`` (the task's target state, from the recorded env states) where the task names one, and
-    ``target_yaw_error`` (rad the held body must turn about the vertical) where it names ``visual_yaw_actors``."""
+    ``target_yaw_error`` (rad the held body must turn about the vertical) where it names ``visual_yaw_actors``, and
+    ``held_target_position`` (the TCP position that puts the held body's working point on the target) where it
+    names ``visual_held_actor``."""
     path = Path(path)
     json_path = path.with_suffix(".json")
     if not path.exists() or not json_path.exists():
@@ -68,6 +70,8 @@ def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
         target_actor = visual_target_actor(meta["env_info"]["env_id"])
         yaw_actors = _task_attribute(meta["env_info"]["env_id"], "visual_yaw_actors")
         yaw_period = _task_attribute(meta["env_info"]["env_id"], "visual_yaw_period")
+        held_actor = _task_attribute(meta["env_info"]["env_id"], "visual_held_actor")
+        held_point = _task_attribute(meta["env_info"]["env_id"], "held_point")
         with h5py.File(path, "r") as h5:
             unsafe = hdf5_external_reference(h5)
             if unsafe is not None:
@@ -93,6 +97,10 @@ def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
                 if target_actor is not None:
                     episode_td["target_position"] = torch.from_numpy(
                         group["env_states"]["actors"][target_actor][:steps, :3]).float()
+                if held_actor is not None and target_actor is not None:
+                    held = torch.from_numpy(group["env_states"]["actors"][held_actor][:steps, :7]).float()
+                    episode_td["held_target_position"] = (episode_td["target_position"] + td["tcp_pose"][:, :3].float()
+                                                          - held_point(held))
                 if yaw_actors is not None:
                     target, held = (torch.from_numpy(group["env_states"]["actors"][name][:steps, 3:7]).double()
                                     for name in yaw_actors)

@@ -79,6 +79,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .perception import normalize_pixels  # noqa: F401  (the image coordinates eq. 11 uses)
+
 
 def saturate(x: torch.Tensor) -> torch.Tensor:
     """sat(x) = clip(x, -1, 1), the boundary-layer replacement of sgn."""
@@ -101,13 +103,6 @@ def point_interaction_matrix(normalized: torch.Tensor, depth: torch.Tensor, rota
         row_x += [x * y, -(1 + x * x), y]
         row_y += [1 + y * y, -x * y, -x]
     return torch.stack([torch.stack(row_x, -1), torch.stack(row_y, -1)], 2).flatten(1, 2)
-
-
-def normalize_pixels(pixels: torch.Tensor, intrinsic: torch.Tensor) -> torch.Tensor:
-    """(B, K, 2) pixels -> normalised image coordinates with K (B, 3, 3)."""
-    f = torch.stack([intrinsic[:, 0, 0], intrinsic[:, 1, 1]], -1)[:, None]
-    c = torch.stack([intrinsic[:, 0, 2], intrinsic[:, 1, 2]], -1)[:, None]
-    return (pixels - c) / f
 
 
 def visual_error_correction(normalized: torch.Tensor, desired: torch.Tensor, depth: torch.Tensor,

@@ -42,10 +42,18 @@ def pixel_grid(height: int, width: int, image_height: int, image_width: int, dev
     return torch.stack([uu.flatten(), vv.flatten()], -1)
 
 
+def normalize_pixels(pixels: torch.Tensor, intrinsic: torch.Tensor) -> torch.Tensor:
+    """(B, K, 2) pixels -> normalised image coordinates ((u - c_x) / f_x, (v - c_y) / f_y) with K (B, 3, 3)."""
+    f = torch.stack([intrinsic[:, 0, 0], intrinsic[:, 1, 1]], -1)[:, None]
+    c = torch.stack([intrinsic[:, 0, 2], intrinsic[:, 1, 2]], -1)[:, None]
+    return (pixels - c) / f
+
+
 def back_project(pixels: torch.Tensor, depth: torch.Tensor, intrinsic: torch.Tensor) -> torch.Tensor:
-    """Eq. 6, p_c = K^-1 [u, v, 1]^T d: pixels (B, P, 2), depth (B, P) in m, K (B, 3, 3) -> (B, P, 3), OpenCV camera frame."""
-    homogeneous = torch.cat([pixels, torch.ones_like(pixels[..., :1])], -1)
-    rays = torch.linalg.solve(intrinsic, homogeneous.transpose(1, 2)).transpose(1, 2)
+    """Eq. 6, p_c = K^-1 [u, v, 1]^T d: pixels (B, P, 2), depth (B, P) in m, K (B, 3, 3) -> (B, P, 3), OpenCV camera
+    frame. K is a pinhole's without skew (ManiSkill's cameras), so K^-1 is ((u - c_x) / f_x, (v - c_y) / f_y, 1):
+    no solve at every step."""
+    rays = torch.cat([normalize_pixels(pixels, intrinsic), torch.ones_like(pixels[..., :1])], -1)
     return rays * depth[..., None]
 
 

@@ -68,6 +68,23 @@ from .perception import VisualPerception
 
 
 
+REFINE_UNIT = 0.01
+"""m per unit of the refinement head's output"""
+
+
+def heading(quaternion: torch.Tensor) -> torch.Tensor:
+    """(B,) angle about the vertical of a frame's x axis, from its wxyz quaternion."""
+    w, x, y, z = quaternion.unbind(-1)
+    return torch.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
+
+
+def heading_to_world(offset: torch.Tensor, quaternion: torch.Tensor) -> torch.Tensor:
+    """(B, 2) horizontal offsets in the heading frame of the given orientation -> world x, y."""
+    angle = heading(quaternion)
+    cos, sin = angle.cos(), angle.sin()
+    return torch.stack([cos * offset[:, 0] - sin * offset[:, 1], sin * offset[:, 0] + cos * offset[:, 1]], -1)
+
+
 @dataclass
 class BVCFConfig:
     num_keypoints: int = 16
@@ -126,6 +143,21 @@ class BVCFConfig:
     hold_wait: int = 6
     """latched steps at the latch point before the target rises by the learned hold offset: the gripper's
     closing time, which the expert waits out before lifting (its CLOSE_STEPS)"""
+    refine_target: bool = False
+    """for tasks whose held body must meet the target within a millimetre (``visual_held_actor``:
+    UR5ePegInsertion-v1, 1 mm of clearance a side). The target's horizontal position is the keypoints' world
+    estimate plus a correction that ``refine_head`` regresses, in the TCP's heading frame, from the keypoints
+    and features, trained with a Huber loss in millimetres against the TCP position that puts the held body's
+    working point on the target (``held_target_position``: the peg tilts in the jaws by about 2 mm at its tip,
+    more than the clearance). The camera and the peg move with the TCP, so where the hole appears against the
+    peg tells what is left to do, free of the depth and extrinsics of the back-projection. The horizontal
+    motion is then the servo's alone: no learned lateral offset, no head correction and no visual term of
+    eq. 11 across (a departure from eq. 11, measured: the head's correction drifted the arm 2 mm a step at
+    the rim while the estimate was within 2 mm; and with the world estimate alone it missed by 2.6 mm median).
+    (A head regressing the whole offset from the TCP learned the millimetres near the hole and not the
+    5-10 cm of the approach: 0/100.)"""
+    refine_weight: float = 0.01
+    """weight of the refined target's Huber loss, in mm (1 mm beta): a 1 mm miss costs 0.005"""
 
 
 @dataclass
@@ -163,6 +195,9 @@ class BVCFPolicy(Policy):
         self.hold_offset = nn.Parameter(torch.zeros(3))  # the latched point's offset: the lift
         # the turn estimate as (cos, sin) of k times the angle, k = 2 pi / period: continuous across the symmetry
         self.yaw_head = nn.Linear(c.feature_dim, 2) if c.yaw_servo_period > 0 else None
+        # the correction of the target's horizontal position in the TCP's heading frame, in cm
+        self.refine_head = nn.Sequential(nn.Linear(c.feature_dim + 3 * c.num_keypoints, c.feature_dim), nn.ReLU(),
+                                         nn.Linear(c.feature_dim, 2)) if c.refine_target else None
         self._latched: Optional[torch.Tensor] = None  # (B,) bool
         self._latch_point: Optional[torch.Tensor] = None  # (B, 3)
         self._latch_steps: Optional[torch.Tensor] = None  # (B,) steps latched so far
@@ -182,7 +217,14 @@ class BVCFPolicy(Policy):
         qpos, qvel = obs["qpos"].float(), obs["qvel"].float()
         arm = self.normalizer.cat(obs, ("qpos", "tcp_pose"))
         offset = torch.tanh(self.target_offset(torch.cat([features, arm], -1)))
-        reach = offset.new_tensor([c.lateral_offset, c.lateral_offset, 0.2])
+        lateral = c.lateral_offset
+        if self.refine_head is not None:
+            size = float(max(obs["rgb"].shape[-3:-1]))
+            cues = torch.cat([features, detach(per.keypoints_pixel).flatten(1) / size, detach(per.keypoint_depth)], -1)
+            correction_xy = heading_to_world(self.refine_head(cues) * REFINE_UNIT, tcp[:, 3:7])
+            estimate = torch.cat([estimate[:, :2] + correction_xy, estimate[:, 2:]], -1)
+            lateral = 0.0
+        reach = offset.new_tensor([lateral, lateral, 0.2])
         target = estimate + reach * offset  # x_d the control branch servoes to: up to 20 cm above the target
         latched = self._latch_of(obs)
         if latched is not None:
@@ -199,6 +241,8 @@ class BVCFPolicy(Policy):
         correction = 0.05 * torch.tanh(correction / 0.05)
         if latched is not None:
             correction = correction * (~latched[:, None]).float()
+        if self.refine_head is not None:
+            correction = correction * correction.new_tensor([0.0, 0.0, 1.0])
         ctrl = self.control(tcp[:, :3], x_dot, target, force_world, correction)
         control_state = torch.cat([ctrl.u, ctrl.s, ctrl.e_f, ctrl.V[:, None]], -1)
         x_f, x_v, x_c, w_v, w_c = self.uaaf(features, control_state, detach(per.sigma_v), ctrl.sigma_c)
@@ -242,10 +286,11 @@ class BVCFPolicy(Policy):
         rotation and gripper from the head, plus, with the yaw servo, a fraction of the estimated turn
         (the expert's law: FEEDBACK_GAIN of the remaining turn per step, the TCP's z axis pointing down).
         Normalised to the controller's [-1, 1]. While latched the arm's command is the servo's alone (no
-        correction, no rotation)."""
+        correction, no rotation); with ``refine_target`` its horizontal part always is."""
         c = self.config
         free = torch.ones_like(head[..., :1]) if latched is None else (~latched[..., None]).float()
-        translation = v_cmd * c.control_dt / c.pos_scale + free * torch.tanh(head[..., :3])
+        across = free.new_tensor([0.0, 0.0, 1.0] if self.refine_head is not None else [1.0, 1.0, 1.0])
+        translation = v_cmd * c.control_dt / c.pos_scale + free * across * torch.tanh(head[..., :3])
         rotation = torch.tanh(head[..., 3:6])
         if yaw_turn is not None:
             servo = (-YAW_FEEDBACK_GAIN * yaw_turn / c.rot_scale).clamp(-1, 1)
@@ -319,8 +364,16 @@ class BVCFPolicy(Policy):
         if "target_position" in batch.keys():
             # eq. 19 on the visual state estimate: x_v's target against the desired state x_d the
             # demonstrations record (in dm, so that a 10 cm miss costs 1)
-            miss = (step["estimate"] - batch["target_position"].reshape(b * t, 3).float()) * 10.0
+            target_position = batch["target_position"].reshape(b * t, 3).float()
+            if self.refine_head is not None and "held_target_position" in batch.keys():
+                # the refined estimate is the TCP position across that puts the held body on the target
+                held = batch["held_target_position"].reshape(b * t, 3).float()
+                target_position = torch.cat([held[:, :2], target_position[:, 2:]], -1)
+            miss = (step["estimate"] - target_position) * 10.0
             loss_task = loss_task + (miss**2).sum(-1).mean()
+            if self.refine_head is not None and "held_target_position" in batch.keys():
+                loss_task = loss_task + c.refine_weight * F.smooth_l1_loss(step["estimate"][:, :2] * 1000.0,
+                                                                           target_position[:, :2] * 1000.0, beta=1.0)
         if self.yaw_head is not None and "target_yaw_error" in batch.keys():
             # the turn the recorded states give, as the (cos, sin) the head predicts
             k = 2 * math.pi / c.yaw_servo_period
