@@ -3,7 +3,7 @@
 ``flatten_observation`` turns ManiSkill's nested rgbd observation into the
 flat keys of :data:`bvcf.model.policy.OBS_KEYS` (wrist camera RGB-D with its
 intrinsics and extrinsics, joint state, TCP pose, wrist wrench) plus
-``scene_rgb``/``scene_depth`` of the fixed camera. ``ManiSkillTorchRLEnv``
+``scene_rgb``/``scene_depth`` of the fixed camera (where it is on). ``ManiSkillTorchRLEnv``
 is a native torchrl ``EnvBase`` with ``batch_size=[num_envs]``.
 """
 
@@ -44,12 +44,14 @@ def state_size(keys) -> int:
 
 def flatten_observation(obs: dict) -> dict[str, torch.Tensor]:
     """ManiSkill ``rgbd`` observation (nested dict, batch first) -> flat dict of tensors."""
-    wrist, scene = obs["sensor_data"][WRIST], obs["sensor_data"][SCENE]
+    wrist = obs["sensor_data"][WRIST]
     params = obs["sensor_param"][WRIST]
-    return dict(rgb=wrist["rgb"], depth=wrist["depth"], intrinsic=params["intrinsic_cv"],
-                extrinsic=params["extrinsic_cv"], scene_rgb=scene["rgb"], scene_depth=scene["depth"],
-                qpos=obs["agent"]["qpos"], qvel=obs["agent"]["qvel"], tcp_pose=obs["extra"]["tcp_pose"],
-                ft_wrench=obs["extra"]["ft_wrench"])
+    flat = dict(rgb=wrist["rgb"], depth=wrist["depth"], intrinsic=params["intrinsic_cv"],
+                extrinsic=params["extrinsic_cv"], qpos=obs["agent"]["qpos"], qvel=obs["agent"]["qvel"],
+                tcp_pose=obs["extra"]["tcp_pose"], ft_wrench=obs["extra"]["ft_wrench"])
+    if SCENE in obs["sensor_data"]:  # absent when the task was made with scene_camera=False
+        flat.update(scene_rgb=obs["sensor_data"][SCENE]["rgb"], scene_depth=obs["sensor_data"][SCENE]["depth"])
+    return flat
 
 
 def flatten_state(obs: dict) -> dict[str, torch.Tensor]:
@@ -68,17 +70,19 @@ class ManiSkillTorchRLEnv(EnvBase):
     ``object_estimate`` (the task's target pose with its position perturbed by ``ESTIMATE_NOISE_M``, the
     input of state-based policies) and, where the task has one, ``goal_position``; ``action`` in [-1, 1]^7
     (``pd_ee_delta_pose``), ``reward`` (the task's normalised dense reward), ``done``/``terminated``
-    (success)/``truncated`` (time limit) and ``success``."""
+    (success)/``truncated`` (time limit) and ``success``. ``scene_camera=False`` renders the wrist camera alone
+    (no ``scene_rgb``/``scene_depth``): what a run needs that neither records nor reads the scene camera."""
 
     def __init__(self, task: str = "UR5eGrasp-v1", num_envs: int = 1, camera_size: int = POLICY_CAMERA_SIZE,
                  disturbance: Optional[str] = None, sim_backend: str = "physx_cpu", seed: int = 0,
-                 obs_mode: str = "rgbd", **kwargs):
+                 obs_mode: str = "rgbd", scene_camera: bool = True, **kwargs):
         if obs_mode not in ("rgbd", "state"):
             raise ValueError(f"obs_mode must be 'rgbd' or 'state', got {obs_mode!r}")
         self.obs_mode = obs_mode
         kwargs = dict(kwargs, obs_mode="rgbd" if obs_mode == "rgbd" else "state_dict",
                       control_mode="pd_ee_delta_pose", num_envs=num_envs,
-                      camera_width=camera_size, camera_height=camera_size, sim_backend=sim_backend)
+                      camera_width=camera_size, camera_height=camera_size, sim_backend=sim_backend,
+                      scene_camera=scene_camera)
         if disturbance is not None:
             kwargs["disturbance"] = disturbance
         self.task = task

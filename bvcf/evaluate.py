@@ -240,7 +240,7 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
         return dict(label=label, task=task, level=level, ran=0, missing=str(error))
     disturbance = level_disturbance(level)
     env = ManiSkillTorchRLEnv(task, camera_size=camera_size_of(config, checkpoint), seed=todo[0],
-                              disturbance=disturbance)
+                              disturbance=disturbance, scene_camera=config.record)  # only recordings keep it
     if label == EXPERT_LABEL:
         policy = PrivilegedExpertPolicy(env)
     level_name = rollout.level_name(env, disturbance)

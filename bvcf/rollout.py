@@ -119,7 +119,7 @@ def evaluate_policy(policy, task: str, episodes: int, seed_start: int, camera_si
     unless one is given; ``task_options``: gym.make kwargs of a narrowed setting). With ``record_dir``, each
     episode's :class:`Recording` is written there."""
     env = ManiSkillTorchRLEnv(task, camera_size=camera_size, seed=seed_start, disturbance=disturbance,
-                              **(task_options or {}))
+                              scene_camera=record_dir is not None, **(task_options or {}))
     successes, times = [], []
     policy.eval()
     for k in tqdm(range(episodes), desc="evaluate", leave=False, disable=not progress):

@@ -61,6 +61,8 @@ class UR5eTableEnv(BaseEnv):
             fields may be passed too and overrides the preset.
         ft_sensor: :class:`FTSensorConfig` of the wrist force/torque sensor;
             by default its noise comes from the disturbance config.
+        scene_camera: False leaves the fixed scene camera out (one camera
+            rendered per step, the wrist camera's; default True).
 
     Extra observations: ``tcp_pose`` (7, position + wxyz quaternion, world
     frame) and ``ft_wrench`` (6, flange frame, see :mod:`bvcf.agents.ur5e.ft_sensor`).
@@ -119,7 +121,7 @@ class UR5eTableEnv(BaseEnv):
 
     def __init__(self, *args, robot_uids: Union[str, type] = "ur5e", camera_width: int = 128,
                  camera_height: int = 128, disturbance: Union[str, DisturbanceConfig, None] = None,
-                 ft_sensor: Optional[FTSensorConfig] = None, **kwargs):
+                 ft_sensor: Optional[FTSensorConfig] = None, scene_camera: bool = True, **kwargs):
         if robot_uids not in self.SUPPORTED_ROBOTS and robot_uids is not UR5e:
             raise ValueError(f"unknown robot uid {robot_uids!r} for {type(self).__name__}; "
                              f"valid: {', '.join(self.SUPPORTED_ROBOTS)}")
@@ -127,6 +129,7 @@ class UR5eTableEnv(BaseEnv):
             if not isinstance(value, int) or not 8 <= value <= 4096:
                 raise ValueError(f"{name} must be an integer in [8, 4096], got {value!r}")
         self.camera_width, self.camera_height = camera_width, camera_height
+        self.scene_camera = bool(scene_camera)
         self._rebuilds = 0  # scene rebuilds so far (see _clear)
         overrides = {k: kwargs.pop(k) for k in list(kwargs) if k in FIELD_NAMES}
         self.disturbance = resolve_disturbance(disturbance or self.default_disturbance, **overrides)
@@ -139,6 +142,10 @@ class UR5eTableEnv(BaseEnv):
     # scene ------------------------------------------------------------------
     @property
     def _default_sensor_configs(self):
+        """The fixed scene camera; none with ``scene_camera=False`` (a policy that reads the wrist camera alone
+        then renders one camera per step, not two)."""
+        if not self.scene_camera:
+            return []
         pose = sapien_utils.look_at(SCENE_CAMERA_EYE, SCENE_CAMERA_TARGET)
         return [CameraConfig(SCENE_CAMERA_UID, pose, self.camera_width, self.camera_height,
                              SCENE_CAMERA_FOVY, 0.01, 4.0)]

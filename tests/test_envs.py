@@ -31,3 +31,19 @@ def test_parallel_env_batches_cpu_processes():
         assert not torch.equal(rollout["rgb"][0, 0, 0], rollout["rgb"][1, 0, 0])  # different objects and poses
     finally:
         env.close()
+
+
+def test_without_the_scene_camera_the_wrist_observation_is_the_same():
+    """``scene_camera=False`` renders the wrist camera alone; what a policy reads does not change."""
+    observations = []
+    for scene_camera in (True, False):
+        env = ManiSkillTorchRLEnv("UR5eGrasp-v1", camera_size=32, seed=3, scene_camera=scene_camera)
+        check_env_specs(env)
+        td = env.reset()
+        td = env.step(td.set("action", torch.full((1, 7), 0.3)))["next"]
+        observations.append(td)
+        env.close()
+    with_scene, wrist_only = observations
+    assert "scene_rgb" in with_scene.keys() and "scene_rgb" not in wrist_only.keys()
+    for key in OBS_KEYS:
+        torch.testing.assert_close(wrist_only[key], with_scene[key], msg=key)

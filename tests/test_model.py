@@ -359,3 +359,20 @@ def test_the_refined_target_is_the_world_estimate_plus_a_correction_in_the_tcps_
     rise = miss_cost(0.01) - miss_cost(0.0)  # 1 cm off
     torch.testing.assert_close(rise, 0.01 + 0.01 * (10 - 0.5) / 2, atol=1e-4, rtol=0)  # dm-scale L2 + mm Huber
     assert BVCFPolicy(BVCFConfig()).refine_head is None  # off by default
+
+
+def test_the_window_recurrence_of_act_is_the_lstm_from_a_zero_state():
+    """``act`` re-runs the last ``memory`` steps at every step from cached input gates; that is the LSTM's own
+    output at the window's last step."""
+    from bvcf.model.gat_tf import GATTemporalFusion
+
+    torch.manual_seed(0)
+    temporal = GATTemporalFusion(64).eval()
+    updated = torch.randn(3, 8, 4 * 4 * 16)
+    with torch.no_grad():
+        expected, _ = temporal.recur(updated)
+        cached = torch.stack([temporal.step_input(updated[:, k]) for k in range(8)], 1)
+        for length in (1, 8):
+            torch.testing.assert_close(temporal.window_output(cached[:, -length:]),
+                                       temporal.recur(updated[:, -length:])[0][:, -1], atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(temporal.window_output(cached), expected[:, -1], atol=1e-6, rtol=1e-5)

@@ -13,16 +13,10 @@ from bvcf.rollout import run_episode
 from .env_steps import env_steps_per_second
 
 
-def bench_closed_loop(resolution: int = 128, steps: int = 200) -> dict[str, float]:
-    task = "UR5eGrasp-v1"
-    print(f"\n== closed_loop: {task}, one env, rgbd {resolution}x{resolution}, BVCF on the wrist camera's "
-          f"images, {torch.get_num_threads()} threads ==")
-    bare = env_steps_per_second(task, "rgbd", steps, 1, "physx_cpu", camera_width=resolution,
-                                camera_height=resolution)
-    torch.manual_seed(0)
-    policy = BVCFPolicy().eval()
-    env = ManiSkillTorchRLEnv(task, camera_size=resolution, seed=0)
-
+def closed_loop_rate(policy, task: str, resolution: int, steps: int, scene_camera: bool) -> tuple[float, float, float]:
+    """(closed-loop steps/s, the policy's share of the loop's time, its act Hz in the loop) over whole episodes
+    of at least ``steps``."""
+    env = ManiSkillTorchRLEnv(task, camera_size=resolution, seed=0, scene_camera=scene_camera)
     done, wall, timings, seed = 0, 0.0, {}, 0
     run_episode(env, policy, seed, timings={})  # warm-up
     while done < steps:
@@ -32,11 +26,25 @@ def bench_closed_loop(resolution: int = 128, steps: int = 200) -> dict[str, floa
         wall += time.perf_counter() - start
         done += ran
     env.close()
-    closed = done / wall
-    policy_hz = done / timings["policy_s"]
-    print(f"{'closed loop steps/s':<28}{closed:>8.1f}")
-    print(f"{'bare env steps/s (random)':<28}{bare:>8.1f}   closed loop x{closed / bare:.2f}")
-    print(f"{'policy act Hz (in the loop)':<28}{policy_hz:>8.1f}   share of the loop's time "
-          f"{timings['policy_s'] / wall:.0%}")
+    return done / wall, timings["policy_s"] / wall, done / timings["policy_s"]
+
+
+def bench_closed_loop(resolution: int = 128, steps: int = 200) -> dict[str, float]:
+    task = "UR5eGrasp-v1"
+    print(f"\n== closed_loop: {task}, one env, rgbd {resolution}x{resolution}, BVCF on the wrist camera's "
+          f"images, {torch.get_num_threads()} threads ==")
+    cameras = dict(camera_width=resolution, camera_height=resolution)
+    bare = env_steps_per_second(task, "rgbd", steps, 1, "physx_cpu", **cameras)
+    bare_wrist = env_steps_per_second(task, "rgbd", steps, 1, "physx_cpu", scene_camera=False, **cameras)
+    torch.manual_seed(0)
+    policy = BVCFPolicy().eval()
+    both, *_ = closed_loop_rate(policy, task, resolution, steps, scene_camera=True)
+    closed, share, policy_hz = closed_loop_rate(policy, task, resolution, steps, scene_camera=False)
+    print(f"{'closed loop steps/s':<40}{closed:>8.1f}   the wrist camera rendered (what BVCF reads)")
+    print(f"{'  with the scene camera too':<40}{both:>8.1f}   x{closed / both:.2f} without it")
+    print(f"{'bare env steps/s (random), wrist only':<40}{bare_wrist:>8.1f}   closed loop x{closed / bare_wrist:.2f}")
+    print(f"{'bare env steps/s (random), both':<40}{bare:>8.1f}")
+    print(f"{'policy act Hz (in the loop)':<40}{policy_hz:>8.1f}   share of the loop's time {share:.0%}")
     print(f"target: >= 100 closed-loop steps/s  ->  measured {closed:.0f}")
-    return dict(closed_loop_steps_per_s=closed, env_steps_per_s=bare, policy_hz=policy_hz)
+    return dict(closed_loop_steps_per_s=closed, closed_loop_with_scene_camera=both, env_steps_per_s=bare,
+                env_steps_wrist_only=bare_wrist, policy_hz=policy_hz, policy_share=share)

@@ -74,6 +74,29 @@ class GATTemporalFusion(nn.Module):
             return self.mlp(updated), None
         return self.lstm(updated, state)
 
+    def step_input(self, updated: torch.Tensor) -> torch.Tensor:
+        """What of one step's updated nodes (B, F) a window's recurrence reuses: the LSTM's input gates,
+        W_ih x + b_ih + b_hh (B, 4 hidden), computed once per step; without GAT-TF, the nodes themselves."""
+        if not self.enabled:
+            return updated
+        return F.linear(updated, self.lstm.weight_ih_l0, self.lstm.bias_ih_l0 + self.lstm.bias_hh_l0)
+
+    def window_output(self, inputs: torch.Tensor) -> torch.Tensor:
+        """The output at the last step of a window (B, T, .) of :meth:`step_input`s, the LSTM run from a zero
+        state over it: what ``recur`` gives at the window's last step (the same to float precision), with the
+        input half of the LSTM's products done once per step instead of once per window (``BVCFPolicy.act``
+        re-runs the window at every step). Without GAT-TF, the MLP on the last step."""
+        if not self.enabled:
+            return self.mlp(inputs[:, -1])
+        weight = self.lstm.weight_hh_l0
+        h = c = None
+        for k in range(inputs.shape[1]):
+            gates = inputs[:, k] if h is None else torch.addmm(inputs[:, k], h, weight.t())
+            i, f, g, o = gates.chunk(4, -1)
+            c = torch.sigmoid(i) * torch.tanh(g) if c is None else torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+            h = torch.sigmoid(o) * torch.tanh(c)
+        return h
+
     def forward(self, nodes: torch.Tensor, state: Optional[tuple[torch.Tensor, torch.Tensor]] = None):
         """nodes (B, T, N, dim) -> (out (B, T, hidden), attention (B, T, heads, N, N) or None, new LSTM state)."""
         b, t, n, d = nodes.shape

@@ -202,7 +202,7 @@ class BVCFPolicy(Policy):
         self._latch_point: Optional[torch.Tensor] = None  # (B, 3)
         self._latch_steps: Optional[torch.Tensor] = None  # (B,) steps latched so far
         self._last_gripper: Optional[torch.Tensor] = None  # (B,) the previous gripper command
-        self._history: Optional[torch.Tensor] = None  # (B, memory, features): the last steps' attended nodes
+        self._history: Optional[torch.Tensor] = None  # (B, memory, .): the last steps' inputs of the LSTM
         self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset
 
     # one time step, flattened over (B*T) ---------------------------------------
@@ -326,16 +326,16 @@ class BVCFPolicy(Policy):
         obs["hold_latched"], obs["hold_position"], obs["hold_steps"] = self._latched, self._latch_point, self._latch_steps
         step = self._step_features(obs)
         updated, attention = self.temporal.attend(step["nodes"])  # this step's graph attention, computed once
+        inputs = self.temporal.step_input(updated)
         if self._history is None:
-            self._history = updated.new_zeros(b, self.config.memory, updated.shape[-1])
+            self._history = inputs.new_zeros(b, self.config.memory, inputs.shape[-1])
             self._count = torch.zeros(b, dtype=torch.long, device=updated.device)
-        self._history = torch.cat([self._history[:, 1:], updated[:, None]], 1)
+        self._history = torch.cat([self._history[:, 1:], inputs[:, None]], 1)
         self._count = (self._count + 1).clamp(max=self.config.memory)
         out = updated.new_zeros(b, self.temporal.hidden)
         for count in self._count.unique().tolist():
             envs = (self._count == count).nonzero()[:, 0]
-            seq, _ = self.temporal.recur(self._history[envs, -count:])
-            out[envs] = seq[:, -1]
+            out[envs] = self.temporal.window_output(self._history[envs, -count:])
         action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["latched"],
                               step["yaw_turn"])
         if self.config.binary_gripper:  # the demonstrations' command is binary: open +1, close -1
