@@ -48,7 +48,8 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from bvcf.model.control import normalize_pixels, point_interaction_matrix
+from bvcf.model.control import point_interaction_matrix
+from bvcf.model.perception import normalize_pixels
 from bvcf.model.perception import back_project, camera_to_world, pixel_grid
 from bvcf.envs import ACTION_DIM
 from bvcf.policy import Policy, register_policy

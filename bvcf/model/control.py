@@ -79,8 +79,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .perception import normalize_pixels  # noqa: F401  (the image coordinates eq. 11 uses)
-
 
 def saturate(x: torch.Tensor) -> torch.Tensor:
     """sat(x) = clip(x, -1, 1), the boundary-layer replacement of sgn."""

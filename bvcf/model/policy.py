@@ -58,13 +58,13 @@ from bvcf.envs import ACTION_DIM, OBS_KEYS, state_size  # noqa: F401  (OBS_KEYS:
 from bvcf.layers import weighted_action_error
 from bvcf.policy import Policy, register_policy
 from bvcf.tasks.experts.pick_place import FEEDBACK_GAIN as YAW_FEEDBACK_GAIN  # the experts' servo gain
+from bvcf.tasks.experts.pick_place import object_yaw  # a frame's heading: the yaw of its x axis
 
-from .control import (SlidingModeImpedance, lyapunov, lyapunov_hinge, normalize_pixels, visual_error_correction,
-                      wrench_to_world)
+from .control import SlidingModeImpedance, lyapunov, lyapunov_hinge, visual_error_correction, wrench_to_world
 from .fusion import UAAF
 from .gat_tf import GATTemporalFusion
 from .hold import step_latch
-from .perception import VisualPerception
+from .perception import VisualPerception, normalize_pixels
 
 
 
@@ -72,15 +72,9 @@ REFINE_UNIT = 0.01
 """m per unit of the refinement head's output"""
 
 
-def heading(quaternion: torch.Tensor) -> torch.Tensor:
-    """(B,) angle about the vertical of a frame's x axis, from its wxyz quaternion."""
-    w, x, y, z = quaternion.unbind(-1)
-    return torch.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
-
-
 def heading_to_world(offset: torch.Tensor, quaternion: torch.Tensor) -> torch.Tensor:
-    """(B, 2) horizontal offsets in the heading frame of the given orientation -> world x, y."""
-    angle = heading(quaternion)
+    """(B, 2) horizontal offsets in the heading frame of the given orientation (its x axis' yaw) -> world x, y."""
+    angle = object_yaw(quaternion)
     cos, sin = angle.cos(), angle.sin()
     return torch.stack([cos * offset[:, 0] - sin * offset[:, 1], sin * offset[:, 0] + cos * offset[:, 1]], -1)
 
@@ -241,8 +235,7 @@ class BVCFPolicy(Policy):
         correction = 0.05 * torch.tanh(correction / 0.05)
         if latched is not None:
             correction = correction * (~latched[:, None]).float()
-        if self.refine_head is not None:
-            correction = correction * correction.new_tensor([0.0, 0.0, 1.0])
+        correction = self._vertical_only(correction)
         ctrl = self.control(tcp[:, :3], x_dot, target, force_world, correction)
         control_state = torch.cat([ctrl.u, ctrl.s, ctrl.e_f, ctrl.V[:, None]], -1)
         x_f, x_v, x_c, w_v, w_c = self.uaaf(features, control_state, detach(per.sigma_v), ctrl.sigma_c)
@@ -256,6 +249,13 @@ class BVCFPolicy(Policy):
         return dict(per=per, ctrl=ctrl, x_f=x_f, w_v=w_v, w_c=w_c, nodes=nodes, x_dot=x_dot, target=target,
                     estimate=estimate, latched=latched, force_world=force_world, correction=correction,
                     x=tcp[:, :3], yaw_vector=yaw_vector, yaw_turn=yaw_turn)
+
+    def _vertical_only(self, translation: torch.Tensor) -> torch.Tensor:
+        """A translation term (..., 3) that the servo's horizontal motion must not carry: its vertical part
+        alone with ``refine_target`` (see the config), all of it otherwise."""
+        if self.refine_head is None:
+            return translation
+        return translation * translation.new_tensor([0.0, 0.0, 1.0])
 
     def _latch_of(self, obs: TensorDict) -> Optional[torch.Tensor]:
         """(B,) whether the step is latched (``hold_latched`` in the observation: the dataset adds it to
@@ -289,8 +289,7 @@ class BVCFPolicy(Policy):
         correction, no rotation); with ``refine_target`` its horizontal part always is."""
         c = self.config
         free = torch.ones_like(head[..., :1]) if latched is None else (~latched[..., None]).float()
-        across = free.new_tensor([0.0, 0.0, 1.0] if self.refine_head is not None else [1.0, 1.0, 1.0])
-        translation = v_cmd * c.control_dt / c.pos_scale + free * across * torch.tanh(head[..., :3])
+        translation = v_cmd * c.control_dt / c.pos_scale + free * self._vertical_only(torch.tanh(head[..., :3]))
         rotation = torch.tanh(head[..., 3:6])
         if yaw_turn is not None:
             servo = (-YAW_FEEDBACK_GAIN * yaw_turn / c.rot_scale).clamp(-1, 1)
@@ -365,13 +364,14 @@ class BVCFPolicy(Policy):
             # eq. 19 on the visual state estimate: x_v's target against the desired state x_d the
             # demonstrations record (in dm, so that a 10 cm miss costs 1)
             target_position = batch["target_position"].reshape(b * t, 3).float()
-            if self.refine_head is not None and "held_target_position" in batch.keys():
+            refined = self.refine_head is not None and "held_target_position" in batch.keys()
+            if refined:
                 # the refined estimate is the TCP position across that puts the held body on the target
                 held = batch["held_target_position"].reshape(b * t, 3).float()
                 target_position = torch.cat([held[:, :2], target_position[:, 2:]], -1)
             miss = (step["estimate"] - target_position) * 10.0
             loss_task = loss_task + (miss**2).sum(-1).mean()
-            if self.refine_head is not None and "held_target_position" in batch.keys():
+            if refined:
                 loss_task = loss_task + c.refine_weight * F.smooth_l1_loss(step["estimate"][:, :2] * 1000.0,
                                                                            target_position[:, :2] * 1000.0, beta=1.0)
         if self.yaw_head is not None and "target_yaw_error" in batch.keys():
