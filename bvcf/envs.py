@@ -51,13 +51,21 @@ def flatten_observation(obs: dict) -> dict[str, torch.Tensor]:
                 tcp_pose=obs["extra"]["tcp_pose"], ft_wrench=obs["extra"]["ft_wrench"])
     if SCENE in obs["sensor_data"]:  # absent when the task was made with scene_camera=False
         flat.update(scene_rgb=obs["sensor_data"][SCENE]["rgb"], scene_depth=obs["sensor_data"][SCENE]["depth"])
+    return _with_goal(flat, obs)
+
+
+def _with_goal(flat: dict, obs: dict) -> dict:
+    """``goal_position`` added where the task gives the robot a goal (``extra/goal_pos``, as ManiSkill's
+    PickCube-v1 does: the task's specification, not a perception)."""
+    if "goal_pos" in obs.get("extra", {}):
+        flat["goal_position"] = obs["extra"]["goal_pos"]
     return flat
 
 
 def flatten_state(obs: dict) -> dict[str, torch.Tensor]:
     """ManiSkill ``state_dict`` observation -> the proprioceptive and F/T keys of :func:`flatten_observation`."""
-    return dict(qpos=obs["agent"]["qpos"], qvel=obs["agent"]["qvel"], tcp_pose=obs["extra"]["tcp_pose"],
-                ft_wrench=obs["extra"]["ft_wrench"])
+    return _with_goal(dict(qpos=obs["agent"]["qpos"], qvel=obs["agent"]["qvel"], tcp_pose=obs["extra"]["tcp_pose"],
+                           ft_wrench=obs["extra"]["ft_wrench"]), obs)
 
 
 ESTIMATE_NOISE_M = 0.005
@@ -120,8 +128,6 @@ class ManiSkillTorchRLEnv(EnvBase):
             noise = torch.randn(pose[:, :3].shape, generator=self._estimate_noise) * ESTIMATE_NOISE_M
             pose[:, :3] += noise.to(pose.device)
             flat["object_estimate"] = pose
-        if hasattr(base, "goal_position"):
-            flat["goal_position"] = base.goal_position.clone()
         return flat
 
     def _observation_td(self, obs: dict, success: torch.Tensor) -> TensorDict:

@@ -6,7 +6,7 @@ import torch
 from torchrl.envs import ParallelEnv
 from torchrl.envs.utils import check_env_specs
 
-from bvcf.envs import ManiSkillTorchRLEnv
+from bvcf.envs import WRIST, ManiSkillTorchRLEnv, flatten_observation, flatten_state
 from bvcf.model.policy import OBS_KEYS
 
 
@@ -47,3 +47,14 @@ def test_without_the_scene_camera_the_wrist_observation_is_the_same():
     assert "scene_rgb" in with_scene.keys() and "scene_rgb" not in wrist_only.keys()
     for key in OBS_KEYS:
         torch.testing.assert_close(wrist_only[key], with_scene[key], msg=key)
+
+
+def test_a_task_with_a_goal_gives_it_in_the_flat_observation():
+    obs = dict(sensor_data={WRIST: dict(rgb=torch.zeros(1, 4, 4, 3), depth=torch.zeros(1, 4, 4, 1))},
+               sensor_param={WRIST: dict(intrinsic_cv=torch.eye(3)[None], extrinsic_cv=torch.zeros(1, 3, 4))},
+               agent=dict(qpos=torch.zeros(1, 8), qvel=torch.zeros(1, 8)),
+               extra=dict(tcp_pose=torch.zeros(1, 7), ft_wrench=torch.zeros(1, 6)))
+    assert "goal_position" not in flatten_observation(obs)
+    obs["extra"]["goal_pos"] = torch.tensor([[0.1, 0.2, 0.02]])
+    for flat in (flatten_observation(obs), flatten_state(obs)):
+        torch.testing.assert_close(flat["goal_position"], obs["extra"]["goal_pos"])

@@ -361,6 +361,33 @@ def test_the_refined_target_is_the_world_estimate_plus_a_correction_in_the_tcps_
     assert BVCFPolicy(BVCFConfig()).refine_head is None  # off by default
 
 
+def test_with_a_goal_the_latched_arm_carries_the_object_to_the_goal_after_the_jaws_close():
+    """``goal``: latched, the target is the latch point while the jaws close, then the goal's horizontal
+    position at the learned carry height above the latch point; unlatched, the goal changes nothing of the
+    target (the keypoints' object) and reaches the policy through its proprioceptive node."""
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig(goal=True, hold_latch=True)).eval()
+    assert "goal_position" in policy.required_keys
+    obs = fake_batch(b=2, t=1)["observation"][:, 0]
+    obs["goal_position"] = torch.tensor([[0.3, -0.1, 0.02], [-0.2, 0.15, 0.03]])
+    point = torch.tensor([[0.05, 0.02, 0.03], [0.0, -0.04, 0.02]])
+    obs["hold_latched"], obs["hold_position"] = torch.ones(2, dtype=torch.bool), point
+    with torch.no_grad():
+        obs["hold_steps"] = torch.full((2,), policy.config.hold_wait - 1)
+        torch.testing.assert_close(policy._step_features(obs)["target"], point)  # the jaws are closing
+        obs["hold_steps"] = torch.full((2,), policy.config.hold_wait)
+        target = policy._step_features(obs)["target"]
+    torch.testing.assert_close(target[:, :2], obs["goal_position"][:, :2])
+    assert ((target[:, 2] - point[:, 2]) > 0.05).all()  # carried high at first (12 cm at initialisation)
+    obs["hold_latched"] = torch.zeros(2, dtype=torch.bool)
+    with torch.no_grad():
+        free = policy._step_features(obs)
+        obs["goal_position"] = obs["goal_position"] + 0.1
+        moved = policy._step_features(obs)
+    torch.testing.assert_close(free["target"], moved["target"])
+    assert not torch.allclose(free["nodes"][:, 1], moved["nodes"][:, 1])
+
+
 def test_the_window_recurrence_of_act_is_the_lstm_from_a_zero_state():
     """``act`` re-runs the last ``memory`` steps at every step from cached input gates; that is the LSTM's own
     output at the window's last step."""

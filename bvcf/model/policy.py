@@ -15,7 +15,9 @@ TCP position where the latch began plus a learned offset (the lift),
 instead of the visual target, which moves with the hand. While latched the
 head's translation and rotation corrections and the visual term of eq. 11
 are off, so the arm settles on that point with the servo's restoring force
-and holds still. Proprioceptive and F/T inputs of the encoders are
+and holds still. Where the task gives a goal (UR5eDynamicOps-v1), the latched
+target moves on to it after the jaws have closed, and the gripper's opening
+there ends the latch (``BVCFConfig.goal``). Proprioceptive and F/T inputs of the encoders are
 normalised with the demonstrations' statistics (``fit_to_data``).
 
 Loss (eq. 18): L = L_task + lambda_1 L_stab + lambda_2 L_recon, where
@@ -54,7 +56,7 @@ from torch import nn
 from bvcf.agents.ur5e.kinematics import position_jacobian
 
 from bvcf.data.normalization import ObservationNormalizer
-from bvcf.envs import ACTION_DIM, OBS_KEYS, state_size  # noqa: F401  (OBS_KEYS: the keys it requires)
+from bvcf.envs import ACTION_DIM, GOAL_SIZE, OBS_KEYS, state_size  # noqa: F401  (OBS_KEYS: the keys it requires)
 from bvcf.layers import weighted_action_error
 from bvcf.policy import Policy, register_policy
 from bvcf.tasks.experts.pick_place import FEEDBACK_GAIN as YAW_FEEDBACK_GAIN  # the experts' servo gain
@@ -67,6 +69,9 @@ from .hold import step_latch
 from .perception import VisualPerception, normalize_pixels
 
 
+
+GOAL_LIFT_RANGE = 0.2
+"""m: the most the carry may rise above the latch point"""
 
 REFINE_UNIT = 0.01
 """m per unit of the refinement head's output"""
@@ -121,8 +126,15 @@ class BVCFConfig:
     peg insertions as at 0.2"""
     hold_latch: bool = False
     """after the gripper closes, servo to a world-frame point latched there (see the module docstring); on for
-    tasks that end holding the object still (``ends_holding``: UR5eGrasp-v1), where carrying or inserting
-    does not follow the grasp"""
+    tasks that end holding the object still (``ends_holding``: UR5eGrasp-v1) and, with ``goal``, for the
+    pick-and-place of UR5eDynamicOps-v1"""
+    goal: bool = False
+    """the task gives a goal position (``goal_position``: where the held object goes, UR5eDynamicOps-v1). It is
+    an input of the proprioceptive node, relative to the TCP, and, with ``hold_latch``, the latched target
+    moves on to it: after the hold wait the arm servoes to the goal's horizontal position at a height above
+    the latch point that ``goal_lift`` learns from where the goal is (carry high, lower over it). The keypoints
+    estimate the object to pick; the goal is the task's specification, as ManiSkill's PickCube-v1 gives its
+    ``goal_pos`` (a departure from the paper, whose x_d is always visual)"""
     yaw_servo_period: float = 0.0
     """> 0: the rotation about the vertical is a servo on a visual estimate of the turn the held body needs,
     modulo this period (UR5ePegInsertion-v1: pi/2, the square peg's symmetry), learned against the turn the
@@ -180,7 +192,8 @@ class BVCFPolicy(Policy):
         self.control = SlidingModeImpedance(dt=c.control_dt, feature_dim=c.feature_dim, max_yield=c.impedance_yield)
         control_dim = 3 + 3 + 3 + 1  # u, s, e_f, V
         self.uaaf = UAAF(c.feature_dim, control_dim, c.feature_dim, c.beta, mode=c.fusion)
-        self.joint_encoder = nn.Sequential(nn.Linear(state_size(("qpos", "qvel", "tcp_pose")), c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
+        joint_inputs = state_size(("qpos", "qvel", "tcp_pose")) + (GOAL_SIZE if c.goal else 0)
+        self.joint_encoder = nn.Sequential(nn.Linear(joint_inputs, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
         self.force_encoder = nn.Sequential(nn.Linear(state_size(("ft_wrench",)), c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
         self.temporal = GATTemporalFusion(c.feature_dim, 4, c.heads, c.head_dim, c.hidden, enabled=c.gat_tf)
         self.head = nn.Sequential(nn.Linear(c.hidden + c.feature_dim, c.hidden), nn.ReLU(), nn.Linear(c.hidden, ACTION_DIM))
@@ -192,6 +205,14 @@ class BVCFPolicy(Policy):
         # the correction of the target's horizontal position in the TCP's heading frame, in cm
         self.refine_head = nn.Sequential(nn.Linear(c.feature_dim + 3 * c.num_keypoints, c.feature_dim), nn.ReLU(),
                                          nn.Linear(c.feature_dim, 2)) if c.refine_target else None
+        # the carry's height above the latch point from the goal's horizontal offset and the height risen so far
+        self.goal_lift = nn.Sequential(nn.Linear(3, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, 1)) \
+            if c.goal and c.hold_latch else None
+        if self.goal_lift is not None:
+            with torch.no_grad():  # start carrying at the expert's lift, 12 cm
+                self.goal_lift[-1].bias.fill_(math.atanh(0.12 / GOAL_LIFT_RANGE))
+        if c.goal:
+            self.required_keys = OBS_KEYS + ("goal_position",)
         self._latched: Optional[torch.Tensor] = None  # (B,) bool
         self._latch_point: Optional[torch.Tensor] = None  # (B, 3)
         self._latch_steps: Optional[torch.Tensor] = None  # (B,) steps latched so far
@@ -222,8 +243,7 @@ class BVCFPolicy(Policy):
         target = estimate + reach * offset  # x_d the control branch servoes to: up to 20 cm above the target
         latched = self._latch_of(obs)
         if latched is not None:
-            rise = (obs["hold_steps"].reshape(-1, 1) >= c.hold_wait).float() if "hold_steps" in obs.keys() else 1.0
-            target = torch.where(latched[:, None], obs["hold_position"].float() + rise * self.hold_offset, target)
+            target = torch.where(latched[:, None], self._latched_target(obs, tcp), target)
         x_dot = (position_jacobian(qpos[:, :6]).float() @ qvel[:, :6, None])[..., 0]
         force = obs["ft_wrench"].float()
         force_world = wrench_to_world(force[:, :3], tcp[:, 3:7])
@@ -239,7 +259,10 @@ class BVCFPolicy(Policy):
         ctrl = self.control(tcp[:, :3], x_dot, target, force_world, correction)
         control_state = torch.cat([ctrl.u, ctrl.s, ctrl.e_f, ctrl.V[:, None]], -1)
         x_f, x_v, x_c, w_v, w_c = self.uaaf(features, control_state, detach(per.sigma_v), ctrl.sigma_c)
-        joint = self.joint_encoder(self.normalizer.cat(obs, ("qpos", "qvel", "tcp_pose")))
+        proprio = self.normalizer.cat(obs, ("qpos", "qvel", "tcp_pose"))
+        if c.goal:  # in dm from the TCP
+            proprio = torch.cat([proprio, (obs["goal_position"].float() - tcp[:, :3]) * 10.0], -1)
+        joint = self.joint_encoder(proprio)
         wrench = self.force_encoder(self.normalizer("ft_wrench", force))
         nodes = torch.stack([2 * w_v[:, None] * x_v, joint, wrench, 2 * w_c[:, None] * x_c], 1)
         yaw_vector = yaw_turn = None
@@ -249,6 +272,20 @@ class BVCFPolicy(Policy):
         return dict(per=per, ctrl=ctrl, x_f=x_f, w_v=w_v, w_c=w_c, nodes=nodes, x_dot=x_dot, target=target,
                     estimate=estimate, latched=latched, force_world=force_world, correction=correction,
                     x=tcp[:, :3], yaw_vector=yaw_vector, yaw_turn=yaw_turn)
+
+    def _latched_target(self, obs: TensorDict, tcp: torch.Tensor) -> torch.Tensor:
+        """(B, 3) where a latched arm servoes: the latch point for the hold wait (the jaws closing), then the
+        point plus the learned hold offset (the lift) or, with ``goal``, the goal's horizontal position at the
+        height ``goal_lift`` gives."""
+        point = obs["hold_position"].float()
+        waited = (obs["hold_steps"].reshape(-1, 1) >= self.config.hold_wait).float() \
+            if "hold_steps" in obs.keys() else 1.0
+        if self.goal_lift is None:
+            return point + waited * self.hold_offset
+        goal = obs["goal_position"].float()
+        cues = torch.cat([goal[:, :2] - tcp[:, :2], tcp[:, 2:3] - point[:, 2:3]], -1) * 10.0  # dm
+        carry = torch.cat([goal[:, :2], point[:, 2:3] + GOAL_LIFT_RANGE * torch.tanh(self.goal_lift(cues))], -1)
+        return point + waited * (carry - point)
 
     def _vertical_only(self, translation: torch.Tensor) -> torch.Tensor:
         """A translation term (..., 3) that the servo's horizontal motion must not carry: its vertical part
