@@ -363,7 +363,7 @@ def test_the_refined_target_is_the_world_estimate_plus_a_correction_in_the_tcps_
 
 def test_with_a_goal_the_latched_arm_carries_the_object_to_the_goal_after_the_jaws_close():
     """``goal``: latched, the target is the latch point while the jaws close, then the goal's horizontal
-    position at the learned carry height above the latch point; unlatched, the goal changes nothing of the
+    position at the learned carry height above the goal, wherever the latch began; unlatched, the goal changes nothing of the
     target (the keypoints' object) and reaches the policy through its proprioceptive node."""
     torch.manual_seed(0)
     policy = BVCFPolicy(BVCFConfig(goal=True, hold_latch=True)).eval()
@@ -378,7 +378,10 @@ def test_with_a_goal_the_latched_arm_carries_the_object_to_the_goal_after_the_ja
         obs["hold_steps"] = torch.full((2,), policy.config.hold_wait)
         target = policy._step_features(obs)["target"]
     torch.testing.assert_close(target[:, :2], obs["goal_position"][:, :2])
-    assert ((target[:, 2] - point[:, 2]) > 0.05).all()  # carried high at first (12 cm at initialisation)
+    assert ((target[:, 2] - obs["goal_position"][:, 2]) > 0.05).all()  # carried high at first (12 cm at init)
+    obs["hold_position"] = point + torch.tensor([0.0, 0.0, 0.08])  # the jaws closed again in the air
+    with torch.no_grad():
+        torch.testing.assert_close(policy._step_features(obs)["target"], target)
     obs["hold_latched"] = torch.zeros(2, dtype=torch.bool)
     with torch.no_grad():
         free = policy._step_features(obs)
@@ -386,6 +389,29 @@ def test_with_a_goal_the_latched_arm_carries_the_object_to_the_goal_after_the_ja
         moved = policy._step_features(obs)
     torch.testing.assert_close(free["target"], moved["target"])
     assert not torch.allclose(free["nodes"][:, 1], moved["nodes"][:, 1])
+
+
+def test_keypoints_near_the_goal_can_be_weighted_out_of_the_target_estimate():
+    """``goal_keypoints``: a keypoint's weight in the object estimate depends on its distance to the goal
+    (the goal's marker is never where the object is picked); no effect until trained."""
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig(goal=True, goal_keypoints=True)).eval()
+    obs = fake_batch(b=1, t=1)["observation"][:, 0]
+    with torch.no_grad():
+        per = policy.perception(obs["rgb"], obs["depth"], obs["intrinsic"], obs["extrinsic"])
+        weights = torch.softmax(policy.target_weights(per.features), -1)[0]
+        marked = int(weights.argmax())  # the keypoint the estimate leans on most: put the goal there
+        obs["goal_position"] = per.keypoints_world[:, marked].clone()
+        plain = policy._step_features(obs)["estimate"]
+        torch.testing.assert_close(plain, (weights[:, None] * per.keypoints_world[0]).sum(0, keepdim=True))
+        # as if learned: within 5 cm of the goal (0.5 dm) the logit falls, elsewhere nothing changes
+        policy.goal_keypoint[0].weight.fill_(-1.0)
+        policy.goal_keypoint[0].bias.fill_(0.5)
+        policy.goal_keypoint[-1].weight.fill_(-10.0)
+        shifted = policy._step_features(obs)["estimate"]
+    gap = lambda e: float(torch.linalg.norm(e[0, :2] - obs["goal_position"][0, :2]))  # noqa: E731
+    assert gap(shifted) > gap(plain)  # the estimate moved away from the keypoint at the goal
+    assert BVCFPolicy(BVCFConfig(goal=True)).goal_keypoint is None  # off unless asked (older checkpoints)
 
 
 def test_the_window_recurrence_of_act_is_the_lstm_from_a_zero_state():
