@@ -65,7 +65,8 @@ class TrainConfig:
     pose_scale: float = 1.0
     """tabletop-object tasks: scale of the object's placement ranges (0: the centre, yaw 0), likewise"""
     demos: int = 150
-    """demonstration episodes (collected when the file is missing)"""
+    """demonstration episodes: the first this many of the default file, collected or topped up first where it
+    holds fewer (all the episodes of a --demo-path)"""
     demo_path: Optional[Path] = None
     """default: demos/<task>-<camera_size>[-noise<n>]/trajectory.rgbd.pd_ee_delta_pose.physx_cpu.h5"""
     demo_action_noise: float = 0.05
@@ -308,7 +309,8 @@ def train(config: TrainConfig) -> dict:
         ensure_demonstrations(config)
     if world > 1:
         dist.barrier()
-    steps = load_demonstrations(path, config.task)
+    # the default file may hold more than asked for (collected for a longer run): the first --demos of them
+    steps = load_demonstrations(path, config.task, config.demos if config.demo_path is None else None)
 
     torch.manual_seed(config.seed + rank)
     policy = build_policy(config.method, policy_config).to(config.device)

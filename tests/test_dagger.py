@@ -38,6 +38,14 @@ def test_noisy_collection_stores_the_clean_label_and_training_uses_it(noisy_demo
     torch.testing.assert_close(first["executed_action"], torch.from_numpy(executed))
 
 
+def test_training_reads_as_many_demonstrations_as_asked_from_a_longer_file(noisy_demos):
+    every = load_demonstrations(noisy_demos, "UR5eGrasp-v1")
+    first = load_demonstrations(noisy_demos, "UR5eGrasp-v1", first=1)
+    assert every["episode"].unique().tolist() == [0, 1]
+    assert first["episode"].unique().tolist() == [0]
+    torch.testing.assert_close(first["action"], every[every["episode"] == 0]["action"])
+
+
 def test_the_hold_latch_follows_the_executed_gripper_commands():
     gripper = torch.tensor([1.0, 1.0, -1.0, -1.0, -1.0, 1.0, -1.0])
     tcp = torch.arange(21, dtype=torch.float32).reshape(7, 3)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Optional
 
 import h5py
 import numpy as np
@@ -55,8 +56,9 @@ def visual_target_actor(env_id: str):
     return _task_attribute(env_id, "visual_target_actor")
 
 
-def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
-    """All steps of all episodes in ``path``: observation keys, ``action``, ``episode``, ``step``,
+def load_demonstrations(path: Path, task: str = "<task>", first: Optional[int] = None) -> TensorDict:
+    """All steps of all episodes in ``path`` (of the ``first`` ones where given): observation keys, ``action``,
+    ``episode``, ``step``,
     ``target_position`` (the task's target state, from the recorded env states) where the task names one, and
     ``target_yaw_error`` (rad the held body must turn about the vertical) where it names ``visual_yaw_actors``, and
     ``held_target_position`` (the TCP position that puts the held body's working point on the target) where it
@@ -77,7 +79,7 @@ def load_demonstrations(path: Path, task: str = "<task>") -> TensorDict:
             if unsafe is not None:
                 raise DemonstrationError(f"{path}: refused, {unsafe} (a demonstration file must hold its own data)")
             episodes = []
-            for index, episode in enumerate(meta["episodes"]):
+            for index, episode in enumerate(meta["episodes"][:first]):
                 group = h5[f"traj_{episode['episode_id']}"]
                 if "obs" not in group or "sensor_data" not in group["obs"]:
                     raise DemonstrationError(f"{path} holds no rgbd observations; make them with: "
