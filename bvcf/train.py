@@ -119,7 +119,7 @@ def policy_fields(config: TrainConfig) -> dict:
     # each method keeps the fields it has: the task's sentence (VLA), its goal input (RL), image size, ...
     fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta, memory=config.window,
                   instruction=task.instruction, image_size=config.camera_size, task=config.task,
-                  goal=has_goal, goal_keypoints=has_goal, hold_latch=bool(getattr(task, "ends_holding", False)) or has_goal,
+                  goal=has_goal, hold_latch=bool(getattr(task, "ends_holding", False)) or has_goal,
                   yaw_servo_period=float(task.visual_yaw_period), refine_target=task.visual_held_actor is not None,
                   total_frames=config.rl_frames,
                   frames_per_batch=config.rl_frames_per_batch, minibatch=min(250, config.rl_frames_per_batch))

@@ -363,7 +363,7 @@ def test_the_refined_target_is_the_world_estimate_plus_a_correction_in_the_tcps_
 
 def test_with_a_goal_the_latched_arm_carries_the_object_to_the_goal_after_the_jaws_close():
     """``goal``: latched, the target is the latch point while the jaws close, then the goal's horizontal
-    position at the learned carry height above the goal, wherever the latch began; unlatched, the goal changes nothing of the
+    position at the learned carry height above the latch point; unlatched, the goal changes nothing of the
     target (the keypoints' object) and reaches the policy through its proprioceptive node."""
     torch.manual_seed(0)
     policy = BVCFPolicy(BVCFConfig(goal=True, hold_latch=True)).eval()
@@ -378,10 +378,7 @@ def test_with_a_goal_the_latched_arm_carries_the_object_to_the_goal_after_the_ja
         obs["hold_steps"] = torch.full((2,), policy.config.hold_wait)
         target = policy._step_features(obs)["target"]
     torch.testing.assert_close(target[:, :2], obs["goal_position"][:, :2])
-    assert ((target[:, 2] - obs["goal_position"][:, 2]) > 0.05).all()  # carried high at first (12 cm at init)
-    obs["hold_position"] = point + torch.tensor([0.0, 0.0, 0.08])  # the jaws closed again in the air
-    with torch.no_grad():
-        torch.testing.assert_close(policy._step_features(obs)["target"], target)
+    assert ((target[:, 2] - point[:, 2]) > 0.05).all()  # carried high at first (12 cm at initialisation)
     obs["hold_latched"] = torch.zeros(2, dtype=torch.bool)
     with torch.no_grad():
         free = policy._step_features(obs)

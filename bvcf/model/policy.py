@@ -71,7 +71,7 @@ from .perception import VisualPerception, normalize_pixels
 
 
 GOAL_LIFT_RANGE = 0.2
-"""m: the most the carry may rise above the goal (where the held object's centre goes)"""
+"""m: the most the carry may rise above the latch point"""
 
 REFINE_UNIT = 0.01
 """m per unit of the refinement head's output"""
@@ -132,9 +132,10 @@ class BVCFConfig:
     """the task gives a goal position (``goal_position``: where the held object goes, UR5eDynamicOps-v1). It is
     an input of the proprioceptive node, relative to the TCP, and, with ``hold_latch``, the latched target
     moves on to it: after the hold wait the arm servoes to the goal's horizontal position at a height above
-    the goal that ``goal_lift`` learns from where the goal is (carry high, lower over it). Measured on
-    UR5eDynamicOps-v1 (250 demonstrations, 50 epochs, 100 held-out seeds): 37/100 with the height above the
-    latch point instead, where jaws closed again in the air latched the floor up there. The keypoints
+    the latch point that ``goal_lift`` learns from where the goal is (carry high, lower over it). Measured on
+    UR5eDynamicOps-v1 (python -m bvcf.train, 100 held-out seeds): 37/100 (250 demonstrations, 50 epochs).
+    The height above the goal instead (so that jaws closed again in the air do not latch the floor up there)
+    gave 0/100 (400 demonstrations, 25 epochs) and 17/100 (250, 50, with ``goal_keypoints``). The keypoints
     estimate the object to pick (see ``goal_keypoints``); the goal is the task's specification, as
     ManiSkill's PickCube-v1 gives its ``goal_pos`` (a departure from the paper, whose x_d is always visual)"""
     goal_keypoints: bool = False
@@ -142,7 +143,8 @@ class BVCFConfig:
     (``goal_keypoint``, learned, no effect at initialisation). The goal's marker is a salient spot where the
     object never is before it is carried there; without this, in the missed picks of UR5eDynamicOps-v1 (49 of
     63 failures of the 250-demonstration run) the estimate lay 52 mm from the object (median) and, at the
-    next close, on the marker. bvcf.train turns it on for tasks with a goal"""
+    next close, on the marker. Measured with the carry's height above the goal (250 demonstrations, 50
+    epochs, 100 held-out seeds): 17/100, against 37/100 with neither change; off by default"""
     yaw_servo_period: float = 0.0
     """> 0: the rotation about the vertical is a servo on a visual estimate of the turn the held body needs,
     modulo this period (UR5ePegInsertion-v1: pi/2, the square peg's symmetry), learned against the turn the
@@ -213,7 +215,7 @@ class BVCFPolicy(Policy):
         # the correction of the target's horizontal position in the TCP's heading frame, in cm
         self.refine_head = nn.Sequential(nn.Linear(c.feature_dim + 3 * c.num_keypoints, c.feature_dim), nn.ReLU(),
                                          nn.Linear(c.feature_dim, 2)) if c.refine_target else None
-        # the carry's height above the goal from where the goal is relative to the TCP
+        # the carry's height above the latch point from the goal's horizontal offset and the height risen so far
         self.goal_lift = nn.Sequential(nn.Linear(3, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, 1)) \
             if c.goal and c.hold_latch else None
         if self.goal_lift is not None:
@@ -303,9 +305,8 @@ class BVCFPolicy(Policy):
         if self.goal_lift is None:
             return point + waited * self.hold_offset
         goal = obs["goal_position"].float()
-        # the height from the goal's, not the latch point's: a grasp closed again in the air latches up there
-        cues = (goal - tcp[:, :3]) * 10.0  # dm
-        carry = torch.cat([goal[:, :2], goal[:, 2:3] + GOAL_LIFT_RANGE * torch.tanh(self.goal_lift(cues))], -1)
+        cues = torch.cat([goal[:, :2] - tcp[:, :2], tcp[:, 2:3] - point[:, 2:3]], -1) * 10.0  # dm
+        carry = torch.cat([goal[:, :2], point[:, 2:3] + GOAL_LIFT_RANGE * torch.tanh(self.goal_lift(cues))], -1)
         return point + waited * (carry - point)
 
     def _vertical_only(self, translation: torch.Tensor) -> torch.Tensor:
