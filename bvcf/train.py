@@ -427,6 +427,7 @@ def train(config: TrainConfig) -> dict:
         atomic_write_json(run_dir / "result.json", result)
         writer.close()
     if world > 1:
+        dist.barrier()  # every rank leaves together: a rank that left early once left its peer hanging at exit
         dist.destroy_process_group()
     return dict(result, policy=policy)
 
