@@ -9,7 +9,7 @@ import torch
 import bvcf  # noqa: F401
 from bvcf.tasks import TASK_IDS
 from bvcf.tasks.experts import EXPERTS, run_expert_episode
-from bvcf.tasks.experts.pick_place import ABOVE, DESCEND, HOLD, LIFT_UP
+from bvcf.tasks.experts.pick_place import ABOVE, CLOSE, DESCEND, HOLD, LIFT_UP, OPEN, RETREAT
 
 
 def _approach(delay: int, predict: bool, seed: int = 4) -> tuple[torch.Tensor, torch.Tensor]:
@@ -95,6 +95,42 @@ def test_the_grasp_expert_grasps_again_when_the_object_leaves_its_jaws():
             break
     env.close()
     assert ABOVE in phases and DESCEND in phases and LIFT_UP in phases and success
+
+
+@pytest.mark.parametrize("moved", [False, True])
+def test_the_pick_place_expert_grasps_a_released_object_again_where_it_lies(moved):
+    """After each place the jaws close on the object again at once, where it lies between them (no rise and
+    second descent, whose open jaws around the object a learner cannot tell from the closing ones); an
+    object no longer between the jaws is approached from above again."""
+    env = gym.make("UR5eDynamicOps-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose", disturbance="none")
+    expert = EXPERTS["UR5eDynamicOps-v1"](env)
+    env.reset(seed=0)
+    expert.reset()
+    u = env.unwrapped
+    phases, heights = [], []
+    slide = moved
+    for _ in range(400):
+        if slide and int(expert.phase[0]) == OPEN and not u.agent.is_grasping(u.obj)[0] and OPEN in phases[-1:]:
+            pose = u.obj.pose.raw_pose.clone()  # slide the released object out of the jaws
+            pose[0, 0] += 0.05
+            u.obj.set_pose(pose)
+            slide = False
+        phases.append(int(expert.phase[0]))
+        heights.append(float(u.agent.tcp_pose.p[0, 2]))
+        *_, info = env.step(expert.act())
+        if bool(info["success"][0]):
+            break
+    env.close()
+    assert bool(info["success"][0])
+    first_open = phases.index(OPEN)
+    after = phases[first_open:]
+    next_phase = next(p for p in after if p != OPEN)
+    if not moved:
+        assert next_phase == CLOSE and RETREAT not in phases
+        closes = first_open + after.index(CLOSE)
+        assert max(heights[first_open:closes + 1]) - min(heights[first_open:closes + 1]) < 0.01
+    else:
+        assert next_phase == RETREAT and ABOVE in after and DESCEND in after
 
 
 def test_the_expert_is_a_reference_row_of_table_1(tmp_path):

@@ -3,7 +3,9 @@
 Cartesian waypoints under the ``pd_ee_delta_pose`` controller: turn the jaws
 across the object's narrow side while moving above it, descend, close, lift;
 then either hold (grasp), or carry above the goal, lower, open and rise
-(pick-and-place, repeated for each sub-goal). Each step commands a fraction
+(pick-and-place, repeated for each sub-goal: where the released object lies
+between the open jaws, they close on it again there, without rising and
+coming down again). Each step commands a fraction
 of the remaining error, clipped to the controller's range, so it is
 closed-loop and recovers from pushes. Under an action delay it acts on the
 TCP pose its command will meet (:mod:`.in_flight`), and waits the delay
@@ -47,6 +49,10 @@ FUNNEL_BASE, FUNNEL_SLOPE = 0.006, 0.1
 FUNNEL_YAW = 0.2  # rad; the descent goes on turning the jaws, which must be within AT_OBJECT_YAW to close
 AT_OBJECT_HEIGHT = 0.008  # m of height error within which the jaws are at the grasp point
 AT_OBJECT_YAW = 0.05  # rad
+# a released object within this of the TCP (across and in height) is grasped again where it lies: rising and
+# coming down again would put the jaws around it twice, once to open and once to close, which a learner that
+# sees both cannot tell apart (it waited there, drifting, in most of its missed picks)
+REGRASP_REACH = 0.012  # m
 
 
 def gripper_yaw(tcp_quat: torch.Tensor) -> torch.Tensor:
@@ -152,6 +158,12 @@ class PickPlaceExpert:
             | ((phase == CARRY) & reached) | ((phase == LOWER) & reached) \
             | ((phase == OPEN) & (self.timer >= OPEN_STEPS + delay)) | ((phase == RETREAT) & reached)
         new_phase = torch.where(advance, self.next_phase[phase], phase)
+        released = advance & (phase == OPEN)
+        if self.place and bool(released.any()):
+            offset = tcp_p - grasp_point
+            in_jaws = (torch.linalg.norm(offset[:, :2], dim=1) < REGRASP_REACH) & (offset[:, 2].abs() < REGRASP_REACH)
+            regrasp = released & in_jaws & ~env.evaluate()["success"]  # (re-evaluating a state changes nothing)
+            new_phase = torch.where(regrasp, torch.full_like(new_phase, CLOSE), new_phase)
         self.timer = torch.where(advance, torch.zeros_like(self.timer), self.timer)
         lifting = advance & (new_phase == LIFT_UP)
         # the lift is measured from the grasp point of the object resting on the table (where the expert's own
