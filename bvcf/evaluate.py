@@ -77,6 +77,10 @@ class EvaluateConfig:
     """processes running (method, task, level) cells side by side"""
     overwrite: bool = False
     """discard the trials already in --out (needed when the settings or a checkpoint differ)"""
+    compile: bool = False
+    """compile each policy's per-step inference where the method supports it (``Policy.compile_inference``,
+    BVCF and its ablations; needs a C++ compiler); its closed-loop and policy Hz figures are then the compiled
+    ones"""
 
 
 def resolved(config: EvaluateConfig) -> EvaluateConfig:
@@ -238,6 +242,8 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
         if progress is not None:
             progress.update(len(todo))
         return dict(label=label, task=task, level=level, ran=0, missing=str(error))
+    if config.compile and policy is not None:
+        policy.compile_inference()
     disturbance = level_disturbance(level)
     env = ManiSkillTorchRLEnv(task, camera_size=camera_size_of(config, checkpoint), seed=todo[0],
                               disturbance=disturbance, scene_camera=config.record)  # only recordings keep it

@@ -50,6 +50,12 @@ class Policy(nn.Module):
         """One step for a (B,) batch of observations -> ``action`` (B, 7) and the diagnostics the method has."""
         raise NotImplementedError
 
+    def compile_inference(self) -> bool:
+        """Compile what ``act`` runs at every step (``torch.compile``; on the CPU it needs a C++ compiler) where
+        the method supports it; True if it did. The first steps then take the compilation's seconds, and a
+        new batch size compiles again. Default: nothing (False)."""
+        return False
+
     def loss(self, batch: TensorDict) -> TensorDict:
         """Named loss terms (``loss`` the total) of a (B, T) window batch; methods that learn offline."""
         raise NotImplementedError(f"{type(self).__name__} does not learn from demonstrations")

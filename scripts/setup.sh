@@ -37,6 +37,7 @@ system_packages() {
   dpkg-query -W -f='${Status}' libvulkan1 2>/dev/null | grep -q "ok installed" || wanted+=(libvulkan1)
   [ -x /usr/bin/chromium ] || wanted+=(chromium)
   [ -x /usr/bin/chromedriver ] || wanted+=(chromium-driver)
+  command -v g++ >/dev/null 2>&1 || wanted+=(g++)  # torch.compile's CPU backend (compiled inference)
   local need_mesa=0
   have_gpu_vulkan || lavapipe_ok || need_mesa=1
   [ ${#wanted[@]} -eq 0 ] && [ $need_mesa = 0 ] && return 0

@@ -388,6 +388,46 @@ def test_with_a_goal_the_latched_arm_carries_the_object_to_the_goal_after_the_ja
     assert not torch.allclose(free["nodes"][:, 1], moved["nodes"][:, 1])
 
 
+def test_close_to_the_target_act_servoes_to_the_estimate_it_made_from_higher_up():
+    """``approach_anchor``: below the anchor height the target estimate is the last one made from above it;
+    closing the gripper drops the anchor, so after a release close up the current estimate is used."""
+    torch.manual_seed(0)
+    frames = fake_batch(b=1, t=3)["observation"][0]
+    policy = BVCFPolicy(BVCFConfig(approach_anchor=0.07)).eval()
+    with torch.no_grad():
+        estimates = [policy._step_features(frames[k:k + 1])["estimate"] for k in range(3)]
+        policy.head[-1].weight[6] = 0.0
+
+        def act(k, height, gripper):  # frame k, the TCP that high above the first frame's estimate
+            obs = frames[k:k + 1].clone()
+            obs["tcp_pose"][0, :3] = estimates[0][0] + torch.tensor([0.0, 0.0, height])
+            policy.head[-1].bias[6] = gripper
+            return policy.act(obs)["visual_target"]
+
+        torch.testing.assert_close(act(0, 0.2, 10.0), estimates[0])  # from above: the current estimate
+        torch.testing.assert_close(act(1, 0.03, -10.0), estimates[0])  # close up: the one from above
+        torch.testing.assert_close(act(2, 0.03, 10.0), estimates[2])  # the jaws closed: anchor dropped
+        torch.testing.assert_close(act(1, 0.03, 10.0), estimates[1])  # released close up: no anchor yet
+        policy.config.approach_anchor = 0.0
+        policy.reset()
+        act(0, 0.2, 10.0)
+        torch.testing.assert_close(act(1, 0.03, 10.0), estimates[1])  # off: always the current estimate
+    assert not torch.allclose(estimates[0], estimates[1])
+
+
+def test_compiled_inference_acts_as_the_eager_policy():
+    """``compile_inference`` compiles act's per-step graph: the same actions, step after step (the memory too)."""
+    torch.manual_seed(0)
+    policy = BVCFPolicy().eval()
+    frames = fake_batch(b=1, t=3)["observation"][0]
+    with torch.no_grad():
+        eager = torch.stack([policy.act(frames[k:k + 1])["action"] for k in range(3)])
+        policy.reset()
+        assert policy.compile_inference()
+        compiled = torch.stack([policy.act(frames[k:k + 1])["action"] for k in range(3)])
+    torch.testing.assert_close(compiled, eager, atol=1e-5, rtol=1e-5)
+
+
 def test_keypoints_near_the_goal_can_be_weighted_out_of_the_target_estimate():
     """``goal_keypoints``: a keypoint's weight in the object estimate depends on its distance to the goal
     (the goal's marker is never where the object is picked); no effect until trained."""

@@ -32,6 +32,17 @@ def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
         results[f"act_ms_batch{batch}"] = bvcf * 1e3
         print(f"{batch:>6}{bvcf * 1e3:>10.2f}{batch / bvcf:>9.0f}{floor * 1e3:>9.3f}{bvcf / floor:>8.0f}")
 
+    obs = observation_batch(1, resolution)
+    compiled = BVCFPolicy().eval()
+    compiled.load_state_dict(policy.state_dict())
+    if compiled.compile_inference():
+        compiled.reset()
+        with torch.no_grad():  # the warm-up compiles
+            seconds = median_seconds(lambda: compiled.act(obs), repeats, warmup=compiled.config.memory + 2)
+        results["act_ms_batch1_compiled"] = seconds * 1e3
+        print(f"{'1':>6}{seconds * 1e3:>10.2f}{1 / seconds:>9.0f}   compiled (BVCFPolicy.compile_inference), "
+              f"x{results['act_ms_batch1'] / (seconds * 1e3):.2f} eager")
+
     policy.train()
     optimizer = torch.optim.Adam(policy.parameters(), lr=3e-4)
     windows, steps = 16, 8
@@ -48,5 +59,7 @@ def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
     results["train_samples_per_s"] = windows * steps / seconds
     print(f"training: {windows * steps / seconds:.0f} samples/s ({seconds * 1e3:.0f} ms per step of "
           f"{windows}x{steps})")
-    print(f"target: >= 500 Hz at batch 1  ->  measured {1e3 / results['act_ms_batch1']:.0f} Hz")
+    compiled_hz = f", compiled {1e3 / results['act_ms_batch1_compiled']:.0f} Hz" \
+        if "act_ms_batch1_compiled" in results else ""
+    print(f"target: >= 500 Hz at batch 1  ->  measured {1e3 / results['act_ms_batch1']:.0f} Hz eager{compiled_hz}")
     return results

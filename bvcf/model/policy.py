@@ -174,6 +174,17 @@ class BVCFConfig:
     5-10 cm of the approach: 0/100.)"""
     refine_weight: float = 0.01
     """weight of the refined target's Huber loss, in mm (1 mm beta): a 1 mm miss costs 0.005"""
+    approach_anchor: float = 0.0
+    """m (> 0): while the TCP is less than this high above the target estimate, ``act`` servoes to the estimate
+    it last made from higher up, instead of the current one (0: always the current one). The wrist camera
+    sees the object whole from above and loses it between the fingers close up: in the recorded held-out
+    picks of UR5eDynamicOps-v1 the estimate was 3-5 mm off at 7-15 cm above the object and 20-36 mm off in
+    the last 2 cm, where the arm followed it beside the object. The anchor is dropped while the gripper is
+    closed (the object moves with it) and taken again from above. Training windows servo to the current
+    estimate (the anchor is memory of ``act``, as the LSTM's window is). Measured on the 37/100 checkpoint of
+    that task (its first 30 held-out seeds): 11/30 at 0.07 m and 9/30 at 0.05, against 11/30 off; its missed
+    picks were arms that reached the object and then waited there with open jaws, drifting, which the
+    anchor does not change (see the pick-and-place expert's regrasp)"""
 
 
 @dataclass
@@ -234,8 +245,11 @@ class BVCFPolicy(Policy):
         self._latch_point: Optional[torch.Tensor] = None  # (B, 3)
         self._latch_steps: Optional[torch.Tensor] = None  # (B,) steps latched so far
         self._last_gripper: Optional[torch.Tensor] = None  # (B,) the previous gripper command
+        self._anchor: Optional[torch.Tensor] = None  # (B, 3) the target estimate last made from above
+        self._anchor_valid: Optional[torch.Tensor] = None  # (B,) bool
         self._history: Optional[torch.Tensor] = None  # (B, memory, .): the last steps' inputs of the LSTM
         self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset
+        self._compiled_features = None  # act's per-step graph, once compile_inference has compiled it
 
     # one time step, flattened over (B*T) ---------------------------------------
     def _step_features(self, obs: TensorDict) -> dict:
@@ -261,6 +275,9 @@ class BVCFPolicy(Policy):
             correction_xy = heading_to_world(self.refine_head(cues) * REFINE_UNIT, tcp[:, 3:7])
             estimate = torch.cat([estimate[:, :2] + correction_xy, estimate[:, 2:]], -1)
             lateral = 0.0
+        if "approach_anchored" in obs.keys():  # act's memory: the estimate last made from higher up
+            estimate = torch.where(obs["approach_anchored"].reshape(-1, 1).bool(), obs["approach_anchor"].float(),
+                                   estimate)
         reach = offset.new_tensor([lateral, lateral, 0.2])
         target = estimate + reach * offset  # x_d the control branch servoes to: up to 20 cm above the target
         latched = self._latch_of(obs)
@@ -323,6 +340,13 @@ class BVCFPolicy(Policy):
             return None
         return obs["hold_latched"].reshape(-1).bool()
 
+    def compile_inference(self) -> bool:
+        """``act``'s per-step graph (perception, control branch, UAAF, node encoders: about 900 small operators
+        at batch 1) compiled once with ``torch.compile``; training is left eager. Measured by
+        ``python -m bvcf.bench --only policy``: see the README."""
+        self._compiled_features = torch.compile(self._step_features, dynamic=False)
+        return True
+
     def fit_to_data(self, steps: TensorDict) -> None:
         """The normalisation statistics of the demonstrations' observations."""
         self.normalizer.fit(steps["observation"])
@@ -366,6 +390,7 @@ class BVCFPolicy(Policy):
         self._latch_point[env_ids] = 0.0
         self._latch_steps[env_ids] = 0
         self._last_gripper[env_ids] = 1.0
+        self._anchor_valid[env_ids] = False
 
     @torch.no_grad()
     def act(self, obs: TensorDict) -> TensorDict:
@@ -378,11 +403,23 @@ class BVCFPolicy(Policy):
             self._latch_point = torch.zeros(b, 3, device=obs.device)
             self._latch_steps = torch.zeros(b, dtype=torch.long, device=obs.device)
             self._last_gripper = torch.ones(b, device=obs.device)
+            self._anchor = torch.zeros(b, 3, device=obs.device)
+            self._anchor_valid = torch.zeros(b, dtype=torch.bool, device=obs.device)
         self._latched, self._latch_point, self._latch_steps = step_latch(
             self._latched, self._latch_point, self._latch_steps, self._last_gripper, obs["tcp_pose"][:, :3].float())
         obs = obs.clone(False)
         obs["hold_latched"], obs["hold_position"], obs["hold_steps"] = self._latched, self._latch_point, self._latch_steps
-        step = self._step_features(obs)
+        height = self.config.approach_anchor
+        if height > 0:
+            tcp_z = obs["tcp_pose"][:, 2].float()
+            self._anchor_valid &= ~self._latched
+            obs["approach_anchor"] = self._anchor
+            obs["approach_anchored"] = self._anchor_valid & (tcp_z - self._anchor[:, 2] < height)
+        step = (self._compiled_features or self._step_features)(obs)
+        if height > 0:  # an estimate made from high enough above its target becomes the anchor
+            fresh = ~obs["approach_anchored"] & ~self._latched & (tcp_z - step["estimate"][:, 2] >= height)
+            self._anchor = torch.where(fresh[:, None], step["estimate"], self._anchor)
+            self._anchor_valid |= fresh
         updated, attention = self.temporal.attend(step["nodes"])  # this step's graph attention, computed once
         inputs = self.temporal.step_input(updated)
         if self._history is None:
