@@ -92,6 +92,26 @@ def test_lighting_changes_between_and_within_episodes():
     lit.close(), clean.close()
 
 
+def test_the_light_changes_wherever_something_renders_and_is_left_alone_where_nothing_does():
+    """The lighting is set only where it can be seen: with camera observations or a render mode."""
+    knobs = dict(light_intensity_range=0.9, light_change_period_s=1.0)
+    colours = {}
+    for name, kwargs in (("rgbd", dict(obs_mode="rgbd", camera_width=32, camera_height=32)),
+                         ("state, rendered", dict(obs_mode="state", render_mode="rgb_array")),
+                         ("state", dict(obs_mode="state"))):
+        env = gym.make("UR5eTable-v1", **kwargs, **knobs)
+        env.reset(seed=1)
+        light = env.unwrapped.disturbances.scene.lights[0][0]
+        seen = []
+        for _ in range(6):
+            env.step(env.unwrapped.hold_action())
+            seen.append(tuple(light.color))
+        colours[name] = len(set(seen))
+        env.close()
+    assert colours["rgbd"] > 1 and colours["state, rendered"] > 1
+    assert colours["state"] == 1
+
+
 def test_occluder_hides_part_of_the_scene_camera_view():
     occluded, clean = _table(occlusion_prob=1.0, occluder_size=0.1), _table()
     hidden = []

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from copy import deepcopy
 
 import numpy as np
@@ -18,7 +19,6 @@ from mani_skill.agents.controllers import (
 )
 from mani_skill.agents.registration import register_agent
 from mani_skill.sensors.camera import CameraConfig
-from mani_skill.utils import common
 
 from . import constants as C
 from .ft_sensor import FTSensorConfig, WristFTSensor
@@ -155,14 +155,17 @@ class UR5e(BaseAgent):
         return qpos[:, idx[0]] + qpos[:, idx[1]]
 
     def is_grasping(self, object, min_force: float = 0.5, max_angle: float = 85.0) -> torch.Tensor:
-        """Both pads press on ``object`` with at least ``min_force`` N, pushing it inwards."""
-        flags = []
-        for link, sign in zip(self.fingers, (1.0, -1.0)):
-            force = self.scene.get_pairwise_contact_forces(link, object)
-            opening_dir = sign * link.pose.to_transformation_matrix()[..., :3, 1]
-            angle = common.compute_angle_between(opening_dir, force)
-            flags.append((torch.linalg.norm(force, dim=1) >= min_force) & (torch.rad2deg(angle) <= max_angle))
-        return flags[0] & flags[1]
+        """Both pads press on ``object`` with at least ``min_force`` N, pushing it inwards (within ``max_angle``
+        degrees of the pad's opening direction, its link's y axis, the left pad's +y and the right pad's -y).
+        Both pads at once: the angle test as a cosine, the axis from the quaternion (no rotation matrices)."""
+        force = torch.stack([self.scene.get_pairwise_contact_forces(link, object) for link in self.fingers], 1)
+        quaternion = torch.stack([link.pose.q for link in self.fingers], 1).to(force.dtype)  # (N, 2, 4) wxyz
+        w, x, y, z = quaternion.unbind(-1)
+        y_axis = torch.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], -1)
+        opening = y_axis * torch.tensor([1.0, -1.0], dtype=force.dtype, device=force.device)[:, None]
+        magnitude = torch.linalg.norm(force, dim=-1)
+        inward = (opening * force).sum(-1) >= math.cos(math.radians(max_angle)) * magnitude
+        return ((magnitude >= min_force) & inward).all(1)
 
     def is_static(self, threshold: float = 0.2) -> torch.Tensor:
         qvel = self.robot.get_qvel()[..., : len(self.arm_joint_names)]

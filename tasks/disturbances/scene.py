@@ -10,6 +10,7 @@ import numpy as np
 import sapien
 import torch
 
+from mani_skill.envs.utils.observations import ALL_VISUAL_TEXTURES
 from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_matrix, matrix_to_quaternion
 from mani_skill.utils.structs.pose import Pose
 
@@ -32,6 +33,12 @@ def unit_vectors(n: int, generator: torch.Generator) -> torch.Tensor:
 def rotation_about(axis: torch.Tensor, angle) -> torch.Tensor:
     """(3, 3) rotation by ``angle`` rad about the unit ``axis`` (3,)."""
     return axis_angle_to_matrix(axis * torch.as_tensor(angle, dtype=axis.dtype))
+
+
+def renders(env) -> bool:
+    """Whether ``env`` renders anything: camera textures in its observations, or a render mode."""
+    visual = env.obs_mode_struct.visual
+    return env.render_mode is not None or any(getattr(visual, texture) for texture in ALL_VISUAL_TEXTURES)
 
 
 def _matrix_to_pose(m: torch.Tensor):
@@ -131,11 +138,13 @@ class SceneEffects:
                 camera._cached_local_pose = None  # what RenderCamera.set_local_pose clears after a change
 
     def update(self, env, env_idx: Optional[torch.Tensor] = None) -> None:
-        """Lights and the occluder at the envs' current time."""
+        """Lights and the occluder at the envs' current time. The lights only where something renders (camera
+        observations, a render mode): they change no state, and setting them per env and light was a fifth
+        of a state-observation step of UR5eDynamicOps-v1."""
         c = self.config
         t = env.elapsed_steps.double().cpu() * env.control_timestep
         idx = range(self.num_envs) if env_idx is None else env_idx.tolist()
-        if self.changes_lighting:
+        if self.changes_lighting and renders(env):
             period = c.light_change_period_s
             drift = torch.sin(2 * math.pi * t / period + self.light_phase) if period > 0 else torch.zeros_like(t)
             scale = (self.light_scale * (1 + c.light_intensity_range * drift)).clamp(min=0.05)
