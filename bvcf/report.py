@@ -1,4 +1,4 @@
-"""The evaluation's report: Tables 1-2 (Markdown and CSV), Figures 2-5 (PNG) and ``report.md``.
+"""The evaluation's report: Tables 1-2 (Markdown and CSV), Figures 2-6 (PNG) and ``report.md``.
 
 Tables 1 (methods) and 2 (ablations) have one row per (method, task) cell,
 every statistic computed within the cell (:func:`cell_rows`): success with
@@ -13,6 +13,9 @@ against the number of trials; Figure 3: trajectory error over time with the
 disturbance events marked; Figure 4: BVCF's fusion weights over time with
 the events; Figure 5: GAT-TF's attention at key moments (the first step and
 the first steps after disturbance events), from the episode recordings.
+Figure 6 of the paper compares the methods on a real robot, which cannot be
+measured here; in its place the report shows the sim-to-sim transfer that
+can: success at ``none``, ``moderate`` and ``strong`` per method and task.
 """
 
 from __future__ import annotations
@@ -232,6 +235,54 @@ def figure_success_vs_trials(trials: list[dict], methods, tasks, level, path: Pa
     plt.close(fig)
 
 
+TRANSFER_LEVELS = ("none", "moderate", "strong")
+"""the disturbance levels of Figure 6's substitute, from the clean simulation to the harshest"""
+
+
+def transfer_rates(trials: list[dict], methods, tasks) -> dict[tuple[str, str], dict[str, tuple[int, int]]]:
+    """(task, method) -> {disturbance level: (successes, trials)} for the levels of ``TRANSFER_LEVELS`` that
+    ran (by the disturbance each trial met, so a task's own level counts as the level it is)."""
+    rates = {}
+    for task in tasks:
+        for method in methods:
+            cell = {}
+            for level in TRANSFER_LEVELS:
+                ran = [t for t in _trials(trials, method, task) if t["disturbance"] == level]
+                if ran:
+                    cell[level] = (sum(bool(t["success"]) for t in ran), len(ran))
+            if cell:
+                rates[(task, method)] = cell
+    return rates
+
+
+def figure_transfer(trials: list[dict], methods, tasks, path: Path) -> None:
+    """Figure 6's substitute: success (95% Wilson intervals) at each disturbance level, per method and task."""
+    rates = transfer_rates(trials, methods, tasks)
+    fig, axes = plt.subplots(1, max(len(tasks), 1), figsize=(4.8 * max(len(tasks), 1), 3.6), squeeze=False)
+    width = 0.8 / len(TRANSFER_LEVELS)
+    for ax, task in zip(axes[0], tasks):
+        shown = [m for m in methods if (task, m) in rates]
+        for j, level in enumerate(TRANSFER_LEVELS):
+            xs, ys, errs = [], [], [[], []]
+            for i, method in enumerate(shown):
+                if level in rates[(task, method)]:
+                    k, n = rates[(task, method)][level]
+                    low, high = wilson_interval(k, n)
+                    xs.append(i + (j - 1) * width)
+                    ys.append(100 * k / n)
+                    errs[0].append(100 * (k / n - low))
+                    errs[1].append(100 * (high - k / n))
+            if xs:
+                ax.bar(xs, ys, width, yerr=errs, capsize=2, label=level)
+        ax.set_xticks(range(len(shown)), shown, rotation=30, ha="right", fontsize=7)
+        ax.set(title=task, ylabel="success (%)", ylim=(0, 105))
+    axes[0][0].legend(title="disturbance", fontsize=7)
+    fig.suptitle("Figure 6 (in place of the real-robot comparison): success across disturbance levels")
+    fig.tight_layout()
+    save_figure(fig, path)
+    plt.close(fig)
+
+
 def _first_recordings(out: Path, trials: list[dict], methods, task: str, level: str) -> dict[str, Recording]:
     found = {}
     for method in methods:
@@ -351,9 +402,14 @@ def write_report(out: Path, results: dict) -> Path:
     figure_trajectory_error(out, trials, all_methods, precise, level, out / "figure3_trajectory_error.png")
     figure_fusion_weights(out, trials, all_methods, dynamic, level, out / "figure4_fusion_weights.png")
     figure_attention(out, trials, dynamic, level, out / "figure5_attention.png")
+    figure_transfer(trials, all_methods, tasks, out / "figure6_sim_to_sim.png")
     sections.append("## Figures\n\n" + "\n\n".join(
         f"![{name}]({name}.png)" for name in ("figure2_success_vs_trials", "figure3_trajectory_error",
-                                               "figure4_fusion_weights", "figure5_attention")) + "\n")
+                                               "figure4_fusion_weights", "figure5_attention",
+                                               "figure6_sim_to_sim")) + "\n\n"
+        "Figure 6 of the paper is a real-robot comparison: there is no robot here, so it is not measured. "
+        "In its place, the sim-to-sim transfer this project can measure: each method's success at the "
+        "`none`, `moderate` and `strong` disturbance levels that ran, per task (95% Wilson intervals).\n")
     if results.get("missing"):
         sections.append("## Not evaluated\n\n" + "\n".join(f"- {m['message']}" for m in results["missing"]) + "\n")
     sections.append("## Versions and checkpoints\n\n" + "\n".join(

@@ -60,7 +60,7 @@ def test_a_tiny_run_writes_tables_figures_report_and_reports_the_missing_method(
     results = evaluate(tiny(runs, tmp_path))
     for name in ("table1.md", "table1.csv", "table2.md", "table2.csv", "figure2_success_vs_trials.png",
                  "figure3_trajectory_error.png", "figure4_fusion_weights.png", "figure5_attention.png",
-                 "report.md", "results.json"):
+                 "figure6_sim_to_sim.png", "report.md", "results.json"):
         assert (tmp_path / name).stat().st_size > 0, name
     # dvs has no checkpoint: named with the command that trains it; bvcf and ibvs ran
     assert {t["method"] for t in results["trials"]} == {"bvcf", "ibvs"}

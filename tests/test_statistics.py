@@ -133,3 +133,17 @@ def test_python_m_bvcf_report_regenerates_the_tables_from_the_trial_files_alone(
     empty = subprocess.run([sys.executable, "-m", "bvcf.report", str(tmp_path / "nothing")], capture_output=True,
                            text=True, timeout=300)
     assert empty.returncode == 1 and "no trial files" in empty.stderr
+
+
+def test_figure_6s_substitute_counts_success_at_each_disturbance_level_a_trial_met(tmp_path):
+    """Success per (task, method) at none / moderate / strong, by the disturbance each trial met (a task whose own
+    level is moderate counts its default trials there); levels not run are absent, not zero."""
+    from bvcf.report import figure_transfer, transfer_rates
+
+    trials = [trial("bvcf", "A", s, s < 9, level="default", disturbance="none") for s in range(10)]
+    trials += [trial("bvcf", "A", s, s < 3, level="strong", disturbance="strong") for s in range(10)]
+    trials += [trial("dvs", "B", s, s < 5, level="default", disturbance="moderate") for s in range(10)]
+    rates = transfer_rates(trials, ("bvcf", "dvs"), ["A", "B"])
+    assert rates == {("A", "bvcf"): {"none": (9, 10), "strong": (3, 10)}, ("B", "dvs"): {"moderate": (5, 10)}}
+    figure_transfer(trials, ("bvcf", "dvs"), ["A", "B"], tmp_path / "figure6.png")
+    assert (tmp_path / "figure6.png").stat().st_size > 0
