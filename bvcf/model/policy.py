@@ -133,9 +133,10 @@ class BVCFConfig:
     an input of the proprioceptive node, relative to the TCP, and, with ``hold_latch``, the latched target
     moves on to it: after the hold wait the arm servoes to the goal's horizontal position at a height above
     the latch point that ``goal_lift`` learns from where the goal is (carry high, lower over it). Measured on
-    UR5eDynamicOps-v1 (python -m bvcf.train, 100 held-out seeds): 37/100 (250 demonstrations, 50 epochs).
-    The height above the goal instead (so that jaws closed again in the air do not latch the floor up there)
-    gave 0/100 (400 demonstrations, 25 epochs) and 17/100 (250, 50, with ``goal_keypoints``). The keypoints
+    UR5eDynamicOps-v1 (python -m bvcf.train, 100 held-out seeds): 86/100 (250 demonstrations, 50 epochs, of
+    the expert that grasps a released object again where it lies); 37/100 on the same budget when the expert
+    rose and came down on it again. With that expert, the height above the goal instead (so that jaws
+    closed again in the air do not latch the floor up there) gave 0/100 (400 demonstrations, 25 epochs) and 17/100 (250, 50, with ``goal_keypoints``). The keypoints
     estimate the object to pick (see ``goal_keypoints``); the goal is the task's specification, as
     ManiSkill's PickCube-v1 gives its ``goal_pos`` (a departure from the paper, whose x_d is always visual)"""
     goal_keypoints: bool = False
