@@ -136,9 +136,10 @@ class BVCFConfig:
     UR5eDynamicOps-v1 (python -m bvcf.train, 100 held-out seeds): 86/100 (250 demonstrations, 50 epochs, of
     the expert that grasps a released object again where it lies); 37/100 on the same budget when the expert
     rose and came down on it again. With that expert, the height above the goal instead (so that jaws
-    closed again in the air do not latch the floor up there) gave 0/100 (400 demonstrations, 25 epochs) and 17/100 (250, 50, with ``goal_keypoints``). The keypoints
-    estimate the object to pick (see ``goal_keypoints``); the goal is the task's specification, as
-    ManiSkill's PickCube-v1 gives its ``goal_pos`` (a departure from the paper, whose x_d is always visual)"""
+    closed again in the air do not latch the floor up there) gave 0/100 (400 demonstrations, 25 epochs) and
+    17/100 (250, 50, with ``goal_keypoints``). The keypoints estimate the object to pick (see
+    ``goal_keypoints``); the goal is the task's specification, as ManiSkill's PickCube-v1 gives its
+    ``goal_pos`` (a departure from the paper, whose x_d is always visual)"""
     goal_keypoints: bool = False
     """with ``goal``: each keypoint's weight in the target estimate also depends on its distance to the goal
     (``goal_keypoint``, learned, no effect at initialisation). The goal's marker is a salient spot where the
