@@ -300,6 +300,21 @@ def versions() -> dict:
     return found
 
 
+def _earlier_results(out: Path) -> dict:
+    """The folder's ``results.json`` from earlier runs (commands, checkpoints, missing methods), where its trials
+    are still there; empty otherwise."""
+    path = out / "results.json"
+    if not path.is_file() or not any((out / "trials").glob("*.jsonl")):
+        return {}
+    try:
+        saved = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return {}
+    if not isinstance(saved, dict):
+        return {}
+    return dict(saved, commands=saved.get("commands", [saved["command"]] if "command" in saved else []))
+
+
 def evaluate(config: EvaluateConfig) -> dict:
     """Run (or finish) the evaluation and write ``results.json`` and the report; returns the results."""
 
@@ -329,14 +344,21 @@ def evaluate(config: EvaluateConfig) -> dict:
     missing = {(o["label"], o["task"]): o["missing"] for o in outcomes if "missing" in o}
     for message in dict.fromkeys(missing.values()):
         print(f"skipped: {message}")
-    trials = [t for t in read_trials(out) if t["method"] in config.methods and t["task"] in config.tasks
-              and t["level"] in config.levels and t["trial"] < config.trials]
+    # the folder is the unit: cells filled by earlier runs (other tasks, methods or levels) stay in it
+    trials = [t for t in read_trials(out) if t["trial"] < config.trials]
     used = {(t["method"], t["task"]) for t in trials}
-    results = dict(command=" ".join(["python -m bvcf.evaluate", *sys.argv[1:]]), versions=versions(),
+    earlier = {} if config.overwrite else _earlier_results(out)
+    command = " ".join(["python -m bvcf.evaluate", *sys.argv[1:]])
+    cells = dict(earlier.get("checkpoints", {}))
+    cells.update({f"{label}/{task}": dict(path=str(path), sha256=hashes[f"{label}/{task}"])
+                  for (label, task), path in checkpoints.items() if f"{label}/{task}" in hashes})
+    unmet = {(m["method"], m["task"]): m["message"] for m in earlier.get("missing", [])}
+    unmet.update(missing)
+    results = dict(command=command, commands=list(dict.fromkeys([*earlier.get("commands", []), command])),
+                   versions=versions(),
                    config={k: (str(v) if isinstance(v, Path) else v) for k, v in vars(config).items()},
-                   checkpoints={f"{label}/{task}": dict(path=str(path), sha256=hashes[f"{label}/{task}"])
-                                for (label, task), path in sorted(checkpoints.items()) if (label, task) in used},
-                   missing=[dict(method=m, task=t, message=msg) for (m, t), msg in missing.items()],
+                   checkpoints={cell: cells[cell] for cell in sorted(cells) if tuple(cell.split("/", 1)) in used},
+                   missing=[dict(method=m, task=t, message=msg) for (m, t), msg in unmet.items() if (m, t) not in used],
                    trials=trials)
     atomic_write_json(out / "results.json", results, indent=1)
     report = write_report(out, results)

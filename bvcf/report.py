@@ -373,7 +373,8 @@ def write_report(out: Path, results: dict) -> Path:
     tasks = list(dict.fromkeys(t["task"] for t in trials)) or list(results["config"].get("tasks", []))
     levels = list(dict.fromkeys(t["level"] for t in trials)) or [DEFAULT_LEVEL]
     level = DEFAULT_LEVEL if DEFAULT_LEVEL in levels else levels[0]
-    sections = [f"# Evaluation report\n\n`{results['command']}`\n",
+    commands = results.get("commands") or [results["command"]]
+    sections = ["# Evaluation report\n\n" + "\n".join(f"`{c}`  " for c in commands) + "\n",
                 f"Trials per cell: up to {results['config'].get('trials')}; seeds from "
                 f"{results['config'].get('seed_start')} (held out from training); level `{level}` in the tables. "
                 "Every statistic is computed per (method, task) cell. Success: 95% Wilson score intervals. "
@@ -438,7 +439,8 @@ def regenerate(folder: Path) -> Path:
     config = dict(saved.get("config", {}))
     config.setdefault("trials", max(t["trial"] for t in trials) + 1)
     config.setdefault("seed_start", min(t["seed"] - t["trial"] for t in trials))
-    results = dict(command=saved.get("command", f"python -m bvcf.report {folder}"), config=config,
+    results = dict(command=saved.get("command", f"python -m bvcf.report {folder}"),
+                   commands=saved.get("commands", []), config=config,
                    versions=saved.get("versions", {}), checkpoints=saved.get("checkpoints", {}),
                    missing=saved.get("missing", []), trials=trials)
     return write_report(folder, results)

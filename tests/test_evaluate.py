@@ -110,3 +110,21 @@ def test_resume_reruns_nothing_and_an_interrupted_run_keeps_its_finished_trials(
     evaluate(config)
     assert calls == []  # nothing reruns
     assert sorted(t["seed"] for t in read_trials(tmp_path)) == [EVAL_SEED_START, EVAL_SEED_START + 1]
+
+
+def test_a_folder_filled_over_several_runs_reports_every_cell_in_it(runs, tmp_path, monkeypatch):
+    """A second run on another level adds its cells to results.json and the tables without dropping the first
+    run's, and both commands are kept."""
+    import sys
+
+    monkeypatch.setattr(sys, "argv", ["evaluate", "--methods", "ibvs"])
+    first = evaluate(tiny(runs, tmp_path, methods=("ibvs",), trials=1))
+    monkeypatch.setattr(sys, "argv", ["evaluate", "--methods", "ibvs", "bvcf", "--levels", "strong"])
+    second = evaluate(tiny(runs, tmp_path, methods=("ibvs", "bvcf"), levels=("strong",), trials=1))
+    assert {(t["method"], t["level"]) for t in first["trials"]} == {("ibvs", "moderate")}
+    assert {(t["method"], t["level"]) for t in second["trials"]} == {("ibvs", "moderate"), ("ibvs", "strong"),
+                                                                      ("bvcf", "strong")}
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert len(saved["commands"]) == 2 and len(saved["trials"]) == 3
+    assert "bvcf/UR5eGrasp-v1" in saved["checkpoints"]
+    assert "--levels strong" in (tmp_path / "report.md").read_text()
