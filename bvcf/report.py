@@ -272,8 +272,8 @@ def figure_transfer(trials: list[dict], methods, tasks, path: Path) -> None:
                     ys.append(100 * k / n)
                     errs[0].append(100 * (k / n - low))
                     errs[1].append(100 * (high - k / n))
-            if xs:
-                ax.bar(xs, ys, width, yerr=errs, capsize=2, label=level)
+            if xs:  # one colour per level on every panel, whichever levels a panel has
+                ax.bar(xs, ys, width, yerr=errs, capsize=2, label=level, color=f"C{j}")
         ax.set_xticks(range(len(shown)), shown, rotation=30, ha="right", fontsize=7)
         ax.set(title=task, ylabel="success (%)", ylim=(0, 105))
     axes[0][0].legend(title="disturbance", fontsize=7)
