@@ -172,10 +172,13 @@ def table_note(rows: list[dict], results: dict, level: str) -> str:
     """What stands under a table: seeds, trials, level, the comparisons' family and the command."""
     config = results["config"]
     trials = max((row["n"] for row in rows), default=0)
+    commands = results.get("commands") or [results["command"]]
     return (f"Seeds {config.get('seed_start')}.. (held out from training), up to {trials} trials per cell, "
             f"disturbance level `{level}`; every method met the same seeds. p-values are Bonferroni-corrected "
             f"over the {comparisons(rows)} comparisons of this table (methods x tasks). Cliff's delta is BVCF "
-            f"(Full) against the method: positive where BVCF succeeds more. Command: `{results['command']}`\n")
+            f"(Full) against the method: positive where BVCF succeeds more. "
+            + ("Commands (one folder, filled over several runs): " if len(commands) > 1 else "Command: ")
+            + "; ".join(f"`{c}`" for c in commands) + "\n")
 
 
 def _write_table(out: Path, name: str, header: list[str], body: list[list[str]]) -> str:
