@@ -12,8 +12,9 @@ method without one is reported with the command that trains it and the
 others still run. Each finished trial is appended to
 ``<out>/trials/<method>__<task>__<level>.jsonl`` at once, so an interrupted
 run loses no finished trial and a rerun skips them. At the end
-``results.json`` (every trial, the command, versions, checkpoint hashes) and
-the report (:mod:`bvcf.report`) are written.
+``results.json`` (every run's command, versions, checkpoint hashes, and per
+cell its trial file, trials, successes and evaluation wall time) and the
+report (:mod:`bvcf.report`) are written.
 """
 
 from __future__ import annotations
@@ -300,6 +301,20 @@ def versions() -> dict:
     return found
 
 
+def cell_summaries(trials: list[dict]) -> list[dict]:
+    """One line per (method, task, level) cell: its trial file, trials, successes and evaluation wall time."""
+    cells: dict[tuple, dict] = {}
+    for t in trials:
+        key = (t["method"], t["task"], t["level"])
+        cell = cells.setdefault(key, dict(method=key[0], task=key[1], level=key[2], disturbance=t.get("disturbance"),
+                                          trial_file=_cell_file(Path(), *key).as_posix(), trials=0,
+                                          successes=0, wall_s=0.0))
+        cell["trials"] += 1
+        cell["successes"] += int(bool(t["success"]))
+        cell["wall_s"] += float(t.get("wall_s") or 0.0)
+    return [dict(c, wall_s=round(c["wall_s"], 1)) for _, c in sorted(cells.items())]
+
+
 def _earlier_results(out: Path) -> dict:
     """The folder's ``results.json`` from earlier runs (commands, checkpoints, missing methods), where its trials
     are still there; empty otherwise."""
@@ -360,7 +375,9 @@ def evaluate(config: EvaluateConfig) -> dict:
                    checkpoints={cell: cells[cell] for cell in sorted(cells) if tuple(cell.split("/", 1)) in used},
                    missing=[dict(method=m, task=t, message=msg) for (m, t), msg in unmet.items() if (m, t) not in used],
                    trials=trials)
-    atomic_write_json(out / "results.json", results, indent=1)
+    # the trials themselves stay in trials/*.jsonl: results.json summarises each cell
+    atomic_write_json(out / "results.json", dict({k: v for k, v in results.items() if k != "trials"},
+                                                 cells=cell_summaries(trials)), indent=1)
     report = write_report(out, results)
     print(f"report: {report}")
     return results

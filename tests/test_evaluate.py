@@ -125,6 +125,9 @@ def test_a_folder_filled_over_several_runs_reports_every_cell_in_it(runs, tmp_pa
     assert {(t["method"], t["level"]) for t in second["trials"]} == {("ibvs", "moderate"), ("ibvs", "strong"),
                                                                       ("bvcf", "strong")}
     saved = json.loads((tmp_path / "results.json").read_text())
-    assert len(saved["commands"]) == 2 and len(saved["trials"]) == 3
+    assert len(saved["commands"]) == 2 and "trials" not in saved  # the trials are in trials/*.jsonl
+    assert {(c["method"], c["level"], c["trials"]) for c in saved["cells"]} == {
+        ("ibvs", "moderate", 1), ("ibvs", "strong", 1), ("bvcf", "strong", 1)}
+    assert all((tmp_path / c["trial_file"]).is_file() for c in saved["cells"])
     assert "bvcf/UR5eGrasp-v1" in saved["checkpoints"]
     assert "--levels strong" in (tmp_path / "report.md").read_text()

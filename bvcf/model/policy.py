@@ -251,7 +251,7 @@ class BVCFPolicy(Policy):
         self._anchor_valid: Optional[torch.Tensor] = None  # (B,) bool
         self._history: Optional[torch.Tensor] = None  # (B, memory, .): the last steps' inputs of the LSTM
         self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset
-        self._compiled_features = None  # act's per-step graph, once compile_inference has compiled it
+        self._compiled_graph = None  # act's per-step graph, once compile_inference has compiled it
 
     # one time step, flattened over (B*T) ---------------------------------------
     def _step_features(self, obs: TensorDict) -> dict:
@@ -342,11 +342,21 @@ class BVCFPolicy(Policy):
             return None
         return obs["hold_latched"].reshape(-1).bool()
 
+    def _act_graph(self, obs: TensorDict) -> dict:
+        """What ``act`` computes of one step before the LSTM's window: the step's features, its graph attention
+        (``updated``, ``attention``: a step's update depends on that step alone, so it is computed once) and
+        the LSTM's input gates of it (``inputs``)."""
+        step = self._step_features(obs)
+        step["updated"], step["attention"] = self.temporal.attend(step["nodes"])
+        step["inputs"] = self.temporal.step_input(step["updated"])
+        return step
+
     def compile_inference(self) -> bool:
-        """``act``'s per-step graph (perception, control branch, UAAF, node encoders: about 900 small operators
-        at batch 1) compiled once with ``torch.compile``; training is left eager. Measured by
-        ``python -m bvcf.bench --only policy``: see the README."""
-        self._compiled_features = torch.compile(self._step_features, dynamic=False)
+        """``act``'s per-step graph (:meth:`_act_graph`: perception, control branch, UAAF, node encoders, graph
+        attention; about 900 small operators at batch 1) compiled once with ``torch.compile``; the LSTM's
+        window and the head stay eager, and so does training. Measured by ``python -m bvcf.bench --only
+        policy``: see the README."""
+        self._compiled_graph = torch.compile(self._act_graph, dynamic=False)
         return True
 
     def fit_to_data(self, steps: TensorDict) -> None:
@@ -417,13 +427,12 @@ class BVCFPolicy(Policy):
             self._anchor_valid &= ~self._latched
             obs["approach_anchor"] = self._anchor
             obs["approach_anchored"] = self._anchor_valid & (tcp_z - self._anchor[:, 2] < height)
-        step = (self._compiled_features or self._step_features)(obs)
+        step = (self._compiled_graph or self._act_graph)(obs)
         if height > 0:  # an estimate made from high enough above its target becomes the anchor
             fresh = ~obs["approach_anchored"] & ~self._latched & (tcp_z - step["estimate"][:, 2] >= height)
             self._anchor = torch.where(fresh[:, None], step["estimate"], self._anchor)
             self._anchor_valid |= fresh
-        updated, attention = self.temporal.attend(step["nodes"])  # this step's graph attention, computed once
-        inputs = self.temporal.step_input(updated)
+        updated, attention, inputs = step["updated"], step["attention"], step["inputs"]
         if self._history is None:
             self._history = inputs.new_zeros(b, self.config.memory, inputs.shape[-1])
             self._count = torch.zeros(b, dtype=torch.long, device=updated.device)
