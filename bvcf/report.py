@@ -168,11 +168,16 @@ def _table(rows: list[dict]) -> tuple[list[str], list[list[str]]]:
     return TABLE_HEADER, body
 
 
+def run_commands(results: dict) -> list[str]:
+    """Every command that filled the evaluation folder (one, for results written before several were kept)."""
+    return results.get("commands") or [results["command"]]
+
+
 def table_note(rows: list[dict], results: dict, level: str) -> str:
     """What stands under a table: seeds, trials, level, the comparisons' family and the command."""
     config = results["config"]
     trials = max((row["n"] for row in rows), default=0)
-    commands = results.get("commands") or [results["command"]]
+    commands = run_commands(results)
     return (f"Seeds {config.get('seed_start')}.. (held out from training), up to {trials} trials per cell, "
             f"disturbance level `{level}`; every method met the same seeds. p-values are Bonferroni-corrected "
             f"over the {comparisons(rows)} comparisons of this table (methods x tasks). Cliff's delta is BVCF "
@@ -376,8 +381,7 @@ def write_report(out: Path, results: dict) -> Path:
     tasks = list(dict.fromkeys(t["task"] for t in trials)) or list(results["config"].get("tasks", []))
     levels = list(dict.fromkeys(t["level"] for t in trials)) or [DEFAULT_LEVEL]
     level = DEFAULT_LEVEL if DEFAULT_LEVEL in levels else levels[0]
-    commands = results.get("commands") or [results["command"]]
-    sections = ["# Evaluation report\n\n" + "\n".join(f"`{c}`  " for c in commands) + "\n",
+    sections = ["# Evaluation report\n\n" + "\n".join(f"`{c}`  " for c in run_commands(results)) + "\n",
                 f"Trials per cell: up to {results['config'].get('trials')}; seeds from "
                 f"{results['config'].get('seed_start')} (held out from training); level `{level}` in the tables. "
                 "Every statistic is computed per (method, task) cell. Success: 95% Wilson score intervals. "

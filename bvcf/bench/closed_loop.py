@@ -11,6 +11,7 @@ from bvcf.model.policy import BVCFPolicy
 from bvcf.rollout import run_episode
 
 from .env_steps import env_steps_per_second
+from .timing import compiled_copy
 
 
 def closed_loop_rate(policy, task: str, resolution: int, steps: int, scene_camera: bool) -> tuple[float, float, float]:
@@ -40,10 +41,8 @@ def bench_closed_loop(resolution: int = 128, steps: int = 200) -> dict[str, floa
     policy = BVCFPolicy().eval()
     both, *_ = closed_loop_rate(policy, task, resolution, steps, scene_camera=True)
     closed, share, policy_hz = closed_loop_rate(policy, task, resolution, steps, scene_camera=False)
-    compiled = BVCFPolicy().eval()
-    compiled.load_state_dict(policy.state_dict())
-    fast = compiled.compile_inference()
-    if fast:
+    compiled = compiled_copy(policy)
+    if compiled is not None:
         fast, fast_share, fast_hz = closed_loop_rate(compiled, task, resolution, steps, scene_camera=False)
     print(f"{'closed loop steps/s':<40}{closed:>8.1f}   the wrist camera rendered (what BVCF reads)")
     print(f"{'  with the scene camera too':<40}{both:>8.1f}   x{closed / both:.2f} without it")
@@ -52,10 +51,11 @@ def bench_closed_loop(resolution: int = 128, steps: int = 200) -> dict[str, floa
     print(f"{'policy act Hz (in the loop)':<40}{policy_hz:>8.1f}   share of the loop's time {share:.0%}")
     results = dict(closed_loop_steps_per_s=closed, closed_loop_with_scene_camera=both, env_steps_per_s=bare,
                    env_steps_wrist_only=bare_wrist, policy_hz=policy_hz, policy_share=share)
-    if fast:
+    compiled_rate = ""
+    if compiled is not None:
         print(f"{'closed loop, compiled policy':<40}{fast:>8.1f}   x{fast / closed:.2f} eager; act {fast_hz:.0f} Hz "
               f"in the loop, share {fast_share:.0%}")
         results.update(closed_loop_compiled=fast, policy_hz_compiled=fast_hz)
-    compiled_rate = f", compiled policy {fast:.0f}" if fast else ""
+        compiled_rate = f", compiled policy {fast:.0f}"
     print(f"target: >= 100 closed-loop steps/s  ->  measured {closed:.0f} eager{compiled_rate}")
     return results

@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from bvcf.envs import PROPRIO_SIZES, state_size
 from bvcf.model.policy import BVCFPolicy
 
-from .timing import median_seconds, observation_batch
+from .timing import compiled_copy, median_seconds, observation_batch
 
 
 def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
@@ -33,9 +33,8 @@ def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
         print(f"{batch:>6}{bvcf * 1e3:>10.2f}{batch / bvcf:>9.0f}{floor * 1e3:>9.3f}{bvcf / floor:>8.0f}")
 
     obs = observation_batch(1, resolution)
-    compiled = BVCFPolicy().eval()
-    compiled.load_state_dict(policy.state_dict())
-    if compiled.compile_inference():
+    compiled = compiled_copy(policy)
+    if compiled is not None:
         compiled.reset()
         with torch.no_grad():  # the warm-up compiles
             seconds = median_seconds(lambda: compiled.act(obs), repeats, warmup=compiled.config.memory + 2)

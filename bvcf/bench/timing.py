@@ -1,4 +1,5 @@
-"""What every benchmark shares: the median of repeated timings, and a synthetic observation batch."""
+"""What every benchmark shares: the median of repeated timings, a synthetic observation batch, and a compiled
+copy of a policy."""
 
 from __future__ import annotations
 
@@ -34,3 +35,11 @@ def observation_batch(batch: int, size: int):
         intrinsic=intrinsic.expand(batch, 3, 3).clone(), extrinsic=extrinsic.expand(batch, 3, 4).clone(),
         **{key: torch.randn(batch, size, generator=g) for key, size in PROPRIO_SIZES.items()},
         object_estimate=torch.randn(batch, ESTIMATE_SIZE, generator=g), batch_size=[batch])
+
+
+def compiled_copy(policy):
+    """A copy of ``policy`` (same weights, eval mode) with its per-step inference compiled
+    (``Policy.compile_inference``), or None where the method does not compile."""
+    copy = type(policy)(policy.config).eval()
+    copy.load_state_dict(policy.state_dict())
+    return copy if copy.compile_inference() else None
