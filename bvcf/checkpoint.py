@@ -12,6 +12,7 @@ what was trained; evaluation finds checkpoints by it and resuming checks it.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 from pathlib import Path
 from typing import Any
@@ -133,3 +134,42 @@ def load_policy(path: Path, device: str = "cpu") -> tuple[Any, dict]:
         raise CheckpointError(f"{path}: does not fit {identity['method']} ({_first_line(error)})") from None
     return policy.to(device).eval(), identity
 
+
+
+def _curve_span_s(tb_dir: Path) -> float | None:
+    """Seconds from the first to the last training-curve point, summed over the event files (one per invocation
+    of a resumed run); None without events. For checkpoints saved before they carried their training time."""
+    from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
+
+    total, found = 0.0, False
+    for events in sorted(Path(tb_dir).glob("events.out.tfevents.*")):
+        times = [e.wall_time for e in EventFileLoader(str(events)).Load()
+                 if e.HasField("summary") and any(v.tag.startswith("train/") for v in e.summary.value)]
+        if times:
+            total, found = total + max(times) - min(times), True
+    return total if found else None
+
+
+TRAINING_COST_KEYS = ("train_wall_s", "collect_wall_s", "steps", "train_wall_source")
+
+
+def training_cost(path: Path) -> dict:
+    """What training the checkpoint at ``path`` took: ``train_wall_s`` (the training loop, every invocation of
+    a resumed run; the evaluation after it excluded), ``collect_wall_s`` (collecting demonstrations in that run:
+    about 0 where the file already held them; None where not recorded), ``steps`` and ``train_wall_source``."""
+    path = Path(path)
+    checkpoint = load_checkpoint(path, mmap=True)
+    wall, source = checkpoint.get("train_wall_s"), "checkpoint"
+    if not isinstance(wall, (int, float)):
+        wall, source = _curve_span_s(path.parent / "tb"), "training curve (first to last point)"
+    collect = None
+    try:
+        result = json.loads((path.parent / "result.json").read_text())
+        value = result.get("collect_wall_s") if isinstance(result, dict) else None
+        collect = round(float(value), 1) if isinstance(value, (int, float)) else None
+    except (OSError, ValueError):
+        pass
+    step = checkpoint.get("step")
+    return dict(train_wall_s=None if wall is None else round(float(wall), 1), collect_wall_s=collect,
+                steps=int(step) if isinstance(step, (int, float)) else None,
+                train_wall_source=source if wall is not None else "not recorded")

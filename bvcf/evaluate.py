@@ -33,7 +33,8 @@ import torch
 from tqdm import tqdm
 
 from bvcf import rollout
-from bvcf.checkpoint import checkpoint_identity, discover_checkpoints, load_policy
+from bvcf.checkpoint import (TRAINING_COST_KEYS, checkpoint_identity, discover_checkpoints, load_policy,
+                             training_cost)
 from bvcf.cli import run_command
 from bvcf.envs import POLICY_CAMERA_SIZE, ManiSkillTorchRLEnv
 from bvcf.files import append_jsonl, atomic_write_json, read_jsonl, temporary_path
@@ -365,8 +366,14 @@ def evaluate(config: EvaluateConfig) -> dict:
     earlier = {} if config.overwrite else _earlier_results(out)
     command = " ".join(["python -m bvcf.evaluate", *sys.argv[1:]])
     cells = dict(earlier.get("checkpoints", {}))
-    cells.update({f"{label}/{task}": dict(path=str(path), sha256=hashes[f"{label}/{task}"])
-                  for (label, task), path in checkpoints.items() if f"{label}/{task}" in hashes})
+    for (label, task), path in checkpoints.items():
+        cell = f"{label}/{task}"
+        if cell in hashes and (label, task) in used:
+            known = cells.get(cell, {})
+            # the training cost of a checkpoint already summarised is kept (reading old curves takes seconds)
+            cost = {k: known[k] for k in TRAINING_COST_KEYS if k in known} \
+                if known.get("sha256") == hashes[cell] and "train_wall_s" in known else training_cost(path)
+            cells[cell] = dict(path=str(path), sha256=hashes[cell], **cost)
     unmet = {(m["method"], m["task"]): m["message"] for m in earlier.get("missing", [])}
     unmet.update(missing)
     results = dict(command=command, commands=list(dict.fromkeys([*earlier.get("commands", []), command])),

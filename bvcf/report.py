@@ -186,6 +186,26 @@ def table_note(rows: list[dict], results: dict, level: str) -> str:
             + "; ".join(f"`{c}`" for c in commands) + "\n")
 
 
+def _minutes(seconds) -> str:
+    return "not recorded" if seconds is None else f"{seconds / 60:.1f}"
+
+
+def cost_rows(trials: list[dict], checkpoints: dict) -> list[list[str]]:
+    """Per (method, task): the minutes its checkpoint's training took (the loop, and collecting demonstrations
+    in that run) and the minutes its evaluation took over every level run (the trials' wall times summed)."""
+    evaluated: dict[tuple[str, str], float] = {}
+    for t in trials:
+        key = (t["method"], t["task"])
+        evaluated[key] = evaluated.get(key, 0.0) + float(t.get("wall_s") or 0.0)
+    rows = []
+    for (method, task), seconds in sorted(evaluated.items()):
+        cost = checkpoints.get(f"{method}/{task}")
+        training = ["no training (scripted)"] * 2 if cost is None else \
+            [_minutes(cost.get("train_wall_s")), _minutes(cost.get("collect_wall_s"))]
+        rows.append([method, task, *training, f"{seconds / 60:.1f}"])
+    return rows
+
+
 def _write_table(out: Path, name: str, header: list[str], body: list[list[str]]) -> str:
     rows = io.StringIO(newline="")
     writer = csv.writer(rows)
@@ -418,6 +438,16 @@ def write_report(out: Path, results: dict) -> Path:
         "Figure 6 of the paper is a real-robot comparison: there is no robot here, so it is not measured. "
         "In its place, the sim-to-sim transfer this project can measure: each method's success at the "
         "`none`, `moderate` and `strong` disturbance levels that ran, per task (95% Wilson intervals).\n")
+    cost = cost_rows(trials, results.get("checkpoints", {}))
+    if cost:
+        sections.append("## Cost\n\n" + _write_table(out, "cost", ["method", "task", "training min",
+                                                                      "collecting demonstrations min",
+                                                                      "evaluation min (all levels)"], cost) +
+                        "\nTraining: the training loop of the evaluated checkpoint, every invocation of a resumed "
+                        "run, the evaluation after it excluded (read from the training curve for checkpoints "
+                        "saved before they carried it). Collecting: the demonstrations collected in that run "
+                        "(about 0 where an earlier run's file was reused). Evaluation: the trials' wall times, "
+                        "which ran two cells at a time where `--workers 2`.\n")
     if results.get("missing"):
         sections.append("## Not evaluated\n\n" + "\n".join(f"- {m['message']}" for m in results["missing"]) + "\n")
     sections.append("## Versions and checkpoints\n\n" + "\n".join(

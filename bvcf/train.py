@@ -23,6 +23,7 @@ import dataclasses
 import math
 import os
 import sys
+import time
 import typing
 from dataclasses import dataclass
 from pathlib import Path
@@ -305,8 +306,10 @@ def train(config: TrainConfig) -> dict:
         return train_ppo(config, run_dir, identity, policy_config)
 
     path = demo_file(config)
+    collect_started = time.monotonic()
     if main_rank:
         ensure_demonstrations(config)
+    collect_wall = time.monotonic() - collect_started  # ~0 where the file already held enough episodes
     if world > 1:
         dist.barrier()
     # the default file may hold more than asked for (collected for a longer run): the first --demos of them
@@ -327,6 +330,7 @@ def train(config: TrainConfig) -> dict:
     augment_generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
     window = policy.window or config.window  # a method may need longer windows (action chunks)
     step = 0
+    earlier_wall = 0.0  # training seconds of the invocations before a --resume
     if config.resume and checkpoint_path.exists():
         checkpoint = resume_checkpoint(checkpoint_path, identity)
         policy.load_state_dict(checkpoint["model"])
@@ -334,6 +338,8 @@ def train(config: TrainConfig) -> dict:
         torch.set_rng_state(checkpoint["rng"][rank] if rank < len(checkpoint["rng"]) else checkpoint["rng"][0])
         augment_generator.set_state(checkpoint["augment_rng"])
         step = checkpoint["step"]
+        earlier_wall = float(checkpoint.get("train_wall_s", 0.0))
+    train_started = time.monotonic()
 
     writer = None
     if main_rank:
@@ -395,6 +401,7 @@ def train(config: TrainConfig) -> dict:
                 if main_rank:
                     atomic_save(dict(identity=identity, model=policy.state_dict(), optimizer=optimizer.state_dict(),
                                      step=step, phase=phase, rng=rng, augment_rng=augment_generator.get_state(),
+                                     train_wall_s=earlier_wall + time.monotonic() - train_started,
                                      train_config=plain_config(config) | dict(demo_path=str(path))),
                                 checkpoint_path)
                     last_good = step
@@ -412,7 +419,9 @@ def train(config: TrainConfig) -> dict:
     finished = not stopped and step == total_steps and len(datasets) == config.dagger_rounds + 1
 
     result: dict = dict(finished=finished, steps=step, demonstrations=str(path), demo_steps=len(steps),
-                        dagger_rounds=len(datasets) - 1, training_steps=sum(len(d) for d in datasets))
+                        dagger_rounds=len(datasets) - 1, training_steps=sum(len(d) for d in datasets),
+                        train_wall_s=round(earlier_wall + time.monotonic() - train_started, 1),
+                        collect_wall_s=round(collect_wall, 1))
     if main_rank and config.eval_episodes > 0 and finished:
         evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,
                                      config.camera_size, config.device, record_dir=run_dir / "recordings",

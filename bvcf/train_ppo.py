@@ -7,6 +7,7 @@ the format of :mod:`bvcf.train`, and ``--resume`` continues from the frames done
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import torch
@@ -38,12 +39,15 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
     advantage = GAE(gamma=c.gamma, lmbda=c.gae_lambda, value_network=policy.value, average_gae=False)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=c.lr)
     frames = 0
+    earlier_wall = 0.0  # training seconds of the invocations before a --resume
     if config.resume and checkpoint_path.exists():
         checkpoint = resume_checkpoint(checkpoint_path, identity)
         policy.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         torch.set_rng_state(checkpoint["rng"][0])
         frames = checkpoint["step"]
+        earlier_wall = float(checkpoint.get("train_wall_s", 0.0))
+    started = time.monotonic()
     env = ManiSkillTorchRLEnv(config.task, obs_mode="state", seed=rl_training_seed(config.seed, frames))
     remaining = c.total_frames - frames
     if config.stop_after_steps is not None:
@@ -82,13 +86,15 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
             progress.set_postfix(reward=f"{reward:.3f}", episodes=episodes, successes=successes)
             atomic_save(dict(identity=identity, model=policy.state_dict(), optimizer=optimizer.state_dict(),
                              step=frames, rng=[torch.get_rng_state()],
+                             train_wall_s=earlier_wall + time.monotonic() - started,
                              train_config=plain_config(config)), checkpoint_path)
             if frames >= c.total_frames or (config.stop_after_steps is not None and frames >= config.stop_after_steps):
                 break
         collector.shutdown()
     progress.close()
     env.close()
-    result: dict = dict(steps=frames, sample_budget=c.total_frames)
+    result: dict = dict(finished=frames >= c.total_frames, steps=frames, sample_budget=c.total_frames,
+                        train_wall_s=round(earlier_wall + time.monotonic() - started, 1), collect_wall_s=0.0)
     if config.eval_episodes > 0 and frames >= c.total_frames:
         evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,
                                      config.camera_size, config.device, record_dir=run_dir / "recordings",

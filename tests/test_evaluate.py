@@ -1,5 +1,6 @@
 """python -m bvcf.evaluate: statistics, seeds, resume, missing checkpoints, and the report of a tiny run."""
 
+import csv
 import dataclasses
 import json
 
@@ -71,6 +72,12 @@ def test_a_tiny_run_writes_tables_figures_report_and_reports_the_missing_method(
     assert "| bvcf |" in table and "| ibvs |" in table and "(reference)" in table
     saved = json.loads((tmp_path / "results.json").read_text())
     assert saved["checkpoints"]["bvcf/UR5eGrasp-v1"]["sha256"] and saved["versions"]["torch"]
+    # what the checkpoint's training took, from the checkpoint itself, and the report's cost table
+    trained = saved["checkpoints"]["bvcf/UR5eGrasp-v1"]
+    assert trained["train_wall_s"] > 0 and trained["train_wall_source"] == "checkpoint" and trained["steps"] > 0
+    cost = {row[0]: row for row in csv.reader((tmp_path / "cost.csv").read_text().splitlines()[1:])}
+    assert float(cost["bvcf"][2]) == pytest.approx(trained["train_wall_s"] / 60, abs=0.05)
+    assert cost["ibvs"][2] == "no training (scripted)" and float(cost["ibvs"][4]) > 0
     # both methods met the same seeds and the same disturbance draws
     seeds = {m: sorted(t["seed"] for t in results["trials"] if t["method"] == m) for m in ("bvcf", "ibvs")}
     assert seeds["bvcf"] == seeds["ibvs"] == [EVAL_SEED_START, EVAL_SEED_START + 1]

@@ -46,9 +46,12 @@ def test_a_tiny_run_lowers_the_loss(demos, tmp_path):
 
 def test_resume_after_a_stop_reproduces_the_uninterrupted_run(demos, tmp_path):
     whole = train(tiny(demos, tmp_path / "whole"))
-    train(tiny(demos, tmp_path / "split", stop_after_steps=4))
+    first = train(tiny(demos, tmp_path / "split", stop_after_steps=4))
     resumed = train(tiny(demos, tmp_path / "split", resume=True))
     assert resumed["steps"] == whole["steps"]
+    assert not first["finished"] and resumed["finished"]
+    # the training time of a resumed run counts every invocation (results.json reports it per cell)
+    assert resumed["train_wall_s"] >= first["train_wall_s"] > 0
     for (name, a), b in zip(whole["policy"].state_dict().items(), resumed["policy"].state_dict().values()):
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
     saved = [torch.load(tmp_path / run / "checkpoint.pt", weights_only=True)["optimizer"] for run in ("whole", "split")]
@@ -144,6 +147,8 @@ def test_rl_ppo_trains_in_the_simulator_checkpoints_resumes_and_acts_without_ima
     assert first["steps"] == 200
     resumed = train(dataclasses.replace(config, resume=True))
     assert resumed["steps"] == 400
+    assert not first["finished"] and resumed["finished"]  # bvcf.reproduce skips a finished run
+    assert resumed["train_wall_s"] >= first["train_wall_s"] > 0
     assert list((tmp_path / "tb").iterdir())  # the training curve
     policy, identity = load_policy(tmp_path / "checkpoint.pt")
     assert identity["method"] == "rl_ppo" and "rgb" not in policy.required_keys
@@ -202,3 +207,20 @@ def test_every_ablation_of_the_one_table_is_a_train_flag_a_label_and_a_table_2_r
         label = method_label("bvcf", policy_fields(TrainConfig(**{switch: True})))
         assert label == f"bvcf-{switch}" and parse_label(label) == ("bvcf", (switch,))
         assert label in TABLE2_METHODS and ablation_flag(switch) == "--" + switch.replace("_", "-")
+
+
+def test_the_training_cost_comes_from_the_checkpoint_or_for_an_older_one_from_its_curve(demos, tmp_path):
+    from bvcf.checkpoint import atomic_save, training_cost
+
+    result = train(tiny(demos, tmp_path, epochs=4))
+    path = tmp_path / "checkpoint.pt"
+    cost = training_cost(path)
+    assert cost["train_wall_source"] == "checkpoint" and cost["steps"] == result["steps"]
+    assert cost["train_wall_s"] == pytest.approx(result["train_wall_s"], abs=0.2)
+    assert cost["collect_wall_s"] == 0.0  # the demonstrations were given, nothing was collected
+    older = torch.load(path, weights_only=True)
+    del older["train_wall_s"]
+    atomic_save(older, path)
+    cost = training_cost(path)
+    assert cost["train_wall_source"].startswith("training curve")
+    assert 0 <= cost["train_wall_s"] <= result["train_wall_s"] + 0.2
