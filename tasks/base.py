@@ -265,13 +265,14 @@ class UR5eTableEnv(BaseEnv):
         self._evaluated_step = torch.where(fresh, steps, self._evaluated_step)
         info = self._evaluate_task(fresh)
         success = info.get("success", torch.zeros(self.num_envs, dtype=torch.bool, device=self.device))
-        error = distance_to_polyline(self.agent.tcp_pose.p, self.reference_path)
+        tcp_pose = self.agent.tcp_pose.raw_pose
+        error = distance_to_polyline(tcp_pose[:, :3], self.reference_path)
         self._path_error_sum += torch.where(fresh, error, torch.zeros_like(error))
         self._path_steps += fresh.float()
         self._peak_force = torch.maximum(self._peak_force, self._task_contact_force())
         elapsed = steps.float() * self.control_timestep
         self._completion_time = torch.where(success & torch.isnan(self._completion_time), elapsed, self._completion_time)
-        info.update(success=success, completion_time=self._completion_time.clone(),
+        info.update(success=success, tcp_pose=tcp_pose, completion_time=self._completion_time.clone(),
                     trajectory_error=1000.0 * self._path_error_sum / self._path_steps.clamp(min=1),
                     peak_contact_force=self._peak_force.clone())
         return info
@@ -308,10 +309,19 @@ class UR5eTableEnv(BaseEnv):
 
     def finger_contact_force(self) -> torch.Tensor:
         """(N,) the larger net contact force on the two fingers."""
-        return torch.stack([torch.linalg.norm(f.get_net_contact_forces(), dim=1) for f in self.agent.fingers], 1).max(1).values
+        return torch.linalg.norm(self.agent.pad_contact_forces(), dim=-1).max(1).values
+
+    @staticmethod
+    def pose_of(info: dict, key: str, body) -> torch.Tensor:
+        """(N, 7) pose of ``body`` as this evaluation read it (``info[key]``), or read now where the info lacks
+        it. The evaluation reads each pose the step needs once: the observation and the reward, computed from
+        its info in the same state, take them from there (each read of a pose costs about as much as a
+        physics sub-step on one CPU env)."""
+        return info[key] if key in info else body.pose.raw_pose
 
     def _get_obs_extra(self, info: dict):
-        return dict(tcp_pose=self.agent.tcp_pose.raw_pose, ft_wrench=self.agent.ft_sensor.read(self.disturbances.generators))
+        return dict(tcp_pose=self.pose_of(info, "tcp_pose", self.agent.tcp),
+                    ft_wrench=self.agent.ft_sensor.read(self.disturbances.generators))
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return torch.zeros(self.num_envs, device=self.device)

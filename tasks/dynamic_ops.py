@@ -126,7 +126,7 @@ class UR5eDynamicOpsEnv(TabletopObjectEnv):
             self.subgoals_done = self.subgoals_done + done_now.long()
             self._place_marker()
         return dict(success=self.subgoals_done >= NUM_SUBGOALS, subgoals_done=self.subgoals_done.clone(),
-                    is_grasped=grasped)
+                    is_grasped=grasped, obj_pose=pose.raw_pose)
 
     def _task_contact_force(self) -> torch.Tensor:
         return self.finger_contact_force()
@@ -135,14 +135,16 @@ class UR5eDynamicOpsEnv(TabletopObjectEnv):
         obs = super()._get_obs_extra(info)
         obs.update(goal_pos=self.goal_position, subgoals_done=self.subgoals_done[:, None].float())
         if "state" in self.obs_mode:
-            obs.update(obj_pose=self.obj.pose.raw_pose, tcp_to_obj_pos=self.obj.pose.p - self.agent.tcp_pose.p,
-                       obj_to_goal_pos=self.goal_position - self.obj.pose.p)
+            obj = self.pose_of(info, "obj_pose", self.obj)
+            obs.update(obj_pose=obj, tcp_to_obj_pos=obj[:, :3] - self.pose_of(info, "tcp_pose", self.agent.tcp)[:, :3],
+                       obj_to_goal_pos=self.goal_position - obj[:, :3])
         return obs
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         grasped = info["is_grasped"].float()
-        reach = 1 - torch.tanh(5 * torch.linalg.norm(self.obj.pose.p - self.agent.tcp_pose.p, dim=1))
-        to_goal = 1 - torch.tanh(5 * torch.linalg.norm(self.obj.pose.p[:, :2] - self.goal_position[:, :2], dim=1))
+        obj = self.pose_of(info, "obj_pose", self.obj)[:, :3]
+        reach = 1 - torch.tanh(5 * torch.linalg.norm(obj - self.pose_of(info, "tcp_pose", self.agent.tcp)[:, :3], dim=1))
+        to_goal = 1 - torch.tanh(5 * torch.linalg.norm(obj[:, :2] - self.goal_position[:, :2], dim=1))
         # within a sub-goal: reach the object, hold it, bring it to the spot, let go there
         stage = reach + grasped + (grasped + (1 - grasped) * reach) * to_goal
         reward = 3.0 * info["subgoals_done"].float() + stage.clamp(max=3.0)

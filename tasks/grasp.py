@@ -81,11 +81,11 @@ class UR5eGraspEnv(TabletopObjectEnv):
         return int(math.ceil(HOLD_TIME * self.control_freq))
 
     def _evaluate_task(self, fresh: torch.Tensor) -> dict[str, Any]:
-        lifted = self.obj.pose.p[:, 2] >= self.object_half_heights + LIFT_HEIGHT
         grasped = self.agent.is_grasping(self.obj)
         # Speeds from the pose change over the control step: PhysX's reported
         # velocity of a body squeezed between the pads carries solver bias.
         pose = self.obj.pose
+        lifted = pose.p[:, 2] >= self.object_half_heights + LIFT_HEIGHT
         linear = torch.linalg.norm(pose.p - self._last_obj_p, dim=1) / self.control_timestep
         turn = 2 * torch.acos(torch.abs((pose.q * self._last_obj_q).sum(1)).clamp(max=1.0))
         angular = turn / self.control_timestep
@@ -96,7 +96,7 @@ class UR5eGraspEnv(TabletopObjectEnv):
         counted = torch.where(holding, self._still_steps + 1, torch.zeros_like(self._still_steps))
         self._still_steps = torch.where(fresh, counted, self._still_steps)
         success = self._still_steps >= self.hold_steps
-        return dict(success=success, lifted=lifted, is_grasped=grasped)
+        return dict(success=success, lifted=lifted, is_grasped=grasped, obj_pose=pose.raw_pose)
 
     def _task_contact_force(self) -> torch.Tensor:
         return self.finger_contact_force()
@@ -104,14 +104,16 @@ class UR5eGraspEnv(TabletopObjectEnv):
     def _get_obs_extra(self, info: dict):
         obs = super()._get_obs_extra(info)
         if "state" in self.obs_mode:
-            obs.update(obj_pose=self.obj.pose.raw_pose, tcp_to_obj_pos=self.obj.pose.p - self.agent.tcp_pose.p)
+            obj = self.pose_of(info, "obj_pose", self.obj)
+            obs.update(obj_pose=obj, tcp_to_obj_pos=obj[:, :3] - self.pose_of(info, "tcp_pose", self.agent.tcp)[:, :3])
         return obs
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
-        distance = torch.linalg.norm(self.obj.pose.p - self.agent.tcp_pose.p, dim=1)
+        obj = self.pose_of(info, "obj_pose", self.obj)
+        distance = torch.linalg.norm(obj[:, :3] - self.pose_of(info, "tcp_pose", self.agent.tcp)[:, :3], dim=1)
         reward = 1 - torch.tanh(5 * distance)
         reward = reward + info["is_grasped"].float()
-        height = (self.obj.pose.p[:, 2] - self.object_half_heights).clamp(0, LIFT_HEIGHT) / LIFT_HEIGHT
+        height = (obj[:, 2] - self.object_half_heights).clamp(0, LIFT_HEIGHT) / LIFT_HEIGHT
         reward = reward + info["is_grasped"].float() * height
         reward = reward + info["lifted"].float() * info["is_grasped"].float() * (self._still_steps.float() / self.hold_steps)
         reward[info["success"]] = 5.0

@@ -125,22 +125,25 @@ class UR5ePegInsertionEnv(UR5eTableEnv):
         return self.held_point(self.peg.pose.raw_pose)
 
     def _evaluate_task(self, fresh: torch.Tensor) -> dict[str, Any]:
-        tip = self.peg_tip()
+        peg, hole = self.peg.pose.raw_pose, self.fixture.pose.raw_pose
+        tip = self.held_point(peg)
         depth = HOLE_DEPTH - tip[:, 2]
-        alignment = torch.linalg.norm(tip[:, :2] - self.fixture.pose.p[:, :2], dim=1)
+        alignment = torch.linalg.norm(tip[:, :2] - hole[:, :2], dim=1)
         inside = alignment <= CLEARANCE + 0.001
         success = (depth >= INSERT_DEPTH) & inside
         return dict(success=success, insertion_depth=depth, alignment_error=alignment,
-                    is_grasped=self.agent.is_grasping(self.peg))
+                    is_grasped=self.agent.is_grasping(self.peg), peg_pose=peg, hole_pose=hole)
 
     def _task_contact_force(self) -> torch.Tensor:
         return torch.linalg.norm(self.scene.get_pairwise_contact_forces(self.peg, self.fixture), dim=1)
 
     def _get_obs_extra(self, info: dict):
         obs = super()._get_obs_extra(info)
-        obs.update(hole_pose=self.fixture.pose.raw_pose)
+        hole = self.pose_of(info, "hole_pose", self.fixture)
+        obs.update(hole_pose=hole)
         if "state" in self.obs_mode:
-            obs.update(peg_pose=self.peg.pose.raw_pose, tip_to_hole=self.fixture.pose.p - self.peg_tip()
+            peg = self.pose_of(info, "peg_pose", self.peg)
+            obs.update(peg_pose=peg, tip_to_hole=hole[:, :3] - self.held_point(peg)
                        + torch.tensor([0.0, 0.0, HOLE_DEPTH], device=self.device))
         return obs
 

@@ -92,24 +92,29 @@ def test_lighting_changes_between_and_within_episodes():
     lit.close(), clean.close()
 
 
-def test_the_light_changes_wherever_something_renders_and_is_left_alone_where_nothing_does():
-    """The lighting is set only where it can be seen: with camera observations or a render mode."""
-    knobs = dict(light_intensity_range=0.9, light_change_period_s=1.0)
-    colours = {}
+def test_the_light_and_the_occluder_move_wherever_something_renders_and_are_left_alone_where_nothing_does():
+    """The lighting and the occluder (no collision shape) are set only where they can be seen: with camera
+    observations or a render mode. When the occluder is in the line of sight (the event) is the same in all."""
+    knobs = dict(light_intensity_range=0.9, light_change_period_s=1.0, occlusion_prob=1.0, occluder_size=0.1)
+    colours, places, events = {}, {}, {}
     for name, kwargs in (("rgbd", dict(obs_mode="rgbd", camera_width=32, camera_height=32)),
                          ("state, rendered", dict(obs_mode="state", render_mode="rgb_array")),
                          ("state", dict(obs_mode="state"))):
         env = gym.make("UR5eTable-v1", **kwargs, **knobs)
         env.reset(seed=1)
-        light = env.unwrapped.disturbances.scene.lights[0][0]
-        seen = []
-        for _ in range(6):
+        scene = env.unwrapped.disturbances.scene
+        light = scene.lights[0][0]
+        seen, where, occluded = [], [], []
+        for _ in range(12):
             env.step(env.unwrapped.hold_action())
             seen.append(tuple(light.color))
-        colours[name] = len(set(seen))
+            where.append(tuple(scene.occluder.pose.p[0].tolist()))
+            occluded.append(bool(scene.occluded[0]))
+        colours[name], places[name], events[name] = len(set(seen)), len(set(where)), occluded
         env.close()
-    assert colours["rgbd"] > 1 and colours["state, rendered"] > 1
-    assert colours["state"] == 1
+    assert colours["rgbd"] > 1 and colours["state, rendered"] > 1 and places["rgbd"] > 1 and places["state, rendered"] > 1
+    assert colours["state"] == 1 and places["state"] == 1
+    assert events["rgbd"] == events["state, rendered"] == events["state"] and any(events["state"])
 
 
 def test_occluder_hides_part_of_the_scene_camera_view():

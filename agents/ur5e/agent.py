@@ -19,6 +19,7 @@ from mani_skill.agents.controllers import (
 )
 from mani_skill.agents.registration import register_agent
 from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
 
 from . import constants as C
 from .ft_sensor import FTSensorConfig, WristFTSensor
@@ -154,11 +155,29 @@ class UR5e(BaseAgent):
         idx = [self.robot.active_joints_map[n].active_index[0] for n in self.gripper_joint_names]
         return qpos[:, idx[0]] + qpos[:, idx[1]]
 
+    def pad_contact_forces(self, object=None) -> torch.Tensor:
+        """(N, 2, 3) contact force (N) on the left and right pad: from ``object``, or from everything where
+        None (the net force)."""
+        if self.scene.gpu_sim_enabled:
+            if object is None:
+                return torch.stack([link.get_net_contact_forces() for link in self.fingers], 1)
+            return torch.stack([self.scene.get_pairwise_contact_forces(link, object) for link in self.fingers], 1)
+        # one CPU env: the contact list read once for both pads (ManiSkill's queries read it again per call)
+        contacts = self.scene.px.get_contacts()
+        pads = [link._bodies[0].entity for link in self.fingers]
+        if object is None:
+            impulses = [sapien_utils.compute_total_impulse(sapien_utils.get_cpu_actor_contacts(contacts, pad))
+                        for pad in pads]
+        else:
+            target = object._bodies[0].entity
+            impulses = [sapien_utils.get_pairwise_contact_impulse(contacts, pad, target) for pad in pads]
+        return torch.as_tensor(np.stack(impulses), dtype=torch.float32, device=self.device)[None] / self.scene.timestep
+
     def is_grasping(self, object, min_force: float = 0.5, max_angle: float = 85.0) -> torch.Tensor:
         """Both pads press on ``object`` with at least ``min_force`` N, pushing it inwards (within ``max_angle``
         degrees of the pad's opening direction, its link's y axis, the left pad's +y and the right pad's -y).
         Both pads at once: the angle test as a cosine, the axis from the quaternion (no rotation matrices)."""
-        force = torch.stack([self.scene.get_pairwise_contact_forces(link, object) for link in self.fingers], 1)
+        force = self.pad_contact_forces(object)
         quaternion = torch.stack([link.pose.q for link in self.fingers], 1).to(force.dtype)  # (N, 2, 4) wxyz
         w, x, y, z = quaternion.unbind(-1)
         y_axis = torch.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], -1)

@@ -119,8 +119,16 @@ class WristFTSensor:
         self._tool_links = _subtree(robot, self.flange)
         self._flange_index = int(torch.as_tensor(self.flange.index).flatten()[0])
         joint_in_child = self.flange.joint._objs[0].get_pose_in_child()
-        self._joint_q = torch.tensor(joint_in_child.q, dtype=torch.float32, device=self.device)
-        self._joint_p = torch.tensor(joint_in_child.p, dtype=torch.float32, device=self.device)
+        joint_q = torch.tensor(joint_in_child.q, dtype=torch.float32, device=self.device)
+        joint_p = torch.tensor(joint_in_child.p, dtype=torch.float32, device=self.device)
+        # PhysX gives the spatial force the parent (the wrist) exerts on the flange link, in the joint's child
+        # frame; in the flange link's frame it is (R f, R tau + p x R f), and the tool exerts the opposite on
+        # the sensor: one constant linear map, wrench = incoming @ self._to_flange
+        rotation = _rotate(joint_q, torch.eye(3, device=self.device)).T  # columns: R e_i
+        lever = torch.linalg.cross(joint_p.expand(3, 3), rotation.T, dim=-1).T  # columns: p x R e_i
+        to_flange = torch.zeros(6, 6, device=self.device)
+        to_flange[:3, :3], to_flange[3:, :3], to_flange[3:, 3:] = rotation, lever, rotation
+        self._to_flange = -to_flange.T
         loaded = [link for link in self._tool_links if not bool(torch.as_tensor(link.disable_gravity).flatten()[0])]
         self._loaded_links = loaded
         self._loaded_masses = torch.tensor([float(link.mass.flatten()[0]) for link in loaded], device=self.device)
@@ -133,6 +141,7 @@ class WristFTSensor:
         self._bias = torch.as_tensor(self.config.bias, dtype=torch.float32, device=self.device)
         self._noise_std = torch.tensor([self.config.force_noise_std] * 3 + [self.config.torque_noise_std] * 3,
                                        device=self.device)
+        self._noisy = bool((self._noise_std > 0).any())
 
     @property
     def tool_mass(self) -> float:
@@ -159,13 +168,8 @@ class WristFTSensor:
     def _wrench_of(self, incoming: torch.Tensor) -> torch.Tensor:
         """The wrench the tool exerts on the flange, in the flange frame, from PhysX's incoming joint force (a
         linear map, so it may be applied to a mean of forces), gravity-compensated if configured."""
-        # PhysX gives the spatial force the parent (the wrist) exerts on the
-        # flange link, in the joint's child frame; turn it into the flange
-        # link's frame. The tool exerts the opposite on the sensor.
-        force = _rotate(self._joint_q, incoming[:, :3])
-        torque = _rotate(self._joint_q, incoming[:, 3:]) + torch.cross(self._joint_p.expand_as(force), force, dim=-1)
-        wrench = -torch.cat([force, torque], dim=-1)
-        if self.config.gravity_compensation:
+        wrench = incoming @ self._to_flange
+        if self.config.gravity_compensation and self._loaded_links:
             wrench = wrench - self.tool_gravity_wrench()
         return wrench
 
@@ -232,7 +236,7 @@ class WristFTSensor:
         if self._count == 0 and self._reading is not None:
             return self._reading.clone()
         wrench = self._control_step_mean() + self._bias
-        if bool((self._noise_std > 0).any()):
+        if self._noisy:
             if generators is None:
                 noise = torch.randn(wrench.shape, device=self.device)
             else:
@@ -245,9 +249,8 @@ class WristFTSensor:
         alpha = 1.0 - math.exp(-2.0 * math.pi * cutoff / self.sample_rate_hz)
         if self._filtered is None or self._filtered.shape != wrench.shape:
             self._filtered = wrench.clone()
-        else:
-            fresh = torch.isnan(self._filtered[:, 0])
-            self._filtered[fresh] = wrench[fresh]
-            self._filtered = self._filtered + alpha * (wrench - self._filtered)
+        else:  # an env without memory (NaN: just reset) starts from this reading
+            memory = torch.where(torch.isnan(self._filtered[:, :1]), wrench, self._filtered)
+            self._filtered = memory + alpha * (wrench - memory)
         self._reading = self._filtered.clone()
         return self._filtered.clone()

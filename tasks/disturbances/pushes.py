@@ -42,22 +42,26 @@ class Pushes:
         probability = 1 - math.exp(-c.push_rate_hz * env.control_timestep)
         objects = getattr(env, "disturbed_object", None)
         kicks = torch.zeros(self.num_envs, 3)
+        # the tests on plain numbers: this runs every control step, and a push starts in about 1 step in 70
+        busy = self.steps_left.tolist()
         for i in range(self.num_envs):
             u = torch.rand(3, generator=generators[i], dtype=torch.float64)
-            if self.steps_left[i] > 0 or u[0] >= probability:
+            start, _, on_object_draw = u.tolist()
+            if busy[i] > 0 or start >= probability:
                 continue
             heading = 2 * math.pi * u[1]
             direction = torch.stack([torch.cos(heading), torch.sin(heading), torch.zeros_like(heading)])
-            on_object = objects is not None and (c.push_force_n <= 0 or (c.push_object_speed > 0 and u[2] < 0.5))
+            on_object = objects is not None and (c.push_force_n <= 0 or (c.push_object_speed > 0 and on_object_draw < 0.5))
             if on_object:
                 kicks[i] = (direction * c.push_object_speed).float()
             else:
                 self.force[i] = direction * c.push_force_n
                 self.steps_left[i] = max(1, round(PUSH_DURATION_S / env.control_timestep))
-        if objects is not None and bool((kicks != 0).any()):
+        kicked = (kicks != 0).any(1)
+        if objects is not None and bool(kicked.any()):
             objects.set_linear_velocity(objects.get_linear_velocity() + kicks.to(env.device))
         pushing = self.steps_left > 0
-        self.object_kicked = (kicks != 0).any(1)
+        self.object_kicked = kicked
         self.arm_pushed = pushing.clone()
         if self.arm_torque is None and not bool(pushing.any()):
             return

@@ -138,13 +138,15 @@ class SceneEffects:
                 camera._cached_local_pose = None  # what RenderCamera.set_local_pose clears after a change
 
     def update(self, env, env_idx: Optional[torch.Tensor] = None) -> None:
-        """Lights and the occluder at the envs' current time. The lights only where something renders (camera
-        observations, a render mode): they change no state, and setting them per env and light was a fifth
-        of a state-observation step of UR5eDynamicOps-v1."""
+        """Lights and the occluder at the envs' current time, where something renders (camera observations, a
+        render mode): neither has a collision shape, so neither changes what the physics does, and setting them
+        per env was a fifth (the lights) and a tenth (the occluder) of a state-observation step of
+        UR5eDynamicOps-v1. Whether the occluder is in the line of sight (the ``occluded`` event) is kept always."""
         c = self.config
         t = env.elapsed_steps.double().cpu() * env.control_timestep
         idx = range(self.num_envs) if env_idx is None else env_idx.tolist()
-        if self.changes_lighting and renders(env):
+        rendering = renders(env)
+        if self.changes_lighting and rendering:
             period = c.light_change_period_s
             drift = torch.sin(2 * math.pi * t / period + self.light_phase) if period > 0 else torch.zeros_like(t)
             scale = (self.light_scale * (1 + c.light_intensity_range * drift)).clamp(min=0.05)
@@ -159,14 +161,16 @@ class SceneEffects:
                     pose.q = _shortest_rotation_quat(turn @ direction)
                     light.entity_pose = pose
         if self.occluder is not None:
+            sweep = torch.sin(2 * math.pi * t / OCCLUDER_PERIOD_S + self.occluder_phase)
+            self.occluded = self.occluding & (sweep.abs() < 0.5)
+            if not rendering:
+                return
             eye, target = (torch.tensor(v, dtype=torch.float64) for v in env.occlusion_line_of_sight)
             sight = target - eye
             lateral = torch.nn.functional.normalize(torch.cross(sight, UP, dim=0), dim=0)
-            sweep = torch.sin(2 * math.pi * t / OCCLUDER_PERIOD_S + self.occluder_phase)
             centre = eye + OCCLUDER_DEPTH_FRACTION * sight
             p = centre + OCCLUDER_SWEEP * sweep[:, None] * lateral
             p[~self.occluding] = torch.tensor(OCCLUDER_PARK, dtype=torch.float64)
-            self.occluded = self.occluding & (sweep.abs() < 0.5)
             # during a partial reset ManiSkill writes poses of the envs being reset only
             self.occluder.set_pose(Pose.create_from_pq(p[list(idx)].float().to(env.device)))
 
