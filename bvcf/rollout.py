@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -42,6 +43,23 @@ class PrivilegedExpertPolicy:
         return self
 
 
+@contextmanager
+def closed_loop_threads(device: str):
+    """torch on one intra-op thread for a closed loop on the CPU, as it was before afterwards. Batch-1
+    inference gains little from more threads, and torch's idle threads spin-wait on the cores that the CPU
+    renderer (lavapipe) draws the next observation with: on two cores the grasp closed loop at 128 x 128 ran
+    93.5 steps/s on one thread against 79.9 on two (the env's step 5.6 ms against 8.1, ``act`` the same)."""
+    if not str(device).startswith("cpu"):
+        yield
+        return
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
 def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[EpisodeRecorder] = None,
                 on_step: Optional[Callable[[int], None]] = None, should_stop: Optional[Callable[[], bool]] = None,
                 timings: Optional[dict] = None, positions: Optional[list] = None):
@@ -60,7 +78,7 @@ def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[
     max_steps = env.maniskill_env._max_episode_steps
     first_success = None
     steps = 0
-    with torch.no_grad():
+    with torch.no_grad(), closed_loop_threads(device):
         for t in range(max_steps):
             if positions is not None:
                 positions.append(td["tcp_pose"][0, :3].cpu().numpy().copy())

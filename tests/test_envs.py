@@ -58,3 +58,30 @@ def test_a_task_with_a_goal_gives_it_in_the_flat_observation():
     obs["extra"]["goal_pos"] = torch.tensor([[0.1, 0.2, 0.02]])
     for flat in (flatten_observation(obs), flatten_state(obs)):
         torch.testing.assert_close(flat["goal_position"], obs["extra"]["goal_pos"])
+
+
+def test_a_closed_loop_on_the_cpu_runs_the_policy_on_one_thread_and_gives_the_threads_back():
+    """torch's idle threads spin on the cores the CPU renderer needs (bvcf.rollout.closed_loop_threads)."""
+    from bvcf.rollout import run_episode
+
+    class StillPolicy:
+        seen: set = set()
+
+        def reset(self, env_ids=None):
+            pass
+
+        def act(self, obs):
+            self.seen.add(torch.get_num_threads())
+            return obs.select().set("action", torch.zeros(1, 7))
+
+    env = ManiSkillTorchRLEnv("UR5eGrasp-v1", obs_mode="state")
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        policy = StillPolicy()
+        success, _, steps = run_episode(env, policy, seed=0)
+        assert policy.seen == {1} and steps == env.maniskill_env._max_episode_steps and not success
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)
+        env.close()

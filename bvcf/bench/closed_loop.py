@@ -33,7 +33,8 @@ def closed_loop_rate(policy, task: str, resolution: int, steps: int, scene_camer
 def bench_closed_loop(resolution: int = 128, steps: int = 200) -> dict[str, float]:
     task = "UR5eGrasp-v1"
     print(f"\n== closed_loop: {task}, one env, rgbd {resolution}x{resolution}, BVCF on the wrist camera's "
-          f"images, {torch.get_num_threads()} threads ==")
+          f"images, the policy on 1 thread in the loop (bvcf.rollout.closed_loop_threads; "
+          f"{torch.get_num_threads()} outside it) ==")
     cameras = dict(camera_width=resolution, camera_height=resolution)
     bare = env_steps_per_second(task, "rgbd", steps, 1, "physx_cpu", **cameras)
     bare_wrist = env_steps_per_second(task, "rgbd", steps, 1, "physx_cpu", scene_camera=False, **cameras)
