@@ -65,17 +65,17 @@ class TrainConfig:
     all), in demonstrations, DAgger rounds and the evaluation alike"""
     pose_scale: float = 1.0
     """tabletop-object tasks: scale of the object's placement ranges (0: the centre, yaw 0), likewise"""
-    demos: int = 150
+    demos: Optional[int] = None
     """demonstration episodes: the first this many of the default file, collected or topped up first where it
-    holds fewer (all the episodes of a --demo-path)"""
+    holds fewer (all the episodes of a --demo-path); default: the task's (TASK_BUDGETS)"""
     demo_path: Optional[Path] = None
     """default: demos/<task>-<camera_size>[-noise<n>]/trajectory.rgbd.pd_ee_delta_pose.physx_cpu.h5"""
     demo_action_noise: float = 0.05
     """noise on the expert's commands while collecting (see bvcf.collect --action-noise)"""
     demo_hold_steps: int = 0
     """steps recorded after the expert's first success while collecting (see bvcf.collect --hold-steps)"""
-    epochs: int = 100
-    """passes over the demonstration steps"""
+    epochs: Optional[int] = None
+    """passes over the demonstration steps; default: the task's (TASK_BUDGETS)"""
     batch_size: int = 16
     """windows per gradient step"""
     window: int = 8
@@ -112,6 +112,23 @@ class TrainConfig:
     """passes over the aggregated data after each DAgger round"""
     stop_after_steps: Optional[int] = None
     """end this invocation (checkpointed) once this many steps are done; --resume goes on"""
+
+
+TASK_BUDGETS = {"UR5eGrasp-v1": dict(demos=150, epochs=100),
+                "UR5ePegInsertion-v1": dict(demos=4000, epochs=20),
+                "UR5eDynamicOps-v1": dict(demos=250, epochs=50)}
+"""the demonstration budget of each task where --demos and --epochs are not given: the budgets with which BVCF
+reached 91/100 (grasp, about 20 min), 90/100 (insertion, about 50 min) and 86/100 (dynamic operations, 45 min)
+from no demonstrations on two CPU cores; every method that learns from demonstrations gets the same"""
+DEFAULT_BUDGET = dict(demos=150, epochs=100)
+"""the budget of a task not in TASK_BUDGETS"""
+
+
+def with_task_budget(config: TrainConfig) -> TrainConfig:
+    """``config`` with --demos and --epochs, where not given, from the task's budget."""
+    budget = TASK_BUDGETS.get(config.task, DEFAULT_BUDGET)
+    return dataclasses.replace(config, **{name: value for name, value in budget.items()
+                                          if getattr(config, name) is None})
 
 
 def policy_fields(config: TrainConfig) -> dict:
@@ -260,6 +277,7 @@ def check_config(config: TrainConfig) -> None:
     if not is_trainable(config.method):
         raise ValueError(f"{config.method} has nothing to train (no learned parameters); evaluate it directly")
     check_options_apply(config)
+    config = with_task_budget(config)
     for name, low in (("camera_size", 8), ("demos", 1), ("epochs", 1), ("batch_size", 1), ("window", 1),
                       ("checkpoint_every", 1), ("rl_frames", 1), ("rl_frames_per_batch", 1)):
         if getattr(config, name) < low:
@@ -291,6 +309,7 @@ def train(config: TrainConfig) -> dict:
         dist.init_process_group("nccl" if config.device.startswith("cuda") else "gloo")
     main_rank = rank == 0
     check_config(config)
+    config = with_task_budget(config)
     run_dir = prepare_run_folder(config) if main_rank else Path(config.run_dir)
     checkpoint_path = run_dir / "checkpoint.pt"
     policy_config = method_config(config.method, **policy_fields(config))

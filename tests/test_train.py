@@ -13,7 +13,7 @@ from bvcf.data.collect import CollectConfig, collect
 from bvcf.data.dataset import DemonstrationError, load_demonstrations, window_buffer
 from bvcf.model.policy import BVCFPolicy
 from bvcf.registry import build_policy, method_config
-from bvcf.train import TrainConfig, policy_fields, train
+from bvcf.train import TrainConfig, check_config, policy_fields, train
 
 
 @pytest.fixture(scope="module")
@@ -224,3 +224,14 @@ def test_the_training_cost_comes_from_the_checkpoint_or_for_an_older_one_from_it
     cost = training_cost(path)
     assert cost["train_wall_source"].startswith("training curve")
     assert 0 <= cost["train_wall_s"] <= result["train_wall_s"] + 0.2
+
+
+def test_each_task_trains_by_default_with_the_budget_it_was_measured_with():
+    from bvcf.train import TASK_BUDGETS, with_task_budget
+
+    assert with_task_budget(TrainConfig(task="UR5ePegInsertion-v1")).demos == TASK_BUDGETS["UR5ePegInsertion-v1"]["demos"]
+    assert with_task_budget(TrainConfig(task="UR5eDynamicOps-v1")).epochs == TASK_BUDGETS["UR5eDynamicOps-v1"]["epochs"]
+    given = with_task_budget(TrainConfig(task="UR5ePegInsertion-v1", demos=7, epochs=3))
+    assert (given.demos, given.epochs) == (7, 3)  # given on the command line: kept
+    with pytest.raises(ValueError, match="--demos must be >= 1"):
+        check_config(TrainConfig(demos=0))
