@@ -315,8 +315,8 @@ class UR5eTableEnv(BaseEnv):
     def pose_of(info: dict, key: str, body) -> torch.Tensor:
         """(N, 7) pose of ``body`` as this evaluation read it (``info[key]``), or read now where the info lacks
         it. The evaluation reads each pose the step needs once: the observation and the reward, computed from
-        its info in the same state, take them from there (each read of a pose costs about as much as a
-        physics sub-step on one CPU env)."""
+        its info in the same state, take them from there (a read through ManiSkill's pose wrappers costs about
+        15 us, and a grasp step read about twelve)."""
         return info[key] if key in info else body.pose.raw_pose
 
     def _get_obs_extra(self, info: dict):

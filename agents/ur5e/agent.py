@@ -156,8 +156,8 @@ class UR5e(BaseAgent):
         return qpos[:, idx[0]] + qpos[:, idx[1]]
 
     def pad_contact_forces(self, object=None) -> torch.Tensor:
-        """(N, 2, 3) contact force (N) on the left and right pad: from ``object``, or from everything where
-        None (the net force)."""
+        """(N, 2, 3) contact force in newtons on the left and right pad: from ``object``, or from everything
+        where None (the net force)."""
         if self.scene.gpu_sim_enabled:
             if object is None:
                 return torch.stack([link.get_net_contact_forces() for link in self.fingers], 1)
