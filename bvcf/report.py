@@ -447,7 +447,9 @@ def write_report(out: Path, results: dict) -> Path:
                         "run, the evaluation after it excluded (read from the training curve for checkpoints "
                         "saved before they carried it). Collecting: the demonstrations collected in that run "
                         "(about 0 where an earlier run's file was reused). Evaluation: the trials' wall times, "
-                        "which ran two cells at a time where `--workers 2`.\n")
+                        "which ran two cells at a time where `--workers 2`. All the trials in the folder: "
+                        f"{sum(float(t.get('wall_s') or 0.0) for t in trials) / 3600:.2f} h of trial time "
+                        f"({len(trials)} trials).\n")
     if results.get("missing"):
         sections.append("## Not evaluated\n\n" + "\n".join(f"- {m['message']}" for m in results["missing"]) + "\n")
     sections.append("## Versions and checkpoints\n\n" + "\n".join(
