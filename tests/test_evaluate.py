@@ -77,7 +77,8 @@ def test_a_tiny_run_writes_tables_figures_report_and_reports_the_missing_method(
     assert trained["train_wall_s"] > 0 and trained["train_wall_source"] == "checkpoint" and trained["steps"] > 0
     cost = {row[0]: row for row in csv.reader((tmp_path / "cost.csv").read_text().splitlines()[1:])}
     assert float(cost["bvcf"][2]) == pytest.approx(trained["train_wall_s"] / 60, abs=0.05)
-    assert cost["ibvs"][2] == "no training (scripted)" and float(cost["ibvs"][4]) > 0
+    ibvs_seconds = sum(t["wall_s"] for t in results["trials"] if t["method"] == "ibvs")
+    assert cost["ibvs"][2] == "no training (scripted)" and cost["ibvs"][4] == f"{ibvs_seconds / 60:.1f}"
     # both methods met the same seeds and the same disturbance draws
     seeds = {m: sorted(t["seed"] for t in results["trials"] if t["method"] == m) for m in ("bvcf", "ibvs")}
     assert seeds["bvcf"] == seeds["ibvs"] == [EVAL_SEED_START, EVAL_SEED_START + 1]
