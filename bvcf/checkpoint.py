@@ -135,7 +135,6 @@ def load_policy(path: Path, device: str = "cpu") -> tuple[Any, dict]:
     return policy.to(device).eval(), identity
 
 
-
 def _curve_span_s(tb_dir: Path) -> float | None:
     """Seconds from the first to the last training-curve point, summed over the event files (one per invocation
     of a resumed run); None without events. For checkpoints saved before they carried their training time."""
