@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import time
 from pathlib import Path
 from typing import Any
 
@@ -133,6 +134,18 @@ def load_policy(path: Path, device: str = "cpu") -> tuple[Any, dict]:
     except (KeyError, TypeError, RuntimeError, ValueError) as error:
         raise CheckpointError(f"{path}: does not fit {identity['method']} ({_first_line(error)})") from None
     return policy.to(device).eval(), identity
+
+
+class TrainingClock:
+    """Seconds a run has trained, over every invocation of it: those of the invocations before a --resume (the
+    ``train_wall_s`` the resumed checkpoint carries) plus this one's since the clock was made."""
+
+    def __init__(self, resumed: dict | None = None):
+        self.earlier = float((resumed or {}).get("train_wall_s", 0.0))
+        self.started = time.monotonic()
+
+    def seconds(self) -> float:
+        return self.earlier + time.monotonic() - self.started
 
 
 def _curve_span_s(tb_dir: Path) -> float | None:

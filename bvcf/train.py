@@ -38,7 +38,7 @@ from tqdm import tqdm
 from bvcf.data.collect import CollectConfig, collect, task_options, trajectory_stem
 from bvcf.data.dagger import check_labellable, collect_round, round_file
 from bvcf.data.dataset import augment, load_demonstrations, pad_episodes, window_buffer
-from bvcf.checkpoint import atomic_save, clean_run_folder, plain_config, resume_checkpoint  # noqa: F401
+from bvcf.checkpoint import TrainingClock, atomic_save, clean_run_folder, plain_config, resume_checkpoint  # noqa: F401
 from bvcf.cli import run_command
 from bvcf.envs import POLICY_CAMERA_SIZE
 from bvcf.rollout import evaluate_policy
@@ -348,8 +348,7 @@ def train(config: TrainConfig) -> dict:
     optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=config.lr)
     augment_generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
     window = policy.window or config.window  # a method may need longer windows (action chunks)
-    step = 0
-    earlier_wall = 0.0  # training seconds of the invocations before a --resume
+    step, resumed = 0, None
     if config.resume and checkpoint_path.exists():
         checkpoint = resume_checkpoint(checkpoint_path, identity)
         policy.load_state_dict(checkpoint["model"])
@@ -357,8 +356,8 @@ def train(config: TrainConfig) -> dict:
         torch.set_rng_state(checkpoint["rng"][rank] if rank < len(checkpoint["rng"]) else checkpoint["rng"][0])
         augment_generator.set_state(checkpoint["augment_rng"])
         step = checkpoint["step"]
-        earlier_wall = float(checkpoint.get("train_wall_s", 0.0))
-    train_started = time.monotonic()
+        resumed = checkpoint
+    clock = TrainingClock(resumed)
 
     writer = None
     if main_rank:
@@ -420,7 +419,7 @@ def train(config: TrainConfig) -> dict:
                 if main_rank:
                     atomic_save(dict(identity=identity, model=policy.state_dict(), optimizer=optimizer.state_dict(),
                                      step=step, phase=phase, rng=rng, augment_rng=augment_generator.get_state(),
-                                     train_wall_s=earlier_wall + time.monotonic() - train_started,
+                                     train_wall_s=clock.seconds(),
                                      train_config=plain_config(config) | dict(demo_path=str(path))),
                                 checkpoint_path)
                     last_good = step
@@ -439,7 +438,7 @@ def train(config: TrainConfig) -> dict:
 
     result: dict = dict(finished=finished, steps=step, demonstrations=str(path), demo_steps=len(steps),
                         dagger_rounds=len(datasets) - 1, training_steps=sum(len(d) for d in datasets),
-                        train_wall_s=round(earlier_wall + time.monotonic() - train_started, 1),
+                        train_wall_s=round(clock.seconds(), 1),
                         collect_wall_s=round(collect_wall, 1))
     if main_rank and config.eval_episodes > 0 and finished:
         evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,

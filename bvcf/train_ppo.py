@@ -7,7 +7,6 @@ the format of :mod:`bvcf.train`, and ``--resume`` continues from the frames done
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import torch
@@ -15,7 +14,7 @@ from torch import nn
 from tqdm import tqdm
 
 from bvcf.baselines.rl_ppo import RLPPOConfig, RLPPOPolicy, rl_training_seed
-from bvcf.checkpoint import atomic_save, plain_config, resume_checkpoint
+from bvcf.checkpoint import TrainingClock, atomic_save, plain_config, resume_checkpoint
 from bvcf.envs import ManiSkillTorchRLEnv
 from bvcf.files import atomic_write_json
 from bvcf.rollout import evaluate_policy
@@ -38,16 +37,15 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
                               critic_coeff=1.0, loss_critic_type="smooth_l1", normalize_advantage=True)
     advantage = GAE(gamma=c.gamma, lmbda=c.gae_lambda, value_network=policy.value, average_gae=False)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=c.lr)
-    frames = 0
-    earlier_wall = 0.0  # training seconds of the invocations before a --resume
+    frames, resumed = 0, None
     if config.resume and checkpoint_path.exists():
         checkpoint = resume_checkpoint(checkpoint_path, identity)
         policy.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         torch.set_rng_state(checkpoint["rng"][0])
         frames = checkpoint["step"]
-        earlier_wall = float(checkpoint.get("train_wall_s", 0.0))
-    started = time.monotonic()
+        resumed = checkpoint
+    clock = TrainingClock(resumed)
     env = ManiSkillTorchRLEnv(config.task, obs_mode="state", seed=rl_training_seed(config.seed, frames))
     remaining = c.total_frames - frames
     if config.stop_after_steps is not None:
@@ -86,7 +84,7 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
             progress.set_postfix(reward=f"{reward:.3f}", episodes=episodes, successes=successes)
             atomic_save(dict(identity=identity, model=policy.state_dict(), optimizer=optimizer.state_dict(),
                              step=frames, rng=[torch.get_rng_state()],
-                             train_wall_s=earlier_wall + time.monotonic() - started,
+                             train_wall_s=clock.seconds(),
                              train_config=plain_config(config)), checkpoint_path)
             if frames >= c.total_frames or (config.stop_after_steps is not None and frames >= config.stop_after_steps):
                 break
@@ -94,7 +92,7 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
     progress.close()
     env.close()
     result: dict = dict(finished=frames >= c.total_frames, steps=frames, sample_budget=c.total_frames,
-                        train_wall_s=round(earlier_wall + time.monotonic() - started, 1), collect_wall_s=0.0)
+                        train_wall_s=round(clock.seconds(), 1), collect_wall_s=0.0)
     if config.eval_episodes > 0 and frames >= c.total_frames:
         evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,
                                      config.camera_size, config.device, record_dir=run_dir / "recordings",
