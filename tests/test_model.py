@@ -466,3 +466,9 @@ def test_the_window_recurrence_of_act_is_the_lstm_from_a_zero_state():
             torch.testing.assert_close(temporal.window_output(cached[:, -length:]),
                                        temporal.recur(updated[:, -length:])[0][:, -1], atol=1e-6, rtol=1e-5)
     torch.testing.assert_close(temporal.window_output(cached), expected[:, -1], atol=1e-6, rtol=1e-5)
+    counts = torch.tensor([1, 5, 8])  # envs reset at different steps: each runs from zero over its own last steps
+    with torch.no_grad():
+        mixed = temporal.window_output(cached, counts)
+        for env, count in enumerate(counts.tolist()):
+            torch.testing.assert_close(mixed[env], temporal.recur(updated[env:env + 1, -count:])[0][0, -1],
+                                       atol=1e-6, rtol=1e-5)

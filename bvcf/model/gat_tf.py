@@ -81,20 +81,31 @@ class GATTemporalFusion(nn.Module):
             return updated
         return F.linear(updated, self.lstm.weight_ih_l0, self.lstm.bias_ih_l0 + self.lstm.bias_hh_l0)
 
-    def window_output(self, inputs: torch.Tensor) -> torch.Tensor:
+    @property
+    def step_input_size(self) -> int:
+        """The width of a :meth:`step_input`."""
+        return 4 * self.hidden if self.enabled else self.mlp[0].in_features
+
+    def window_output(self, inputs: torch.Tensor, counts: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The output at the last step of a window (B, T, .) of :meth:`step_input`s, the LSTM run from a zero
-        state over it: what ``recur`` gives at the window's last step (the same to float precision), with the
-        input half of the LSTM's products done once per step instead of once per window (``BVCFPolicy.act``
-        re-runs the window at every step). Without GAT-TF, the MLP on the last step."""
+        state over each env's last ``counts`` (B,) steps (all T when None): what ``recur`` gives at the window's
+        last step (the same to float precision), with the input half of the LSTM's products done once per step
+        instead of once per window (``BVCFPolicy.act`` re-runs the window at every step). The state stays zero
+        through a window's steps before its last ``counts``, so every env runs the same T steps: one batch
+        whatever the counts, and one graph for ``torch.compile``. Without GAT-TF, the MLP on the last step."""
         if not self.enabled:
             return self.mlp(inputs[:, -1])
         weight = self.lstm.weight_hh_l0
-        h = c = None
-        for k in range(inputs.shape[1]):
-            gates = inputs[:, k] if h is None else torch.addmm(inputs[:, k], h, weight.t())
+        steps = inputs.shape[1]
+        h = c = inputs.new_zeros(inputs.shape[0], self.hidden)
+        for k in range(steps):
+            gates = torch.addmm(inputs[:, k], h, weight.t())
             i, f, g, o = gates.chunk(4, -1)
-            c = torch.sigmoid(i) * torch.tanh(g) if c is None else torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+            c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
             h = torch.sigmoid(o) * torch.tanh(c)
+            if counts is not None:
+                started = (counts > steps - 1 - k)[:, None]  # this step is within the env's last counts
+                h, c = torch.where(started, h, 0.0), torch.where(started, c, 0.0)
         return h
 
     def forward(self, nodes: torch.Tensor, state: Optional[tuple[torch.Tensor, torch.Tensor]] = None):

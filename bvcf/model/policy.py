@@ -342,21 +342,35 @@ class BVCFPolicy(Policy):
             return None
         return obs["hold_latched"].reshape(-1).bool()
 
-    def _act_graph(self, obs: TensorDict) -> dict:
-        """What ``act`` computes of one step before the LSTM's window: the step's features, its graph attention
-        (``updated``, ``attention``: a step's update depends on that step alone, so it is computed once) and
-        the LSTM's input gates of it (``inputs``)."""
+    def _act_graph(self, obs: TensorDict, history: torch.Tensor, counts: torch.Tensor) -> dict:
+        """What ``act`` computes of one step, given the LSTM window's cached inputs of the earlier steps
+        (``history`` (B, memory, .)) and each env's steps since its reset (``counts`` (B,), this one included):
+        the step's features, its graph attention (a step's update depends on that step alone, so it is computed
+        once), the window with this step's LSTM input gates appended (``history``), the window's output, and
+        the action. Only what ``act`` returns leaves it, so a compiled graph hands back few tensors."""
+        c = self.config
         step = self._step_features(obs)
-        step["updated"], step["attention"] = self.temporal.attend(step["nodes"])
-        step["inputs"] = self.temporal.step_input(step["updated"])
-        return step
+        updated, attention = self.temporal.attend(step["nodes"])
+        history = torch.cat([history[:, 1:], self.temporal.step_input(updated)[:, None]], 1)
+        out = self.temporal.window_output(history, counts)
+        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["latched"],
+                              step["yaw_turn"])
+        if c.binary_gripper:  # the demonstrations' command is binary: open +1, close -1
+            action = torch.cat([action[:, :6], torch.where(action[:, 6:] < 0, -1.0, 1.0)], -1)
+        per, ctrl = step["per"], step["ctrl"]
+        return dict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=per.sigma_v, sigma_c=ctrl.sigma_c,
+                    V=ctrl.V, keypoints=per.keypoints_pixel, visual_target=step["estimate"], attention=attention,
+                    history=history)
 
     def compile_inference(self) -> bool:
         """``act``'s per-step graph (:meth:`_act_graph`: perception, control branch, UAAF, node encoders, graph
-        attention; about 900 small operators at batch 1) compiled once with ``torch.compile``; the LSTM's
-        window and the head stay eager, and so does training. Measured by ``python -m bvcf.bench --only
-        policy``: see the README."""
-        self._compiled_graph = torch.compile(self._act_graph, dynamic=False)
+        attention, the LSTM's window and the head; about 1000 small operators at batch 1) compiled once with
+        ``torch.compile``; the latch and anchor bookkeeping stay eager, and so does training. Measured by
+        ``python -m bvcf.bench --only policy``: see the README."""
+        # the graph reads the LSTM's weights and never calls the module: dynamo's RNN rule would break the graph
+        # there (twice) for nothing
+        self._compiled_graph = torch._dynamo.config.patch(allow_rnn=True)(torch.compile(self._act_graph,
+                                                                                        dynamic=False))
         return True
 
     def fit_to_data(self, steps: TensorDict) -> None:
@@ -427,31 +441,20 @@ class BVCFPolicy(Policy):
             self._anchor_valid &= ~self._latched
             obs["approach_anchor"] = self._anchor
             obs["approach_anchored"] = self._anchor_valid & (tcp_z - self._anchor[:, 2] < height)
-        step = (self._compiled_graph or self._act_graph)(obs)
-        if height > 0:  # an estimate made from high enough above its target becomes the anchor
-            fresh = ~obs["approach_anchored"] & ~self._latched & (tcp_z - step["estimate"][:, 2] >= height)
-            self._anchor = torch.where(fresh[:, None], step["estimate"], self._anchor)
-            self._anchor_valid |= fresh
-        updated, attention, inputs = step["updated"], step["attention"], step["inputs"]
         if self._history is None:
-            self._history = inputs.new_zeros(b, self.config.memory, inputs.shape[-1])
-            self._count = torch.zeros(b, dtype=torch.long, device=updated.device)
-        self._history = torch.cat([self._history[:, 1:], inputs[:, None]], 1)
+            self._history = obs["tcp_pose"].new_zeros(b, self.config.memory, self.temporal.step_input_size,
+                                                      dtype=torch.float32)
+            self._count = torch.zeros(b, dtype=torch.long, device=obs.device)
         self._count = (self._count + 1).clamp(max=self.config.memory)
-        out = updated.new_zeros(b, self.temporal.hidden)
-        for count in self._count.unique().tolist():
-            envs = (self._count == count).nonzero()[:, 0]
-            out[envs] = self.temporal.window_output(self._history[envs, -count:])
-        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["latched"],
-                              step["yaw_turn"])
-        if self.config.binary_gripper:  # the demonstrations' command is binary: open +1, close -1
-            action[:, 6] = torch.where(action[:, 6] < 0, -1.0, 1.0)
-        self._last_gripper = action[:, 6].clone()
-        per, ctrl = step["per"], step["ctrl"]
-        result = TensorDict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=per.sigma_v,
-                            sigma_c=ctrl.sigma_c, V=ctrl.V, keypoints=per.keypoints_pixel,
-                            visual_target=step["estimate"], hold_latched=self._latched.clone(),
-                            batch_size=obs.batch_size)
+        step = (self._compiled_graph or self._act_graph)(obs, self._history, self._count)
+        if height > 0:  # an estimate made from high enough above its target becomes the anchor
+            fresh = ~obs["approach_anchored"] & ~self._latched & (tcp_z - step["visual_target"][:, 2] >= height)
+            self._anchor = torch.where(fresh[:, None], step["visual_target"], self._anchor)
+            self._anchor_valid |= fresh
+        self._history = step.pop("history")
+        attention = step.pop("attention")
+        self._last_gripper = step["action"][:, 6].clone()
+        result = TensorDict(dict(step, hold_latched=self._latched.clone()), batch_size=obs.batch_size)
         if attention is not None:
             result["attention"] = attention
         return result
