@@ -442,8 +442,7 @@ class BVCFPolicy(Policy):
             obs["approach_anchor"] = self._anchor
             obs["approach_anchored"] = self._anchor_valid & (tcp_z - self._anchor[:, 2] < height)
         if self._history is None:
-            self._history = obs["tcp_pose"].new_zeros(b, self.config.memory, self.temporal.step_input_size,
-                                                      dtype=torch.float32)
+            self._history = torch.zeros(b, self.config.memory, self.temporal.step_input_size, device=obs.device)
             self._count = torch.zeros(b, dtype=torch.long, device=obs.device)
         self._count = (self._count + 1).clamp(max=self.config.memory)
         step = (self._compiled_graph or self._act_graph)(obs, self._history, self._count)
