@@ -75,12 +75,27 @@ def checkpoint_identity(path: Path) -> dict:
     return load_checkpoint(path, mmap=True)["identity"]
 
 
+def training_state(run_dir: Path) -> str:
+    """``done`` (a finished run: its ``result.json`` says so), ``partial`` (a checkpoint to go on from: the
+    training was stopped or still runs) or ``new``."""
+    result = Path(run_dir) / "result.json"
+    if result.is_file():
+        try:
+            if json.loads(result.read_text()).get("finished"):
+                return "done"
+        except (json.JSONDecodeError, AttributeError):
+            pass
+    return "partial" if (Path(run_dir) / CHECKPOINT_NAME).is_file() else "new"
+
+
 def discover_checkpoints(root: Path, explicit: tuple[str, ...] = ()) -> tuple[dict[tuple[str, str], Path],
                                                                               dict[Path, str]]:
-    """((method label, task) -> checkpoint, unreadable file -> why).
+    """((method label, task) -> checkpoint, ignored file -> why).
 
-    The newest checkpoint under ``root`` for each label and task, then the explicit ``label=path`` ones,
-    which must load and be of the label they are given for."""
+    The newest checkpoint of a finished run under ``root`` for each label and task, then the explicit
+    ``label=path`` ones, which must load and be of the label they are given for. A checkpoint whose run has
+    not finished (stopped, or still training) is ignored, saying so: evaluated, it would stand in its cell
+    for the trained method."""
 
     pairs = []
     for item in explicit:
@@ -90,22 +105,32 @@ def discover_checkpoints(root: Path, explicit: tuple[str, ...] = ()) -> tuple[di
         parse_label(label)
         pairs.append((label, Path(path)))
     found: dict[tuple[str, str], Path] = {}
-    unreadable: dict[Path, str] = {}
+    ignored: dict[Path, str] = {}
     root = Path(root)
     paths = sorted(root.rglob(CHECKPOINT_NAME), key=lambda p: p.stat().st_mtime) if root.is_dir() else []
     for path in paths:
         try:
             identity = checkpoint_identity(path)
-            found[(method_label(identity["method"], identity.get("policy", {})), identity["task"])] = path
         except (CheckpointError, ValueError, TypeError) as error:
-            unreadable[path] = str(error)
+            ignored[path] = str(error)
+            continue
+        if training_state(path.parent) != "done":
+            ignored[path] = (f"{path}: its training has not finished (no result.json in its run folder says so); "
+                             f"finish it (python -m bvcf.train with the same options, --run-dir {path.parent} "
+                             f"--resume, or python -m bvcf.reproduce), or name it with --checkpoint to evaluate "
+                             f"it as it is")
+            continue
+        try:
+            found[(method_label(identity["method"], identity.get("policy", {})), identity["task"])] = path
+        except (ValueError, TypeError) as error:
+            ignored[path] = str(error)
     for label, path in pairs:
         identity = checkpoint_identity(path)
         actual = method_label(identity["method"], identity.get("policy", {}))
         if actual != label:
             raise CheckpointError(f"{path}: a checkpoint of {actual}, given as {label}")
         found[(label, identity["task"])] = path
-    return found, unreadable
+    return found, ignored
 
 
 def describe_difference(saved: dict, current: dict) -> str:

@@ -337,8 +337,8 @@ def evaluate(config: EvaluateConfig) -> dict:
     config = resolved(config)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    checkpoints, unreadable = discover_checkpoints(config.runs, config.checkpoint)
-    for path, message in unreadable.items():
+    checkpoints, ignored = discover_checkpoints(config.runs, config.checkpoint)
+    for path, message in ignored.items():
         print(f"ignored: {message}", file=sys.stderr)
     hashes = {f"{label}/{task}": sha256(path) for (label, task), path in checkpoints.items()
               if label in config.methods and task in config.tasks}

@@ -28,6 +28,7 @@ from typing import Optional
 from tqdm import tqdm
 
 import bvcf.train as training
+from bvcf.checkpoint import training_state
 from bvcf.cli import run_command
 from bvcf.evaluate import EvaluateConfig, evaluate, run_folder, train_command
 from bvcf.registry import EXPERT_LABEL, TABLE1_ROWS, TABLE2_METHODS, is_trainable, parse_label
@@ -68,18 +69,6 @@ def train_config(label: str, task: str, runs: Path, **budget):
                          **{switch: True for switch in switches})
     hidden = training.options_not_for(method)
     return dataclasses.replace(config, **{name: value for name, value in budget.items() if name not in hidden})
-
-
-def training_state(run_dir: Path) -> str:
-    """``done`` (a finished run), ``partial`` (a checkpoint to go on from) or ``new``."""
-    result = Path(run_dir) / "result.json"
-    if result.is_file():
-        try:
-            if json.loads(result.read_text()).get("finished"):
-                return "done"
-        except (json.JSONDecodeError, AttributeError):
-            pass
-    return "partial" if (Path(run_dir) / "checkpoint.pt").is_file() else "new"
 
 
 def plan(config: ReproduceConfig) -> list[tuple]:

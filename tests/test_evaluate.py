@@ -93,6 +93,32 @@ def test_a_tiny_run_writes_tables_figures_report_and_reports_the_missing_method(
         np.testing.assert_array_equal(a.images["scene_camera"].rgb[0].shape, b.images["scene_camera"].rgb[0].shape)
 
 
+def test_the_checkpoint_of_an_unfinished_run_is_not_evaluated_unless_named(runs, tmp_path):
+    """A run stopped halfway (or still training) leaves a checkpoint and no finished result.json: found under
+    --runs it would stand in its cell for the trained method, so it is ignored, saying how to finish it."""
+    import os
+    import shutil
+
+    from bvcf.checkpoint import discover_checkpoints
+
+    finished = tmp_path / "runs" / "bvcf-UR5eGrasp-v1"
+    shutil.copytree(runs / "bvcf-UR5eGrasp-v1", finished)
+    stopped = tmp_path / "runs" / "bvcf-stopped"
+    stopped.mkdir()
+    shutil.copy(finished / "checkpoint.pt", stopped / "checkpoint.pt")  # the newer of the two, no result.json
+    os.utime(stopped / "checkpoint.pt", (2e9, 2e9))
+    found, ignored = discover_checkpoints(tmp_path / "runs")
+    assert found == {("bvcf", "UR5eGrasp-v1"): finished / "checkpoint.pt"}
+    assert list(ignored) == [stopped / "checkpoint.pt"]
+    assert "has not finished" in ignored[stopped / "checkpoint.pt"] and "--resume" in ignored[stopped / "checkpoint.pt"]
+    (stopped / "result.json").write_text(json.dumps(dict(finished=False, steps=3)))
+    assert discover_checkpoints(tmp_path / "runs")[0][("bvcf", "UR5eGrasp-v1")] == finished / "checkpoint.pt"
+    shutil.rmtree(finished)
+    assert discover_checkpoints(tmp_path / "runs")[0] == {}
+    named, _ = discover_checkpoints(tmp_path / "runs", (f"bvcf={stopped / 'checkpoint.pt'}",))
+    assert named == {("bvcf", "UR5eGrasp-v1"): stopped / "checkpoint.pt"}  # asked for by name: as it is
+
+
 def test_resume_reruns_nothing_and_an_interrupted_run_keeps_its_finished_trials(runs, tmp_path, monkeypatch):
     import bvcf.rollout as module
 
