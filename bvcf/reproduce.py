@@ -19,7 +19,6 @@ with the time left estimated from the cells done. ``--tasks``,
 from __future__ import annotations
 
 import dataclasses
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
