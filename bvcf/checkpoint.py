@@ -111,6 +111,7 @@ def discover_checkpoints(root: Path, explicit: tuple[str, ...] = ()) -> tuple[di
     for path in paths:
         try:
             identity = checkpoint_identity(path)
+            key = (method_label(identity["method"], identity.get("policy", {})), identity["task"])
         except (CheckpointError, ValueError, TypeError) as error:
             ignored[path] = str(error)
             continue
@@ -120,10 +121,7 @@ def discover_checkpoints(root: Path, explicit: tuple[str, ...] = ()) -> tuple[di
                              f"--resume, or python -m bvcf.reproduce), or name it with --checkpoint to evaluate "
                              f"it as it is")
             continue
-        try:
-            found[(method_label(identity["method"], identity.get("policy", {})), identity["task"])] = path
-        except (ValueError, TypeError) as error:
-            ignored[path] = str(error)
+        found[key] = path
     for label, path in pairs:
         identity = checkpoint_identity(path)
         actual = method_label(identity["method"], identity.get("policy", {}))
