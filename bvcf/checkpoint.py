@@ -24,6 +24,7 @@ from bvcf.files import remove_stale_temporaries, temporary_path
 from bvcf.registry import build_policy, method_config, method_label, parse_label
 
 CHECKPOINT_NAME = "checkpoint.pt"
+RESULT_NAME = "result.json"  # a run's outcome; ``finished`` marks a run that needs no more training
 
 
 class CheckpointError(ValueError):
@@ -78,7 +79,7 @@ def checkpoint_identity(path: Path) -> dict:
 def training_state(run_dir: Path) -> str:
     """``done`` (a finished run: its ``result.json`` says so), ``partial`` (a checkpoint to go on from: the
     training was stopped or still runs) or ``new``."""
-    result = Path(run_dir) / "result.json"
+    result = Path(run_dir) / RESULT_NAME
     if result.is_file():
         try:
             if json.loads(result.read_text()).get("finished"):
@@ -199,7 +200,7 @@ def training_cost(path: Path) -> dict:
         wall, source = _curve_span_s(path.parent / "tb"), "training curve (first to last point)"
     collect = None
     try:
-        result = json.loads((path.parent / "result.json").read_text())
+        result = json.loads((path.parent / RESULT_NAME).read_text())
         value = result.get("collect_wall_s") if isinstance(result, dict) else None
         collect = round(float(value), 1) if isinstance(value, (int, float)) else None
     except (OSError, ValueError):

@@ -38,7 +38,8 @@ from tqdm import tqdm
 from bvcf.data.collect import CollectConfig, collect, task_options, trajectory_stem
 from bvcf.data.dagger import check_labellable, collect_round, round_file
 from bvcf.data.dataset import augment, load_demonstrations, pad_episodes, window_buffer
-from bvcf.checkpoint import TrainingClock, atomic_save, clean_run_folder, plain_config, resume_checkpoint  # noqa: F401
+from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, clean_run_folder,  # noqa: F401
+                             plain_config, resume_checkpoint)
 from bvcf.cli import run_command
 from bvcf.envs import POLICY_CAMERA_SIZE
 from bvcf.rollout import evaluate_policy
@@ -245,7 +246,7 @@ def ensure_demonstrations(config: TrainConfig) -> Path:
     return path
 
 
-RUN_OUTPUTS = ("checkpoint.pt", "result.json", "tb", "recordings", "dagger")
+RUN_OUTPUTS = (CHECKPOINT_NAME, RESULT_NAME, "tb", "recordings", "dagger")
 """what a run leaves in its folder"""
 
 
@@ -311,7 +312,7 @@ def train(config: TrainConfig) -> dict:
     check_config(config)
     config = with_task_budget(config)
     run_dir = prepare_run_folder(config) if main_rank else Path(config.run_dir)
-    checkpoint_path = run_dir / "checkpoint.pt"
+    checkpoint_path = run_dir / CHECKPOINT_NAME
     policy_config = method_config(config.method, **policy_fields(config))
     identity = dict(method=config.method, task=config.task, camera_size=config.camera_size,
                     policy=dataclasses.asdict(policy_config))
@@ -451,7 +452,7 @@ def train(config: TrainConfig) -> dict:
               f"({evaluation['success_rate']:.0%}) on held-out seeds {config.eval_seed_start}.."
               f"{config.eval_seed_start + config.eval_episodes - 1}")
     if main_rank:
-        atomic_write_json(run_dir / "result.json", result)
+        atomic_write_json(run_dir / RESULT_NAME, result)
         writer.close()
     if world > 1:
         dist.barrier()  # every rank leaves together: a rank that left early once left its peer hanging at exit

@@ -14,7 +14,7 @@ from torch import nn
 from tqdm import tqdm
 
 from bvcf.baselines.rl_ppo import RLPPOConfig, RLPPOPolicy, rl_training_seed
-from bvcf.checkpoint import TrainingClock, atomic_save, plain_config, resume_checkpoint
+from bvcf.checkpoint import CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, plain_config, resume_checkpoint
 from bvcf.envs import ManiSkillTorchRLEnv
 from bvcf.files import atomic_write_json
 from bvcf.rollout import evaluate_policy
@@ -31,7 +31,7 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
 
     c = policy_config
     torch.manual_seed(config.seed)
-    checkpoint_path = run_dir / "checkpoint.pt"
+    checkpoint_path = run_dir / CHECKPOINT_NAME
     policy = RLPPOPolicy(c)
     loss_module = ClipPPOLoss(policy.actor, policy.value, clip_epsilon=c.clip, entropy_coeff=c.entropy,
                               critic_coeff=1.0, loss_critic_type="smooth_l1", normalize_advantage=True)
@@ -101,6 +101,6 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
         result.update(evaluation)
         print(f"rl_ppo on {config.task}: success {evaluation['successes']}/{evaluation['episodes']} "
               f"({evaluation['success_rate']:.0%}) after {frames} frames")
-    atomic_write_json(run_dir / "result.json", result)
+    atomic_write_json(run_dir / RESULT_NAME, result)
     writer.close()
     return dict(result, policy=policy)
