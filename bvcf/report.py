@@ -40,6 +40,7 @@ import tyro  # noqa: E402
 
 from bvcf.data.recording import Recording, RecordingError, load_recording  # noqa: E402
 from bvcf.files import atomic_write_text, temporary_path  # noqa: E402
+from bvcf.tasks import TASK_IDS  # noqa: E402
 from bvcf.tasks.disturbances import DEFAULT_LEVEL  # noqa: E402
 from bvcf.stats import (bonferroni, bootstrap_ci, cliffs_delta, cliffs_magnitude, iqm, mcnemar_exact_p,  # noqa: E402
                         rank_sum_p, ratio_interval, wilson_interval)
@@ -83,7 +84,7 @@ def _by_seed(cell: list[dict]) -> dict[int, bool]:
 
 
 def _robustness(trials: list[dict], method: str, task: str) -> tuple[float, float, float]:
-    """Success at ``strong`` over success at ``none`` on the seeds both ran, with a bootstrap interval (NaNs
+    """Success at ``strong`` over success at ``none`` on the seeds both ran, with its interval (NaNs
     where a level was not run or nothing succeeded at ``none``)."""
     none = _by_seed([t for t in _trials(trials, method, task) if t["disturbance"] == "none"])
     strong = _by_seed([t for t in _trials(trials, method, task) if t["disturbance"] == "strong"])
@@ -394,11 +395,17 @@ def figure_attention(out: Path, trials, task: str, level: str, path: Path) -> No
     plt.close(fig)
 
 
+def paper_task_order(tasks) -> list[str]:
+    """``tasks`` once each, ours in the paper's order (grasp, insertion, dynamic operations) whatever order
+    the trial files' names sort in, any other after them as met."""
+    return sorted(dict.fromkeys(tasks), key=lambda task: TASK_IDS.index(task) if task in TASK_IDS else len(TASK_IDS))
+
+
 def write_report(out: Path, results: dict) -> Path:
     """Tables, figures and ``report.md`` under ``out``; returns the report's path."""
     out = Path(out)
     trials = results["trials"]
-    tasks = list(dict.fromkeys(t["task"] for t in trials)) or list(results["config"].get("tasks", []))
+    tasks = paper_task_order(dict.fromkeys(t["task"] for t in trials) or results["config"].get("tasks", []))
     levels = list(dict.fromkeys(t["level"] for t in trials)) or [DEFAULT_LEVEL]
     level = DEFAULT_LEVEL if DEFAULT_LEVEL in levels else levels[0]
     sections = ["# Evaluation report\n\n" + "\n".join(f"`{c}`  " for c in run_commands(results)) + "\n",

@@ -1,7 +1,9 @@
 """Statistics of the evaluation: intervals, paired and rank-sum tests with Bonferroni, Cliff's delta, IQM.
 
 Success rates get Wilson score intervals (``scipy.stats.binomtest``): a
-percentile bootstrap collapses to [1, 1] at 20/20. Continuous metrics follow
+percentile bootstrap collapses to [1, 1] at 20/20. For the same reason the
+robustness ratio's interval comes from the two rates' Jeffreys posteriors,
+not from a bootstrap. Continuous metrics follow
 Agarwal et al., "Deep RL at the edge of the statistical precipice" (NeurIPS
 2021, rliable): the interquartile mean (IQM) with a percentile bootstrap
 interval. Every method meets the same seeds, so success is compared with
@@ -32,17 +34,18 @@ def wilson_interval(successes: int, trials: int, level: float = 0.95) -> tuple[f
 
 def ratio_interval(successes_a: int, trials_a: int, successes_b: int, trials_b: int, level: float = 0.95,
                    samples: int = BOOTSTRAP_SAMPLES, seed: int = 0) -> tuple[float, float, float]:
-    """Rate a / rate b with a percentile bootstrap interval (each rate resampled as a binomial); NaNs where
-    either has no trials or b has no success."""
+    """Rate a / rate b with an equal-tailed interval of the ratio of the two rates' Jeffreys posteriors,
+    Beta(s + 1/2, n - s + 1/2) each, drawn by Monte Carlo. A binomial bootstrap would collapse to a point
+    when a rate is 0 or 1 (0/100 over 1/100 gave [0, 0]). NaNs where either has no trials or b has no
+    success."""
     if trials_a <= 0 or trials_b <= 0 or successes_b <= 0:
         return (float("nan"), float("nan"), float("nan"))
     rng = np.random.default_rng(seed)
-    a = rng.binomial(trials_a, successes_a / trials_a, samples) / trials_a
-    b = rng.binomial(trials_b, successes_b / trials_b, samples) / trials_b
-    draws = np.divide(a, b, out=np.full(samples, np.nan), where=b > 0)
+    a = rng.beta(successes_a + 0.5, trials_a - successes_a + 0.5, samples)
+    b = rng.beta(successes_b + 0.5, trials_b - successes_b + 0.5, samples)
     tail = (1 - level) / 2 * 100
     ratio = (successes_a / trials_a) / (successes_b / trials_b)
-    return float(ratio), float(np.nanpercentile(draws, tail)), float(np.nanpercentile(draws, 100 - tail))
+    return float(ratio), *(float(x) for x in np.percentile(a / b, [tail, 100 - tail]))
 
 
 def mcnemar_exact_p(a: Sequence[bool], b: Sequence[bool]) -> float:

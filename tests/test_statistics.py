@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from scipy import stats as sps
 
-from bvcf.report import cell_rows, write_report
+from bvcf.report import cell_rows, paper_task_order, write_report
 from bvcf.stats import mcnemar_exact_p, rank_sum_p, ratio_interval, wilson_interval
 
 Z95 = 1.959963984540054
@@ -41,8 +41,16 @@ def test_mcnemar_is_the_binomial_test_of_the_discordant_seeds():
 
 def test_robustness_ratio_and_its_interval():
     ratio, low, high = ratio_interval(18, 20, 20, 20)
-    assert ratio == pytest.approx(0.9) and low < 0.9 <= high <= 1.0
+    assert ratio == pytest.approx(0.9) and low < 0.9 < high
     assert all(math.isnan(x) for x in ratio_interval(3, 20, 0, 20))
+    # a rate at 0 or 1 leaves the ratio uncertain: the interval must not collapse to a point
+    ratio, low, high = ratio_interval(0, 100, 1, 100)
+    assert ratio == 0.0 and high > 1.0
+    ratio, low, high = ratio_interval(100, 100, 100, 100)
+    assert low < 1.0 < high
+    # more trials, a narrower interval
+    assert ratio_interval(45, 100, 90, 100)[2] - ratio_interval(45, 100, 90, 100)[1] < \
+        ratio_interval(9, 20, 18, 20)[2] - ratio_interval(9, 20, 18, 20)[1]
 
 
 def trial(method, task, seed, success, level="default", disturbance="none", error=10.0, time=2.0):
@@ -88,6 +96,12 @@ def test_robustness_is_per_task_on_the_same_seeds():
 
 EXPECTED = Path(__file__).parent / "data" / "report"
 """Tables 1 of :func:`two_task_trials`, rendered once and checked by hand (Wilson 18/20 = [0.70, 0.97], ...)"""
+
+
+def test_tables_list_our_tasks_in_the_papers_order_whatever_the_trial_files_sort_in():
+    assert paper_task_order(["UR5eDynamicOps-v1", "Other-v0", "UR5eGrasp-v1", "UR5eDynamicOps-v1",
+                             "UR5ePegInsertion-v1"]) == \
+        ["UR5eGrasp-v1", "UR5ePegInsertion-v1", "UR5eDynamicOps-v1", "Other-v0"]
 
 
 def test_the_report_renders_fixed_trials_byte_for_byte(tmp_path):
