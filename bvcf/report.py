@@ -422,10 +422,11 @@ def write_report(out: Path, results: dict) -> Path:
                 "batch 1 (the paper's 43 FPS is an inference rate: compare it with policy Hz). Robustness: success "
                 "at `strong` over success at `none` on the same seeds, with the 95% interval of the ratio of the two "
                 "rates' Jeffreys posteriors (a bootstrap would shrink to a point where a rate is 0 or 1); n/a "
-                "where a level was not run or nothing succeeded at `none`. Comparisons with BVCF use the seeds both ran: the exact McNemar test on the discordant "
-                "seeds (paired) and the paper's two-sided Mann-Whitney U, each Bonferroni-corrected over the "
-                "table's family of comparisons; Cliff's delta is BVCF (Full) against the method (negligible < 0.147 "
-                "<= small < 0.33 <= medium < 0.474 <= large).\n"]
+                "where a level was not run or nothing succeeded at `none`. Comparisons with BVCF use the seeds "
+                "both ran: the exact McNemar test on the discordant seeds (paired) and the paper's two-sided "
+                "Mann-Whitney U, each Bonferroni-corrected over the table's family of comparisons; Cliff's delta "
+                "is BVCF (Full) against the method (negligible < 0.147 <= small < 0.33 <= medium < 0.474 <= "
+                "large).\n"]
     for name, methods, title in (("table1", TABLE1, "Table 1: methods"), ("table2", TABLE2, "Table 2: ablations")):
         rows = cell_rows(trials, methods, tasks, level)
         header, body = _table(rows)
