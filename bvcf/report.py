@@ -405,7 +405,7 @@ def write_report(out: Path, results: dict) -> Path:
     """Tables, figures and ``report.md`` under ``out``; returns the report's path."""
     out = Path(out)
     trials = results["trials"]
-    tasks = paper_task_order(dict.fromkeys(t["task"] for t in trials) or results["config"].get("tasks", []))
+    tasks = paper_task_order([t["task"] for t in trials] or results["config"].get("tasks", []))
     levels = list(dict.fromkeys(t["level"] for t in trials)) or [DEFAULT_LEVEL]
     level = DEFAULT_LEVEL if DEFAULT_LEVEL in levels else levels[0]
     sections = ["# Evaluation report\n\n" + "\n".join(f"`{c}`  " for c in run_commands(results)) + "\n",
