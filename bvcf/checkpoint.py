@@ -21,7 +21,7 @@ from typing import Any
 import torch
 
 from bvcf.files import remove_stale_temporaries, temporary_path
-from bvcf.registry import build_policy, method_config, method_label, parse_label
+from bvcf.registry import METHODS, build_policy, method_config, method_label, parse_label
 
 CHECKPOINT_NAME = "checkpoint.pt"
 RESULT_NAME = "result.json"  # a run's outcome; ``finished`` marks a run that needs no more training
@@ -153,7 +153,9 @@ def load_policy(path: Path, device: str = "cpu") -> tuple[Any, dict]:
     checkpoint = load_checkpoint(path, map_location=device)
     identity = checkpoint["identity"]
     try:
-        policy = build_policy(identity["method"], method_config(identity["method"], **identity.get("policy", {})))
+        stored = identity.get("policy", {})
+        fields = {**METHODS[identity["method"]][1].legacy_fields, **stored} if stored else stored
+        policy = build_policy(identity["method"], method_config(identity["method"], **fields))
         policy.load_state_dict(checkpoint["model"])
     except (KeyError, TypeError, RuntimeError, ValueError) as error:
         raise CheckpointError(f"{path}: does not fit {identity['method']} ({_first_line(error)})") from None

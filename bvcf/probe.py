@@ -1,0 +1,139 @@
+"""What a trained policy's action depends on: its action with one group of inputs swapped for another seed's.
+
+``python -m bvcf.probe --checkpoint runs/NAME/checkpoint.pt`` drives the task's privileged expert on held-out
+seeds, keeps the observations at a few steps of each episode, and asks the policy for its action on each of
+them three ways: as observed, with the image (RGB-D) of another seed at the same step swapped in, and with
+the arm's state (joint positions and velocities, TCP pose) swapped in. It prints, in action units (the
+controller's [-1, 1]) and over the translation dimensions:
+
+- ``imitation error``: |policy - expert| on the expert's own states;
+- ``expert spread``: |expert - expert on the partner seed|, how much the right action differs between the
+  two seeds, the scale the sensitivities compare with;
+- one ``sensitivity`` per input group: |policy with the group swapped - policy|.
+
+A policy that sees where the object is moves its action about as much as the expert's spread when the image
+is swapped. One whose image sensitivity is near 0 while its imitation error is small reads the goal from
+something else: every task starts the arm from one pose, so after the expert's first step the arm's pose
+says where the expert is heading, and a policy can match the expert on the expert's states without looking
+(causal confusion, de Haan et al., NeurIPS 2019); in closed loop it then goes wherever its first guess took
+it. Each query starts from a fresh memory (``reset``) and the same random seed, so a stochastic policy
+(Diffusion Policy) draws the same noise for the observed and the swapped input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+import torch
+from tensordict import TensorDict
+from tqdm import tqdm
+
+from bvcf.checkpoint import load_policy
+from bvcf.cli import run_command
+from bvcf.data.collect import CONTROL_MODE
+from bvcf.envs import POLICY_CAMERA_SIZE, flatten_observation
+from bvcf.evaluate import EVAL_SEED_START
+from bvcf.files import atomic_write_json
+from bvcf.tasks import make_task
+from bvcf.tasks.experts import EXPERTS
+
+INPUT_GROUPS = {"image": ("rgb", "depth"), "arm state": ("qpos", "qvel", "tcp_pose")}
+"""the observation keys swapped together, by the name the report gives them"""
+TRANSLATION = slice(0, 3)
+
+
+@dataclass
+class ProbeConfig:
+    checkpoint: Path
+    """a bvcf.train checkpoint"""
+    task: Optional[str] = None
+    """the task to probe on; default the checkpoint's own"""
+    seeds: int = 8
+    """held-out episodes (seeds from the evaluation's first, bvcf.evaluate.EVAL_SEED_START)"""
+    steps: tuple[int, ...] = (0, 1, 5, 10)
+    """the steps of each expert episode whose observations are probed"""
+    out: Optional[Path] = None
+    """also write the figures as JSON here"""
+
+
+def partner_index(seeds: int, steps: int) -> torch.Tensor:
+    """For observations ordered step-major (step 0 of every seed, then step 1, ...), the index of the next
+    seed's observation at the same step (the last seed's partner is the first)."""
+    if seeds < 2:
+        raise ValueError(f"the probe swaps inputs between seeds: it needs at least 2 seeds, got {seeds}")
+    index = torch.arange(seeds * steps).view(steps, seeds)
+    return index.roll(-1, dims=1).flatten()
+
+
+def probe_actions(policy, obs: TensorDict, noise_seed: int = 0) -> torch.Tensor:
+    """(N, 7) actions of ``policy`` on a batch of observations, from a fresh memory and a fixed noise seed."""
+    policy.reset()
+    torch.manual_seed(noise_seed)
+    with torch.no_grad():
+        return policy.act(obs)["action"].float()
+
+
+def swap_sensitivities(policy, obs: TensorDict, expert_actions: torch.Tensor, partner: torch.Tensor,
+                       groups: dict[str, tuple[str, ...]] = INPUT_GROUPS) -> dict[str, float]:
+    """The probe's figures (see the module docstring) for observations ``obs`` (N,), the expert's actions on
+    them (N, 7) and each one's partner index (N,)."""
+    own = probe_actions(policy, obs)
+    figures = {"imitation error": (own - expert_actions.float()).abs()[:, TRANSLATION].mean().item(),
+               "expert spread": (expert_actions - expert_actions[partner]).float().abs()[:, TRANSLATION].mean().item()}
+    for name, keys in groups.items():
+        swapped = obs.clone()
+        for key in keys:
+            if key in swapped.keys():
+                swapped[key] = obs[key][partner]
+        figures[f"{name} sensitivity"] = (probe_actions(policy, swapped) - own).abs()[:, TRANSLATION].mean().item()
+    return figures
+
+
+def expert_states(task: str, seeds: list[int], steps: tuple[int, ...], camera_size: int
+                  ) -> tuple[TensorDict, torch.Tensor]:
+    """(observations (len(steps) * len(seeds),) step-major, the expert's actions on them) of the privileged
+    expert's own episodes."""
+    if not steps or min(steps) < 0:
+        raise ValueError(f"--steps must be steps of an episode (0 or more), got {steps}")
+    env = make_task(task, obs_mode="rgbd", control_mode=CONTROL_MODE, render_mode="rgb_array",
+                    camera_width=camera_size, camera_height=camera_size)
+    expert = EXPERTS[task](env)
+    kept: dict[int, list] = {step: [] for step in steps}
+    try:
+        for seed in tqdm(seeds, desc=f"expert episodes on {task}", unit="ep", leave=False):
+            obs, _ = env.reset(seed=seed)
+            expert.reset()
+            for step in range(max(steps) + 1):
+                action = expert.act().clone().reshape(1, -1)
+                if step in kept:
+                    kept[step].append((TensorDict(flatten_observation(obs), batch_size=[1]), action))
+                obs, *_ = env.step(action)
+    finally:
+        env.close()
+    pairs = [pair for step in steps for pair in kept[step]]
+    return torch.cat([p[0] for p in pairs]), torch.cat([p[1] for p in pairs]).float()
+
+
+def probe(config: ProbeConfig) -> dict:
+    policy, identity = load_policy(config.checkpoint)
+    task = config.task or identity["task"]
+    steps = tuple(sorted(set(config.steps)))
+    partner = partner_index(config.seeds, len(steps))
+    seeds = list(range(EVAL_SEED_START, EVAL_SEED_START + config.seeds))
+    obs, expert_actions = expert_states(task, seeds, steps, int(identity.get("camera_size", POLICY_CAMERA_SIZE)))
+    figures = swap_sensitivities(policy, obs, expert_actions, partner)
+    result = dict(checkpoint=str(config.checkpoint), method=identity["method"], task=task, seeds=seeds,
+                  steps=list(steps), **figures)
+    print(f"{identity['method']} on {task}, {config.seeds} held-out seeds x steps {list(steps)} of the expert's "
+          f"episodes; mean |difference| over the translation actions (controller units):")
+    for name, value in figures.items():
+        print(f"  {name:<22} {value:.3f}")
+    if config.out is not None:
+        atomic_write_json(config.out, result)
+    return result
+
+
+if __name__ == "__main__":
+    run_command(probe, ProbeConfig)
