@@ -85,6 +85,8 @@ class TrainConfig:
     lambda_1: float = 0.1
     lambda_2: float = 0.1
     beta: float = 1.0
+    state_token: bool = False
+    """VLA fusion: a proprioception token beside the image and instruction tokens (off: OpenVLA's inputs)"""
     augment_shift: int = 3
     """pixels of random shift of the wrist RGB-D"""
     seed: int = 0
@@ -137,8 +139,8 @@ def policy_fields(config: TrainConfig) -> dict:
     has_goal = hasattr(task, "goal_position")
     # each method keeps the fields it has: the task's sentence (VLA), its goal input (RL), image size, ...
     fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta, memory=config.window,
-                  instruction=task.instruction, image_size=config.camera_size, task=config.task,
-                  goal=has_goal, hold_latch=bool(getattr(task, "ends_holding", False)) or has_goal,
+                  instruction=task.instruction, state_token=config.state_token, image_size=config.camera_size,
+                  task=config.task, goal=has_goal, hold_latch=bool(getattr(task, "ends_holding", False)) or has_goal,
                   yaw_servo_period=float(task.visual_yaw_period), refine_target=task.visual_held_actor is not None,
                   total_frames=config.rl_frames,
                   frames_per_batch=config.rl_frames_per_batch, minibatch=min(250, config.rl_frames_per_batch))
@@ -149,7 +151,7 @@ def policy_fields(config: TrainConfig) -> dict:
 
 
 METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta", "rl_frames": "total_frames",
-                  "rl_frames_per_batch": "frames_per_batch"}
+                  "rl_frames_per_batch": "frames_per_batch", "state_token": "state_token"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_action_noise", "demo_hold_steps", "epochs", "batch_size",

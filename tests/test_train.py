@@ -165,11 +165,13 @@ def test_an_option_of_another_method_is_refused_naming_who_uses_it():
     for changes, message in ((dict(method="dvs", beta=2.0), "--beta does not apply to --method dvs.*bvcf"),
                              (dict(method="diffusion_policy", no_gat_tf=True), "--no-gat-tf does not apply"),
                              (dict(method="bvcf", rl_frames=5), "--rl-frames does not apply.*rl_ppo"),
-                             (dict(method="rl_ppo", epochs=3), "--epochs: rl_ppo learns in the simulator")):
+                             (dict(method="rl_ppo", epochs=3), "--epochs: rl_ppo learns in the simulator"),
+                             (dict(method="bvcf", state_token=True), "--state-token does not apply.*vla_fusion")):
         with pytest.raises(ValueError, match=message):
             check_config(TrainConfig(**changes))
     check_config(TrainConfig(method="static_attention", beta=2.0))  # its config has the field
     check_config(TrainConfig(method="rl_ppo", rl_frames=400))
+    check_config(TrainConfig(method="vla_fusion", state_token=True))
 
 
 
