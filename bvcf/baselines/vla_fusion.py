@@ -29,7 +29,9 @@ and y) while its action did not change at all when another seed's image was
 swapped in, and at the first step, where every seed's pose is the same, it
 gave one action for every seed. In closed loop that is 0/100 (causal
 confusion, de Haan et al., NeurIPS 2019). Without the state token the image is
-the only input that differs between seeds.
+the only input that differs between seeds; trained that way on the same
+demonstrations it reads the image (``python -m bvcf.probe``) and inserts 18 times
+in 100.
 """
 
 from __future__ import annotations
