@@ -153,8 +153,7 @@ def load_policy(path: Path, device: str = "cpu") -> tuple[Any, dict]:
     checkpoint = load_checkpoint(path, map_location=device)
     identity = checkpoint["identity"]
     try:
-        stored = identity.get("policy", {})
-        fields = {**METHODS[identity["method"]][1].legacy_fields, **stored} if stored else stored
+        fields = {**METHODS[identity["method"]][1].legacy_fields, **identity.get("policy", {})}
         policy = build_policy(identity["method"], method_config(identity["method"], **fields))
         policy.load_state_dict(checkpoint["model"])
     except (KeyError, TypeError, RuntimeError, ValueError) as error:

@@ -37,7 +37,7 @@ from bvcf.envs import POLICY_CAMERA_SIZE, flatten_observation
 from bvcf.evaluate import EVAL_SEED_START
 from bvcf.files import atomic_write_json
 from bvcf.tasks import make_task
-from bvcf.tasks.experts import EXPERTS
+from bvcf.tasks.experts import EXPERTS, run_expert_episode
 
 INPUT_GROUPS = {"image": ("rgb", "depth"), "arm state": ("qpos", "qvel", "tcp_pose")}
 """the observation keys swapped together, by the name the report gives them"""
@@ -103,13 +103,14 @@ def expert_states(task: str, seeds: list[int], steps: tuple[int, ...], camera_si
     kept: dict[int, list] = {step: [] for step in steps}
     try:
         for seed in tqdm(seeds, desc=f"expert episodes on {task}", unit="ep", leave=False):
-            obs, _ = env.reset(seed=seed)
-            expert.reset()
-            for step in range(max(steps) + 1):
-                action = expert.act().clone().reshape(1, -1)
-                if step in kept:
-                    kept[step].append((TensorDict(flatten_observation(obs), batch_size=[1]), action))
-                obs, *_ = env.step(action)
+            observations, labels = [], []
+            run_expert_episode(env, expert, seed, max_steps=max(steps) + 1, labels=labels, observations=observations)
+            if len(observations) <= max(steps):
+                raise ValueError(f"the expert's episode on seed {seed} ended at step {len(observations) - 1}, "
+                                 f"before step {max(steps)} of --steps; probe earlier steps")
+            for step in steps:
+                kept[step].append((TensorDict(flatten_observation(observations[step]), batch_size=[1]),
+                                   labels[step].reshape(1, -1)))
     finally:
         env.close()
     pairs = [pair for step in steps for pair in kept[step]]

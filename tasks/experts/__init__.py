@@ -10,7 +10,7 @@ EXPERTS = {"UR5eGrasp-v1": GraspExpert, "UR5ePegInsertion-v1": PegInsertionExper
 
 
 def run_expert_episode(env, expert, seed: int, max_steps: int | None = None, action_noise: float = 0.0,
-                       labels: list | None = None, hold_steps: int = 0) -> dict:
+                       labels: list | None = None, hold_steps: int = 0, observations: list | None = None) -> dict:
     """Reset ``env`` with ``seed``, let ``expert`` act until success or the time
     limit, and return the last step's info (num_envs == 1).
 
@@ -22,22 +22,25 @@ def run_expert_episode(env, expert, seed: int, max_steps: int | None = None, act
     given, receives the expert's clean command of every step (the label
     DART trains on), while the env executes the perturbed one. ``hold_steps``: the expert goes on acting this
     many steps after the first success (holding still, on a task that ends holding), within the time limit;
-    the returned info is the last step's."""
+    the returned info is the last step's. ``observations``, when given, receives the observation each step's
+    command was computed in (the env's, as ``reset`` and ``step`` return it)."""
     import torch
 
-    env.reset(seed=seed)
+    obs, _ = env.reset(seed=seed)
     expert.reset()
     generator = torch.Generator().manual_seed(int(seed))
     succeeded_at = None
     for step in range(max_steps or env.unwrapped.spec.max_episode_steps or env._max_episode_steps):
         action = expert.act()
+        if observations is not None:
+            observations.append(obs)
         if labels is not None:
             labels.append(action.clone())
         if action_noise > 0:
             noise = torch.randn(action[..., :3].shape, generator=generator) * action_noise
             approaching = (action[..., -1:] > 0).float()
             action[..., :3] = (action[..., :3] + approaching * noise.to(action.device)).clamp(-1, 1)
-        *_, info = env.step(action)
+        obs, *_, info = env.step(action)
         if bool(info["success"][0]):
             if succeeded_at is None:
                 succeeded_at = step
