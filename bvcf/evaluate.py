@@ -19,6 +19,7 @@ report (:mod:`bvcf.report`) are written.
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import json
 import math
@@ -79,6 +80,9 @@ class EvaluateConfig:
     """processes running (method, task, level) cells side by side"""
     overwrite: bool = False
     """discard the trials already in --out (needed when the settings or a checkpoint differ)"""
+    replace: bool = False
+    """discard only the trials (and recordings) of the named (method, task) cells whose checkpoint differs from
+    the one --out recorded, keeping every other cell: a method trained again is evaluated afresh"""
     compile: bool = False
     """compile each policy's per-step inference where the method supports it (``Policy.compile_inference``,
     BVCF and its ablations; needs a C++ compiler); its closed-loop and policy Hz figures are then the compiled
@@ -123,7 +127,8 @@ SHARED_SETTINGS = ("seed_start", "trials", "camera_size", "image_stride", "recor
 
 def check_settings(config: EvaluateConfig, checkpoint_hashes: dict[str, str]) -> None:
     """Record the folder's settings on its first run; on later runs refuse other settings (or another
-    checkpoint for a method and task already evaluated there) unless ``--overwrite``, which starts afresh."""
+    checkpoint for a method and task already evaluated there) unless ``--overwrite``, which starts afresh, or,
+    for another checkpoint alone, ``--replace``, which discards that cell's trials and recordings."""
     import shutil
 
     out = Path(config.out)
@@ -146,12 +151,21 @@ def check_settings(config: EvaluateConfig, checkpoint_hashes: dict[str, str]) ->
     if isinstance(saved, dict):
         differ = [f"{k}: folder {saved.get(k)!r} vs now {current[k]!r}" for k in SHARED_SETTINGS
                   if saved.get(k) != current[k]]
-        differ += [f"checkpoint of {cell}: folder sha256 {saved['checkpoints'][cell][:12]} vs now {digest[:12]}"
-                   for cell, digest in checkpoint_hashes.items()
-                   if saved.get("checkpoints", {}).get(cell, digest) != digest]
+        retrained = [cell for cell, digest in checkpoint_hashes.items()
+                     if saved.get("checkpoints", {}).get(cell, digest) != digest]
+        if config.replace and not differ:
+            for cell in retrained:
+                label, task = cell.split("/", 1)
+                for name in ("trials", "recordings"):
+                    for stale in (out / name).glob(f"{glob.escape(label)}__{glob.escape(task)}__*"):
+                        stale.unlink()
+            retrained = []
+        differ += [f"checkpoint of {cell}: folder sha256 {saved['checkpoints'][cell][:12]} vs now "
+                   f"{checkpoint_hashes[cell][:12]}" for cell in retrained]
         if differ:
+            retrain_hint = ", --replace to evaluate the retrained cells afresh" if retrained else ""
             raise ValueError(f"{out} holds an evaluation made with other settings ({'; '.join(differ)}); "
-                             f"pass --overwrite to replace it, or another --out")
+                             f"pass --overwrite to replace it{retrain_hint}, or another --out")
     merged = dict((saved or {}).get("checkpoints", {}), **checkpoint_hashes)
     atomic_write_json(path, dict(current, checkpoints=merged))
 

@@ -268,6 +268,31 @@ def test_evaluation_refuses_a_folder_of_other_settings_unless_overwrite(tmp_path
     assert json.loads((tmp_path / "settings.json").read_text())["seed_start"] == 5
 
 
+def test_replace_discards_only_the_retrained_cell(tmp_path):
+    from bvcf.evaluate import EvaluateConfig, check_settings
+
+    config = EvaluateConfig(methods=("bvcf",), out=tmp_path, runs=tmp_path)
+    old = {"bvcf/UR5eGrasp-v1": "a" * 64, "bvcf-no_uaaf/UR5eGrasp-v1": "b" * 64}
+    check_settings(config, old)
+    kept = [tmp_path / "trials" / "bvcf-no_uaaf__UR5eGrasp-v1__default.jsonl",
+            tmp_path / "trials" / "bvcf__UR5ePegInsertion-v1__default.jsonl",
+            tmp_path / "recordings" / "bvcf-no_uaaf__UR5eGrasp-v1__none__seed100000.h5"]
+    stale = [tmp_path / "trials" / "bvcf__UR5eGrasp-v1__default.jsonl",
+             tmp_path / "trials" / "bvcf__UR5eGrasp-v1__strong.jsonl",
+             tmp_path / "recordings" / "bvcf__UR5eGrasp-v1__none__seed100000.h5"]
+    for path in kept + stale:
+        append_jsonl(path, dict(seed=100_000))
+    retrained = {"bvcf/UR5eGrasp-v1": "c" * 64}
+    with pytest.raises(ValueError, match="--replace"):
+        check_settings(config, retrained)
+    with pytest.raises(ValueError, match="other settings"):  # --replace is for a checkpoint, not other settings
+        check_settings(dataclasses.replace(config, replace=True, trials=7), retrained)
+    assert all(path.exists() for path in stale)
+    check_settings(dataclasses.replace(config, replace=True), retrained)
+    assert all(path.exists() for path in kept) and not any(path.exists() for path in stale)
+    assert json.loads((tmp_path / "settings.json").read_text())["checkpoints"] == dict(old, **retrained)
+
+
 # 9. collection killed inside merge ----------------------------------------------------------------------------
 
 def test_a_merge_that_dies_while_removing_parts_does_not_duplicate_episodes(tmp_path, monkeypatch):
