@@ -31,7 +31,8 @@ gave one action for every seed. In closed loop that is 0/100 (causal
 confusion, de Haan et al., NeurIPS 2019). Without the state token the image is
 the only input that differs between seeds; trained that way on the same
 demonstrations it reads the image (``python -m bvcf.probe``) and inserts 18 times
-in 100.
+in 100; on grasp, at that task's smaller budget, it reads the image weakly and
+grasps 4 times in 100 (0 with the token and 30 epochs).
 """
 
 from __future__ import annotations
