@@ -19,7 +19,6 @@ report (:mod:`bvcf.report`) are written.
 
 from __future__ import annotations
 
-import glob
 import hashlib
 import json
 import math
@@ -37,6 +36,7 @@ from bvcf import rollout
 from bvcf.checkpoint import (TRAINING_COST_KEYS, checkpoint_identity, discover_checkpoints, load_policy,
                              training_cost)
 from bvcf.cli import run_command
+from bvcf.data.recording import recording_name
 from bvcf.envs import POLICY_CAMERA_SIZE, ManiSkillTorchRLEnv
 from bvcf.files import append_jsonl, atomic_write_json, read_jsonl, temporary_path
 from bvcf.registry import (EXPERT_LABEL, TABLE1_ROWS, ablation_flag, build_policy, is_trainable, method_config,
@@ -153,17 +153,14 @@ def check_settings(config: EvaluateConfig, checkpoint_hashes: dict[str, str]) ->
                   if saved.get(k) != current[k]]
         retrained = [cell for cell, digest in checkpoint_hashes.items()
                      if saved.get("checkpoints", {}).get(cell, digest) != digest]
+        retrain_hint = ", --replace to evaluate the retrained cells afresh" if retrained else ""
         if config.replace and not differ:
             for cell in retrained:
-                label, task = cell.split("/", 1)
-                for name in ("trials", "recordings"):
-                    for stale in (out / name).glob(f"{glob.escape(label)}__{glob.escape(task)}__*"):
-                        stale.unlink()
-            retrained = []
-        differ += [f"checkpoint of {cell}: folder sha256 {saved['checkpoints'][cell][:12]} vs now "
-                   f"{checkpoint_hashes[cell][:12]}" for cell in retrained]
+                _discard_cell(out, *cell.split("/", 1))
+        else:
+            differ += [f"checkpoint of {cell}: folder sha256 {saved['checkpoints'][cell][:12]} vs now "
+                       f"{checkpoint_hashes[cell][:12]}" for cell in retrained]
         if differ:
-            retrain_hint = ", --replace to evaluate the retrained cells afresh" if retrained else ""
             raise ValueError(f"{out} holds an evaluation made with other settings ({'; '.join(differ)}); "
                              f"pass --overwrite to replace it{retrain_hint}, or another --out")
     merged = dict((saved or {}).get("checkpoints", {}), **checkpoint_hashes)
@@ -192,6 +189,14 @@ def sha256(path: Path) -> str:
 
 def _cell_file(out: Path, label: str, task: str, level: str) -> Path:
     return out / "trials" / f"{label}__{task}__{level}.jsonl"
+
+
+def _discard_cell(out: Path, label: str, task: str) -> None:
+    """Delete every level's trials and recordings of ``label`` on ``task`` (labels and tasks are checked names,
+    so the wildcards below match nothing else)."""
+    trials = _cell_file(out, label, task, "*")
+    for stale in (*trials.parent.glob(trials.name), *(out / "recordings").glob(recording_name(label, task, "*", "*"))):
+        stale.unlink()
 
 
 def make_policy(label: str, task: str, checkpoints: dict):
