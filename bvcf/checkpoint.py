@@ -5,8 +5,9 @@ strings, lists and dicts (``identity``, ``model``, ``optimizer``, ``step``,
 the random states, ``train_config``), so it loads with
 ``torch.load(weights_only=True)``: a checkpoint is a file people exchange,
 and a pickle that names any other object is refused before anything in it
-runs. The ``identity`` (method, task, camera size, the policy's config) says
-what was trained; evaluation finds checkpoints by it and resuming checks it.
+runs. The ``identity`` (method, task, camera size, the policy's config, and
+whether it learned inside the task scaffold) says what was trained;
+evaluation finds checkpoints by it and resuming checks it.
 """
 
 from __future__ import annotations
@@ -29,6 +30,25 @@ RESULT_NAME = "result.json"  # a run's outcome; ``finished`` marks a run that ne
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, unsafe, truncated or not ours; the message names the file."""
+
+
+def identity_label(identity: dict) -> str:
+    """The evaluation label of a checkpoint's identity (``bvcf-no_uaaf``, ``bvcf-no_scaffold``)."""
+    return method_label(identity["method"], identity.get("policy", {}), identity.get("scaffold", True))
+
+
+def retrain_command(identity: dict) -> str:
+    return f"python -m bvcf.train --method {identity.get('method')} --task {identity.get('task')}"
+
+
+def check_current(path: Path, identity: dict) -> None:
+    """A CheckpointError, saying how to retrain, for a checkpoint of a method that learns from demonstrations
+    written before the task scaffold (its identity has no ``scaffold``): its task knowledge lived in the policy
+    then, and it would act differently now."""
+    method = identity.get("method")
+    if method in METHODS and METHODS[method][1].learns == "offline" and "scaffold" not in identity:
+        raise CheckpointError(f"{path}: trained before the task scaffold (bvcf.scaffold), when task knowledge "
+                              f"lived in the policy; retrain it: {retrain_command(identity)}")
 
 
 def plain_config(config) -> dict:
@@ -112,7 +132,8 @@ def discover_checkpoints(root: Path, explicit: tuple[str, ...] = ()) -> tuple[di
     for path in paths:
         try:
             identity = checkpoint_identity(path)
-            key = (method_label(identity["method"], identity.get("policy", {})), identity["task"])
+            check_current(path, identity)
+            key = (identity_label(identity), identity["task"])
         except (CheckpointError, ValueError, TypeError) as error:
             ignored[path] = str(error)
             continue
@@ -125,7 +146,8 @@ def discover_checkpoints(root: Path, explicit: tuple[str, ...] = ()) -> tuple[di
         found[key] = path
     for label, path in pairs:
         identity = checkpoint_identity(path)
-        actual = method_label(identity["method"], identity.get("policy", {}))
+        check_current(path, identity)
+        actual = identity_label(identity)
         if actual != label:
             raise CheckpointError(f"{path}: a checkpoint of {actual}, given as {label}")
         found[(label, identity["task"])] = path
@@ -150,15 +172,19 @@ def resume_checkpoint(path: Path, identity: dict) -> dict:
 def load_policy(path: Path, device: str = "cpu") -> tuple[Any, dict]:
     """(policy in eval mode, the checkpoint's identity: method, task, camera_size, policy config)."""
 
+    from bvcf.scaffold import task_scaffold, with_scaffold
+
     checkpoint = load_checkpoint(path, map_location=device)
     identity = checkpoint["identity"]
+    check_current(path, identity)
     try:
         fields = {**METHODS[identity["method"]][1].legacy_fields, **identity.get("policy", {})}
         policy = build_policy(identity["method"], method_config(identity["method"], **fields))
         policy.load_state_dict(checkpoint["model"])
     except (KeyError, TypeError, RuntimeError, ValueError) as error:
         raise CheckpointError(f"{path}: does not fit {identity['method']} ({_first_line(error)})") from None
-    return policy.to(device).eval(), identity
+    scaffold = task_scaffold(identity["task"]) if identity.get("scaffold") else None
+    return with_scaffold(policy.to(device), scaffold).eval(), identity
 
 
 class TrainingClock:

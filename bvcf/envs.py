@@ -30,6 +30,14 @@ GOAL_SIZE = 3
 OBS_KEYS = ("rgb", "depth", "intrinsic", "extrinsic", "qpos", "qvel", "tcp_pose", "ft_wrench")
 """what the vision-based policies read: the wrist camera's RGB-D, intrinsics and extrinsics, joint state, TCP pose,
 wrist wrench"""
+
+
+def policy_inputs(goal: bool) -> tuple[str, ...]:
+    """The observation keys every learned vision-based method receives alike: :data:`OBS_KEYS`, and
+    ``goal_position`` where the task gives a goal."""
+    return OBS_KEYS + (("goal_position",) if goal else ())
+
+
 POLICY_CAMERA_SIZE = 64
 """width and height of the wrist images the learned methods train and act on by default (the tasks' cameras
 default to 128 x 128 otherwise)"""

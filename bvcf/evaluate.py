@@ -47,17 +47,20 @@ from bvcf.tasks.disturbances import DEFAULT_LEVEL, PRESETS, level_disturbance
 from bvcf.tasks.experts import expert_reference
 from bvcf.tasks import TASK_IDS
 from bvcf.tasks.base import time_aligned_error
+from bvcf.seeds import PROTOCOL, TEST_SEEDS
 
-EVAL_SEED_START = 100_000
+EVAL_SEED_START = TEST_SEEDS.start
+"""the published tables' first trial seed: the test seeds (bvcf.seeds)"""
 
 # the harness --------------------------------------------------------------------------------------------------
 
 @dataclass
 class EvaluateConfig:
     methods: tuple[str, ...] = TABLE1_ROWS
-    """method labels: registry names, bvcf-no_uaaf / bvcf-no_gat_tf / bvcf-no_e2e for the ablations
-    (Table 2: --methods bvcf bvcf-no_uaaf bvcf-no_gat_tf bvcf-no_e2e static_attention), and expert (the
-    privileged scripted expert, a reference row)"""
+    """method labels: registry names, bvcf-<switch> for the ablations (bvcf.registry.ABLATIONS: Table 2 is
+    --methods bvcf bvcf-no_uaaf bvcf-no_gat_tf bvcf-no_graph_attention bvcf-no_temporal_memory bvcf-no_e2e
+    static_attention), bvcf-no_scaffold (BVCF without the task scaffold), and expert (the privileged scripted
+    expert, a reference row)"""
     tasks: tuple[str, ...] = TASK_IDS
     levels: tuple[str, ...] = (DEFAULT_LEVEL,)
     """disturbance levels: default (each task's own), none, moderate, strong; none and strong give robustness"""
@@ -285,7 +288,7 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
             info, path = env.maniskill_env.unwrapped.get_info(), None
         wall = time.perf_counter() - start
         metric = lambda key: float(info[key].reshape(-1)[0]) if key in info else math.nan  # noqa: E731
-        record = dict(method=label, task=task, level=level, disturbance=level_name, seed=seed,
+        record = dict(protocol=PROTOCOL, method=label, task=task, level=level, disturbance=level_name, seed=seed,
                       trial=seed - config.seed_start, success=success, steps=steps,
                       completion_time=metric("completion_time"),
                       trajectory_error=time_aligned_error(positions, reference(out, task, level, seed)),

@@ -39,3 +39,42 @@ def conv_encoder(channels: int) -> nn.Sequential:
         nn.Conv2d(2 * c, 2 * c, 3, stride=2, padding=1), nn.GroupNorm(4, 2 * c), nn.ReLU(),
         nn.Conv2d(2 * c, 2 * c, 3, stride=1, padding=1), nn.GroupNorm(4, 2 * c), nn.ReLU(),
         nn.Conv2d(2 * c, c, 1), SpatialSoftArgmax())
+
+
+ROBOT_STATE_KEYS = ("qpos", "qvel", "tcp_pose", "ft_wrench")
+"""the proprioceptive and F/T observation keys every learned vision-based method reads beside the image"""
+
+
+def robot_state_size(goal: bool) -> int:
+    """The width of :func:`robot_state`."""
+    from bvcf.envs import GOAL_SIZE, state_size
+
+    return state_size(ROBOT_STATE_KEYS) + (GOAL_SIZE if goal else 0)
+
+
+def robot_state(normalizer, obs, goal: bool) -> torch.Tensor:
+    """(B, robot_state_size) the normalised joint state, TCP pose and wrist wrench, and, with ``goal``, the goal
+    relative to the TCP in dm: the non-image inputs every learned method gets alike."""
+    state = normalizer.cat(obs, ROBOT_STATE_KEYS)
+    if not goal:
+        return state
+    return torch.cat([state, (obs["goal_position"].float() - obs["tcp_pose"][..., :3].float()) * 10.0], -1)
+
+
+class TargetLabelHead(nn.Module):
+    """An auxiliary head on a method's features: the task scaffold's ``target_position`` label (m, world) as an
+    offset from the TCP. Every method that learns from demonstrations has one, so that the privileged label
+    supervises each alike; BVCF's own target estimate plays this part for it."""
+
+    def __init__(self, dim: int, hidden: int = 64):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, 3))
+
+    def forward(self, features: torch.Tensor, tcp_position: torch.Tensor) -> torch.Tensor:
+        """(B, dim), (B, 3) -> (B, 3) m: the estimated target (the net's output is in dm from the TCP)."""
+        return tcp_position.float() + self.net(features) / 10.0
+
+    def loss(self, features: torch.Tensor, tcp_position: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
+        """The squared miss in dm (a 10 cm miss costs 1), as BVCF's target term of L_task."""
+        miss = (self(features, tcp_position) - label.float()) * 10.0
+        return (miss ** 2).sum(-1).mean()

@@ -34,7 +34,7 @@ from bvcf.checkpoint import load_policy
 from bvcf.cli import run_command
 from bvcf.data.collect import CONTROL_MODE
 from bvcf.envs import POLICY_CAMERA_SIZE, flatten_observation
-from bvcf.evaluate import EVAL_SEED_START
+from bvcf.seeds import VALIDATION_SEEDS
 from bvcf.files import atomic_write_json
 from bvcf.tasks import make_task
 from bvcf.tasks.experts import EXPERTS, run_expert_episode
@@ -51,7 +51,7 @@ class ProbeConfig:
     task: Optional[str] = None
     """the task to probe on; default the checkpoint's own"""
     seeds: int = 8
-    """held-out episodes (seeds from the evaluation's first, bvcf.evaluate.EVAL_SEED_START)"""
+    """validation episodes (seeds from bvcf.seeds.VALIDATION_SEEDS' first): a probe informs choices"""
     steps: tuple[int, ...] = (0, 1, 5, 10)
     """the steps of each expert episode whose observations are probed"""
     out: Optional[Path] = None
@@ -122,7 +122,7 @@ def probe(config: ProbeConfig) -> dict:
     task = config.task or identity["task"]
     steps = tuple(sorted(set(config.steps)))
     partner = partner_index(config.seeds, len(steps))
-    seeds = list(range(EVAL_SEED_START, EVAL_SEED_START + config.seeds))
+    seeds = list(range(VALIDATION_SEEDS.start, VALIDATION_SEEDS.start + config.seeds))
     obs, expert_actions = expert_states(task, seeds, steps, int(identity.get("camera_size", POLICY_CAMERA_SIZE)))
     figures = swap_sensitivities(policy, obs, expert_actions, partner)
     result = dict(checkpoint=str(config.checkpoint), method=identity["method"], task=task, seeds=seeds,

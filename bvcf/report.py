@@ -49,6 +49,7 @@ from bvcf.cli import run_command  # noqa: E402
 from bvcf.files import read_jsonl  # noqa: E402
 from bvcf.model.gat_tf import NODE_NAMES  # noqa: E402
 from bvcf.registry import EXPERT_LABEL, TABLE1_ROWS as TABLE1, TABLE2_METHODS as TABLE2  # noqa: E402
+from bvcf.seeds import PROTOCOL  # noqa: E402
 REFERENCE = "bvcf"
 EVENT_COLORS = {"object_push": "tab:red", "arm_push": "tab:orange", "occluded": "0.6"}
 
@@ -118,7 +119,8 @@ def cell_rows(trials: list[dict], methods: tuple[str, ...], tasks: list[str], le
                        completion_time=float(np.mean(times)) if times else math.nan,
                        steps_per_s=float(np.median(rates)) if rates else math.nan,
                        policy_hz=float(np.median(hz)) if hz else math.nan,
-                       robustness=_robustness(trials, method, task))
+                       robustness=_robustness(trials, method, task),
+                       old_protocol=any(t.get("protocol") != PROTOCOL for t in cell))
             mine = _by_seed(cell)
             shared = sorted(set(mine) & set(reference))
             if method not in (REFERENCE, EXPERT_LABEL) and shared:
@@ -145,11 +147,15 @@ TABLE_HEADER = ["method", "task", "success % [95% Wilson]", "traj. error IQM mm 
                 "p McNemar vs BVCF (Bonf.)", "p Mann-Whitney vs BVCF (Bonf.)", "Cliff's delta (Full vs method)"]
 
 
+OLD_PROTOCOL_MARK = "(old protocol)"
+"""beside a cell whose trials predate the fair protocol (docs/protocol.md): not comparable with the others"""
+
+
 def _table(rows: list[dict]) -> tuple[list[str], list[list[str]]]:
     body = []
     for row in rows:
         method = ("privileged expert (reference: sees the true state)" if row["method"] == EXPERT_LABEL
-                  else row["method"])
+                  else row["method"]) + (f" {OLD_PROTOCOL_MARK}" if row.get("old_protocol") else "")
         low, high = row["interval"]
         error_low, error_high = row["trajectory_error_ci"]
         ratio, ratio_low, ratio_high = row["robustness"]
@@ -183,6 +189,10 @@ def table_note(rows: list[dict], results: dict, level: str) -> str:
             f"disturbance level `{level}`; every method met the same seeds. p-values are Bonferroni-corrected "
             f"over the {comparisons(rows)} comparisons of this table (methods x tasks). Cliff's delta is BVCF "
             f"(Full) against the method: positive where BVCF succeeds more. "
+            + (f"A cell marked {OLD_PROTOCOL_MARK} predates the fair protocol (docs/protocol.md: BVCF then "
+               f"carried task knowledge no baseline had, choices were made on these seeds, and the disturbances "
+               f"drew other values per seed); its comparison with a cell of the new protocol means little. "
+               if any(row.get("old_protocol") for row in rows) else "")
             + ("Commands (one folder, filled over several runs): " if len(commands) > 1 else "Command: ")
             + "; ".join(f"`{c}`" for c in commands) + "\n")
 

@@ -36,8 +36,8 @@ def ratio_interval(successes_a: int, trials_a: int, successes_b: int, trials_b: 
                    samples: int = BOOTSTRAP_SAMPLES, seed: int = 0) -> tuple[float, float, float]:
     """Rate a / rate b with an equal-tailed interval of the ratio of the two rates' Jeffreys posteriors,
     Beta(s + 1/2, n - s + 1/2) each, drawn by Monte Carlo. A binomial bootstrap would collapse to a point
-    when a rate is 0 or 1 (0/100 over 1/100 would read [0, 0]). NaNs where either has no trials or b has no
-    success."""
+    when a rate is 0 or 1 (no success in a hundred over one would read [0, 0]). NaNs where either has no
+    trials or b has no success."""
     if trials_a <= 0 or trials_b <= 0 or successes_b <= 0:
         return (float("nan"), float("nan"), float("nan"))
     rng = np.random.default_rng(seed)

@@ -2,7 +2,7 @@
 
 With no arguments: BVCF on UR5eGrasp-v1 at 64 x 64, the demonstrations
 collected first when missing (``python -m bvcf.collect``), then evaluated on
-held-out seeds. One loop serves every trainable method of
+validation seeds (bvcf.seeds). One loop serves every trainable method of
 :mod:`bvcf.registry`; ``--no-uaaf``, ``--no-gat-tf``, ``--no-e2e`` are the
 ablations.
 
@@ -43,10 +43,13 @@ from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic
 from bvcf.cli import run_command
 from bvcf.envs import POLICY_CAMERA_SIZE
 from bvcf.rollout import evaluate_policy
+from bvcf.scaffold import scaffold_batch, task_scaffold, with_scaffold
+from bvcf.seeds import DEMO_LEVEL_SEED_START, VALIDATION_SEEDS, check_not_test_seeds
 from bvcf.files import atomic_write_json
 from bvcf.tasks import setting_suffix, task_class
 from bvcf.train_ppo import train_ppo
-from bvcf.registry import ABLATIONS, METHODS, build_policy, is_trainable, learns_online, method_config, method_label
+from bvcf.checkpoint import identity_label
+from bvcf.registry import ABLATIONS, METHODS, NO_SCAFFOLD, build_policy, is_trainable, learns_online, method_config
 
 
 @dataclass
@@ -57,9 +60,18 @@ class TrainConfig:
     no_uaaf: bool = False
     """ablation: fixed fusion weights 1/2"""
     no_gat_tf: bool = False
-    """ablation: concatenation MLP instead of graph attention + LSTM"""
+    """ablation: neither graph attention nor temporal memory (a concatenation MLP; the paper's w/o GAT-TF)"""
+    no_graph_attention: bool = False
+    """ablation: the nodes concatenated into the LSTM (temporal memory kept)"""
+    no_temporal_memory: bool = False
+    """ablation: graph attention on the current step alone (no LSTM)"""
     no_e2e: bool = False
-    """ablation: visual features detached from the control loss"""
+    """ablation: the control losses' gradients stop at the visual features (perception learns from its own)"""
+    no_scaffold: bool = False
+    """train (and later evaluate) without the task scaffold (bvcf.scaffold): no hold, no privileged labels"""
+    scaffold_parts: Optional[tuple[str, ...]] = None
+    """the parts of the task scaffold to use (hold, goal, target_position, target_yaw_error); default: all the
+    task offers"""
     camera_size: int = POLICY_CAMERA_SIZE
     objects: Optional[tuple[str, ...]] = None
     """tabletop-object tasks: draw the object from these only (a narrowed setting, for quick experiments; default:
@@ -70,7 +82,11 @@ class TrainConfig:
     """demonstration episodes: the first this many of the default file, collected or topped up first where it
     holds fewer (all the episodes of a --demo-path); default: the task's (TASK_BUDGETS)"""
     demo_path: Optional[Path] = None
-    """default: demos/<task>-<camera_size>[-noise<n>]/trajectory.rgbd.pd_ee_delta_pose.physx_cpu.h5"""
+    """one demonstration file instead of the default ones,
+    demos/<task>-<camera_size>[-noise<n>]-<level>/trajectory.rgbd.pd_ee_delta_pose.physx_cpu.h5"""
+    demo_levels: tuple[str, ...] = ("none", "moderate", "strong")
+    """disturbance levels the demonstrations are drawn at, in equal shares of --demos (the first levels take the
+    remainder); each level's episodes from its own seeds (bvcf.seeds.DEMO_LEVEL_SEED_START)"""
     demo_action_noise: float = 0.05
     """noise on the expert's commands while collecting (see bvcf.collect --action-noise)"""
     demo_hold_steps: int = 0
@@ -85,8 +101,9 @@ class TrainConfig:
     lambda_1: float = 0.1
     lambda_2: float = 0.1
     beta: float = 1.0
-    state_token: bool = False
-    """VLA fusion: a proprioception token beside the image and instruction tokens (off: OpenVLA's inputs)"""
+    state_token: bool = True
+    """VLA fusion: a robot-state token beside the image and instruction tokens, the inputs every learned method
+    gets (off: OpenVLA's own, image and instruction)"""
     augment_shift: int = 3
     """pixels of random shift of the wrist RGB-D"""
     seed: int = 0
@@ -96,8 +113,11 @@ class TrainConfig:
     eval_every: int = 0
     """evaluate every this many epochs during training (0: only at the end)"""
     eval_episodes: int = 100
-    eval_seed_start: int = 100_000
-    """held-out evaluation seeds start here (demonstrations use 0, 1, ...)"""
+    eval_seed_start: int = VALIDATION_SEEDS.start
+    """the end-of-training (and --eval-every) evaluation's seeds start here: validation seeds (bvcf.seeds), apart
+    from the demonstrations' and from the test seeds of the published tables"""
+    allow_test_seeds: bool = False
+    """let the training-time evaluation use test seeds (refused otherwise: they serve the published tables only)"""
     resume: bool = False
     """go on with the run in --run-dir"""
     overwrite: bool = False
@@ -120,9 +140,8 @@ class TrainConfig:
 TASK_BUDGETS = {"UR5eGrasp-v1": dict(demos=150, epochs=100),
                 "UR5ePegInsertion-v1": dict(demos=4000, epochs=20),
                 "UR5eDynamicOps-v1": dict(demos=250, epochs=50)}
-"""the demonstration budget of each task where --demos and --epochs are not given: the budgets with which BVCF
-reached 91/100 (grasp, about 20 min), 90/100 (insertion, about 50 min) and 86/100 (dynamic operations, 45 min)
-from no demonstrations on two CPU cores; every method that learns from demonstrations gets the same"""
+"""the demonstration budget of each task where --demos and --epochs are not given, the same for every method that
+learns from demonstrations (chosen under the old protocol: docs/protocol.md, docs/experiments.md)"""
 DEFAULT_BUDGET = dict(demos=150, epochs=100)
 """the budget of a task not in TASK_BUDGETS"""
 
@@ -136,12 +155,10 @@ def with_task_budget(config: TrainConfig) -> TrainConfig:
 
 def policy_fields(config: TrainConfig) -> dict:
     task = task_class(config.task)
-    has_goal = hasattr(task, "goal_position")
-    # each method keeps the fields it has: the task's sentence (VLA), its goal input (RL), image size, ...
+    # each method keeps the fields it has: the task's sentence (VLA), its goal input, image size, ...
     fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta, memory=config.window,
                   instruction=task.instruction, state_token=config.state_token, image_size=config.camera_size,
-                  task=config.task, goal=has_goal, hold_latch=bool(getattr(task, "ends_holding", False)) or has_goal,
-                  yaw_servo_period=float(task.visual_yaw_period), refine_target=task.visual_held_actor is not None,
+                  task=config.task, goal=task_scaffold(config.task).goal,
                   total_frames=config.rl_frames,
                   frames_per_batch=config.rl_frames_per_batch, minibatch=min(250, config.rl_frames_per_batch))
     for switch, changes in ABLATIONS.items():
@@ -154,8 +171,9 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "rl_frames_per_batch": "frames_per_batch", "state_token": "state_token"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
-DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_action_noise", "demo_hold_steps", "epochs", "batch_size",
-                         "window", "augment_shift", "dagger_rounds", "dagger_episodes", "dagger_epochs")
+DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_action_noise", "demo_hold_steps", "epochs",
+                         "batch_size", "window", "augment_shift", "dagger_rounds", "dagger_episodes", "dagger_epochs",
+                         "no_scaffold")
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
 
 
@@ -168,7 +186,7 @@ def options_not_for(method: str) -> dict[str, list[str]]:
         if target not in fields:
             hidden[name] = [m for m in METHODS if target in {f.name for f in dataclasses.fields(METHODS[m][0])}]
     if method != "bvcf":
-        hidden.update({name: ["bvcf"] for name in ABLATIONS})
+        hidden.update({name: ["bvcf"] for name in (*ABLATIONS, NO_SCAFFOLD)})
     if learns_online(method):
         hidden.update({name: [] for name in DEMONSTRATION_OPTIONS})
     return hidden
@@ -224,28 +242,46 @@ class LossModule(nn.Module):
         return self.policy.loss(batch)
 
 
-def demo_file(config: TrainConfig) -> Path:
+def demo_shares(config: TrainConfig) -> list[tuple[Optional[str], Optional[int], Path]]:
+    """(disturbance level, episodes, file) of each share of the training demonstrations: one per level of
+    ``--demo-levels`` by default, or the one ``--demo-path`` (all its episodes, at the level it was collected)."""
     if config.demo_path is not None:
-        return Path(config.demo_path)
-    collect_config = CollectConfig(task=config.task, episodes=config.demos, obs_mode="rgbd",
-                                   camera_size=config.camera_size)
+        return [(None, None, Path(config.demo_path))]
+    collect_config = CollectConfig(task=config.task, obs_mode="rgbd", camera_size=config.camera_size)
     noise = f"-noise{config.demo_action_noise:g}" if config.demo_action_noise > 0 else ""
     hold = f"-hold{config.demo_hold_steps}" if config.demo_hold_steps else ""
     setting = setting_suffix(task_options(config)) + hold
-    folder = f"{config.task}-{config.camera_size}{noise}{setting}"
-    return Path("demos") / folder / f"{trajectory_stem(collect_config)}.h5"
+    levels = config.demo_levels
+    shares = []
+    for k, level in enumerate(levels):
+        episodes = config.demos // len(levels) + (k < config.demos % len(levels))
+        folder = f"{config.task}-{config.camera_size}{noise}{setting}-{level}"
+        shares.append((level, episodes, Path("demos") / folder / f"{trajectory_stem(collect_config)}.h5"))
+    return [share for share in shares if share[1] > 0]
 
 
-def ensure_demonstrations(config: TrainConfig) -> Path:
-    """The demonstration file; by default collected, or topped up to ``demos`` episodes, first."""
-    path = demo_file(config)
+def ensure_demonstrations(config: TrainConfig) -> list[Path]:
+    """The demonstration files; by default each level's collected, or topped up to its share, first."""
+    shares = demo_shares(config)
     if config.demo_path is None:
-        collect(CollectConfig(task=config.task, episodes=config.demos, obs_mode="rgbd",
-                              camera_size=config.camera_size, out=path.parent,
-                              action_noise=config.demo_action_noise, hold_steps=config.demo_hold_steps,
-                              objects=config.objects,
-                              pose_scale=config.pose_scale))
-    return path
+        for level, episodes, path in shares:
+            collect(CollectConfig(task=config.task, episodes=episodes, obs_mode="rgbd", disturbance=level,
+                                  seed_start=DEMO_LEVEL_SEED_START[level], camera_size=config.camera_size,
+                                  out=path.parent, action_noise=config.demo_action_noise,
+                                  hold_steps=config.demo_hold_steps, objects=config.objects,
+                                  pose_scale=config.pose_scale))
+    return [path for _, _, path in shares]
+
+
+def load_shares(config: TrainConfig):
+    """Every share's steps in one TensorDict, episode ids made unique over the shares."""
+    parts = []
+    for _, episodes, path in demo_shares(config):
+        steps = load_demonstrations(path, config.task, episodes)
+        if parts:
+            steps["episode"] += int(parts[-1]["episode"].max()) + 1
+        parts.append(steps)
+    return torch.cat(parts) if len(parts) > 1 else parts[0]
 
 
 RUN_OUTPUTS = (CHECKPOINT_NAME, RESULT_NAME, "tb", "recordings", "dagger")
@@ -273,6 +309,21 @@ def prepare_run_folder(config: TrainConfig) -> Path:
     return run_dir
 
 
+def run_scaffold(config: TrainConfig):
+    """The task scaffold a run learns and acts in (bvcf.scaffold): what the task tells every method alike, the
+    parts of ``--scaffold-parts`` only where given; None with ``--no-scaffold`` (the row that measures it)."""
+    if config.no_scaffold:
+        return None
+    scaffold = task_scaffold(config.task)
+    return scaffold if config.scaffold_parts is None else scaffold.restricted(config.scaffold_parts)
+
+
+def build_actor(config: TrainConfig, policy_config, scaffold):
+    """(the policy that learns, the policy that acts in the simulator: it inside the scaffold)."""
+    policy = build_policy(config.method, policy_config).to(config.device)
+    return policy, with_scaffold(policy, scaffold)
+
+
 def check_config(config: TrainConfig) -> None:
     """Every field in its valid range (ValueError naming it), before anything runs."""
     task_class(config.task)
@@ -297,12 +348,22 @@ def check_config(config: TrainConfig) -> None:
                  "dagger_rounds"):
         if not getattr(config, name) >= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(config, name)}")
+    if not config.allow_test_seeds:
+        check_not_test_seeds(config.eval_seed_start, config.eval_episodes)
     if not (config.lr > 0 and math.isfinite(config.lr)):
         raise ValueError(f"--lr must be a finite number > 0, got {config.lr}")
     if not 0 <= config.demo_action_noise <= 1:
         raise ValueError(f"--demo-action-noise must be in [0, 1], got {config.demo_action_noise}")
     if config.demo_path is not None and not Path(config.demo_path).is_file():
         raise FileNotFoundError(f"--demo-path {config.demo_path}: no such file")
+    if config.scaffold_parts is not None:
+        if config.no_scaffold:
+            raise ValueError("--no-scaffold and --scaffold-parts exclude each other")
+        task_scaffold(config.task).restricted(config.scaffold_parts)
+    unknown = [level for level in config.demo_levels if level not in DEMO_LEVEL_SEED_START]
+    if unknown or not config.demo_levels or len(set(config.demo_levels)) != len(config.demo_levels):
+        raise ValueError(f"--demo-levels {' '.join(config.demo_levels) or '(none)'}: give distinct levels of "
+                         f"{', '.join(DEMO_LEVEL_SEED_START)}")
 
 
 def train(config: TrainConfig) -> dict:
@@ -326,23 +387,29 @@ def train(config: TrainConfig) -> dict:
                                   epochs=config.dagger_epochs)
     if learns_online(config.method):  # from the simulator, not from demonstrations
         return train_ppo(config, run_dir, identity, policy_config)
+    scaffold = run_scaffold(config)
+    identity["scaffold"] = scaffold is not None
+    if scaffold is not None and config.scaffold_parts is not None:
+        identity["scaffold_parts"] = list(scaffold.parts)
+    identity["demonstrations"] = [dict(level=level, episodes=episodes) for level, episodes, _ in demo_shares(config)]
 
-    path = demo_file(config)
+    paths = [path for _, _, path in demo_shares(config)]
     collect_started = time.monotonic()
     if main_rank:
         ensure_demonstrations(config)
-    collect_wall = time.monotonic() - collect_started  # ~0 where the file already held enough episodes
+    collect_wall = time.monotonic() - collect_started  # ~0 where the files already held enough episodes
     if world > 1:
         dist.barrier()
-    # the default file may hold more than asked for (collected for a longer run): the first --demos of them
-    steps = load_demonstrations(path, config.task, config.demos if config.demo_path is None else None)
+    # a default file may hold more than its share (collected for a longer run): the first episodes of it
+    steps = scaffold_batch(load_shares(config), scaffold)
 
     torch.manual_seed(config.seed + rank)
-    policy = build_policy(config.method, policy_config).to(config.device)
+    policy, actor = build_actor(config, policy_config, scaffold)
     missing = [k for k in policy.required_keys if k not in steps["observation"].keys()]
     if missing:
-        raise ValueError(f"{config.method} needs the observation keys {', '.join(missing)}, which {path} lacks; "
-                         f"it has {', '.join(sorted(steps['observation'].keys()))}")
+        raise ValueError(f"{config.method} needs the observation keys {', '.join(missing)}, which "
+                         f"{', '.join(map(str, paths))} lack; they have "
+                         f"{', '.join(sorted(steps['observation'].keys()))}")
     loss_module = LossModule(policy)
     if world > 1:
         # static: the same parameters take part in every step, some of them never (a switched-off term's)
@@ -373,13 +440,13 @@ def train(config: TrainConfig) -> dict:
     for phase in range(config.dagger_rounds + 1):
         if phase > 0:  # reached only once the previous phase's training is done
             if main_rank:
-                collect_round(policy, config.task, run_dir, phase, config.dagger_episodes, config.camera_size,
+                collect_round(actor, config.task, run_dir, phase, config.dagger_episodes, config.camera_size,
                               config.device, task_options=setting)
                 print(f"DAgger round {phase}: {config.dagger_episodes} episodes labelled in "
                       f"{round_file(run_dir, phase)}")
             if world > 1:
                 dist.barrier()
-            labelled = load_demonstrations(round_file(run_dir, phase), config.task)
+            labelled = scaffold_batch(load_demonstrations(round_file(run_dir, phase), config.task), scaffold)
             # episode ids are per file; make them unique over the aggregate, as windows and padding go by them
             labelled["episode"] += int(datasets[-1]["episode"].max()) + 1
             datasets.append(labelled)
@@ -423,12 +490,12 @@ def train(config: TrainConfig) -> dict:
                     atomic_save(dict(identity=identity, model=policy.state_dict(), optimizer=optimizer.state_dict(),
                                      step=step, phase=phase, rng=rng, augment_rng=augment_generator.get_state(),
                                      train_wall_s=clock.seconds(),
-                                     train_config=plain_config(config) | dict(demo_path=str(path))),
+                                     train_config=plain_config(config) | dict(demo_paths=list(map(str, paths)))),
                                 checkpoint_path)
                     last_good = step
             if main_rank and config.eval_every and step % (config.eval_every * steps_per_epoch) == 0 \
                     and step < phase_end:
-                result = evaluate_policy(policy, config.task, max(1, config.eval_episodes // 4),
+                result = evaluate_policy(actor, config.task, max(1, config.eval_episodes // 4),
                                          config.eval_seed_start, config.camera_size, config.device,
                                          task_options=setting)
                 writer.add_scalar("eval/success_rate", result["success_rate"], step)
@@ -439,19 +506,19 @@ def train(config: TrainConfig) -> dict:
         phase_start = phase_end
     finished = not stopped and step == total_steps and len(datasets) == config.dagger_rounds + 1
 
-    result: dict = dict(finished=finished, steps=step, demonstrations=str(path), demo_steps=len(steps),
+    result: dict = dict(finished=finished, steps=step, demonstrations=list(map(str, paths)), demo_steps=len(steps),
                         dagger_rounds=len(datasets) - 1, training_steps=sum(len(d) for d in datasets),
                         train_wall_s=round(clock.seconds(), 1),
                         collect_wall_s=round(collect_wall, 1))
     if main_rank and config.eval_episodes > 0 and finished:
-        evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,
+        evaluation = evaluate_policy(actor, config.task, config.eval_episodes, config.eval_seed_start,
                                      config.camera_size, config.device, record_dir=run_dir / "recordings",
-                                     meta=dict(method=method_label(config.method, identity["policy"]),
+                                     meta=dict(method=identity_label(identity),
                                                checkpoint=str(checkpoint_path)), task_options=setting)
         writer.add_scalar("eval/success_rate", evaluation["success_rate"], step)
         result.update(evaluation)
         print(f"{config.method} on {config.task}: success {evaluation['successes']}/{evaluation['episodes']} "
-              f"({evaluation['success_rate']:.0%}) on held-out seeds {config.eval_seed_start}.."
+              f"({evaluation['success_rate']:.0%}) on validation seeds {config.eval_seed_start}.."
               f"{config.eval_seed_start + config.eval_episodes - 1}")
     if main_rank:
         atomic_write_json(run_dir / RESULT_NAME, result)
@@ -459,7 +526,7 @@ def train(config: TrainConfig) -> dict:
     if world > 1:
         dist.barrier()  # every rank leaves together: a rank that left early once left its peer hanging at exit
         dist.destroy_process_group()
-    return dict(result, policy=policy)
+    return dict(result, policy=actor)
 
 
 def main(config: TrainConfig) -> None:

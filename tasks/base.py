@@ -99,6 +99,8 @@ class UR5eTableEnv(BaseEnv):
     """(target, held) actors whose yaw difference about the vertical, modulo ``visual_yaw_period``, the held one
     must be turned by (recorded in env_states); None where the task asks for no turn"""
     visual_yaw_period: float = 0.0
+    hold_lift: float = 0.0
+    """m the task scaffold's hold (:mod:`bvcf.tasks.scaffold`) rises above the point where the gripper closed"""
     visual_held_actor: Optional[str] = None
     """the held actor whose working point (:meth:`held_point`) must meet the target within millimetres, so that a
     policy refines its estimate of the TCP position that puts it there (``BVCFConfig.refine_target``); None
@@ -321,7 +323,7 @@ class UR5eTableEnv(BaseEnv):
 
     def _get_obs_extra(self, info: dict):
         return dict(tcp_pose=self.pose_of(info, "tcp_pose", self.agent.tcp),
-                    ft_wrench=self.agent.ft_sensor.read(self.disturbances.generators))
+                    ft_wrench=self.agent.ft_sensor.read(self.disturbances.streams("ft_sensor")))
 
     def compute_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return torch.zeros(self.num_envs, device=self.device)

@@ -120,6 +120,7 @@ class TabletopObjectEnv(UR5eTableEnv):
 
     object_pool: tuple[GraspObject, ...] = OBJECTS
     visual_target_actor = "object"
+    hold_lift = 0.12  # clear of the table and of the resting objects, as the experts lift
 
     def __init__(self, *args, reconfiguration_freq=None, num_envs: int = 1, objects: Optional[Sequence[str]] = None,
                  pose_scale: float = 1.0, **kwargs):

@@ -243,29 +243,16 @@ def test_the_shared_image_encoder_keeps_where_a_feature_is():
     assert features.shape == (2, 16) and not torch.allclose(features[0], features[1], atol=1e-3)
 
 
-def test_vla_reads_no_arm_state_by_default_and_does_with_the_state_token():
+def test_vla_reads_the_robot_state_by_default_and_not_without_the_state_token():
     obs = fake_batch(b=2, t=1)["observation"][:, 0]
     moved = obs.clone()
     moved["qpos"] = moved["qpos"] + 1.0
     moved["tcp_pose"] = moved["tcp_pose"] + 0.5
     torch.manual_seed(0)
-    blind = build_policy("vla_fusion", method_config("vla_fusion"))
+    blind = build_policy("vla_fusion", method_config("vla_fusion", state_token=False))
     assert "qpos" not in blind.required_keys
     torch.testing.assert_close(blind.logits(moved), blind.logits(obs))
     torch.manual_seed(0)
-    with_state = build_policy("vla_fusion", method_config("vla_fusion", state_token=True))
+    with_state = build_policy("vla_fusion", method_config("vla_fusion"))
+    assert {"qpos", "ft_wrench"} <= set(with_state.required_keys)
     assert not torch.allclose(with_state.logits(moved), with_state.logits(obs))
-
-
-def test_a_vla_checkpoint_from_before_the_option_loads_with_its_state_token(tmp_path):
-    import dataclasses
-
-    from bvcf.checkpoint import atomic_save, load_policy
-
-    trained = build_policy("vla_fusion", method_config("vla_fusion", state_token=True))
-    stored = {k: v for k, v in dataclasses.asdict(trained.config).items() if k != "state_token"}
-    path = tmp_path / "checkpoint.pt"
-    atomic_save(dict(identity=dict(method="vla_fusion", task="UR5eGrasp-v1", policy=stored),
-                     model=trained.state_dict()), path)
-    loaded, _ = load_policy(path)
-    assert loaded.config.state_token and "qpos" in loaded.required_keys

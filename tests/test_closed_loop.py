@@ -19,7 +19,7 @@ from bvcf.tasks.grasp import LIFT_HEIGHT
 from bvcf.train import TrainConfig, train
 
 SETTING = dict(objects=("cube_small",), pose_scale=0.25)
-SEEDS = range(100_000, 100_008)
+SEEDS = range(90_000, 90_008)  # validation seeds (bvcf.seeds)
 
 
 class MeanAction(torch.nn.Module):

@@ -13,7 +13,6 @@ import torch
 from bvcf.data.collect import CollectConfig, collect
 from bvcf.data.dagger import DAGGER_SEED_BASE, dagger_seed, round_file
 from bvcf.data.dataset import LABEL_DATASET, load_demonstrations
-from bvcf.model.hold import hold_latch, step_latch
 from bvcf.train import TrainConfig, check_config, train
 
 
@@ -44,74 +43,6 @@ def test_training_reads_as_many_demonstrations_as_asked_from_a_longer_file(noisy
     assert every["episode"].unique().tolist() == [0, 1]
     assert first["episode"].unique().tolist() == [0]
     torch.testing.assert_close(first["action"], every[every["episode"] == 0]["action"])
-
-
-def test_the_hold_latch_follows_the_executed_gripper_commands():
-    gripper = torch.tensor([1.0, 1.0, -1.0, -1.0, -1.0, 1.0, -1.0])
-    tcp = torch.arange(21, dtype=torch.float32).reshape(7, 3)
-    latched, points, counts = hold_latch(gripper, tcp)
-    assert latched.tolist() == [False, False, False, True, True, True, False]
-    assert counts.tolist() == [0, 0, 0, 1, 2, 3, 0]
-    torch.testing.assert_close(points[3], tcp[3])
-    torch.testing.assert_close(points[5], tcp[3])  # held from the first latched step
-    assert float(points[0].abs().sum()) == 0.0 and float(points[6].abs().sum()) == 0.0
-    # the step-by-step rule in act() gives the same
-    state, point, count = torch.zeros(1, dtype=torch.bool), torch.zeros(1, 3), torch.zeros(1, dtype=torch.long)
-    previous = torch.ones(1)
-    for t in range(7):
-        state, point, count = step_latch(state, point, count, previous, tcp[t: t + 1])
-        assert bool(state[0]) == bool(latched[t]) and int(count[0]) == int(counts[t])
-        torch.testing.assert_close(point[0], points[t])
-        previous = gripper[t: t + 1]
-
-
-def test_a_latched_policy_commands_only_the_servo_towards_the_latched_point():
-    from test_model import fake_batch
-
-    from bvcf.model.policy import BVCFConfig, BVCFPolicy
-
-    torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig(hold_latch=True))
-    obs = fake_batch(b=2, t=1)["observation"][:, 0]
-    obs["qvel"][:] = 0.0
-    obs["ft_wrench"][:] = 0.0
-    policy.reset()
-    policy.act(obs)  # the memory starts
-    policy._latched[:] = True
-    policy._last_gripper[:] = -1.0
-    with torch.no_grad():
-        policy.hold_offset.copy_(torch.tensor([0.0, 0.0, 0.05]))
-    policy._latch_steps[:] = policy.config.hold_wait  # the jaws have closed: the target has risen
-    policy._latch_point = obs["tcp_pose"][:, :3].clone() - policy.hold_offset  # the target is where the TCP is
-    out = policy.act(obs)
-    assert bool(out["hold_latched"].all())
-    torch.testing.assert_close(out["action"][:, :6], torch.zeros(2, 6), atol=1e-6, rtol=0)  # it holds still
-
-
-def test_a_latched_policy_waits_at_the_latch_point_while_the_jaws_close():
-    """Right after the close command the target is the latch point itself (the expert stands still while its
-    gripper closes); it rises by the hold offset only after hold_wait latched steps."""
-    from test_model import fake_batch
-
-    from bvcf.model.policy import BVCFConfig, BVCFPolicy
-
-    torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig(hold_latch=True))
-    with torch.no_grad():
-        policy.hold_offset.copy_(torch.tensor([0.0, 0.0, 0.1]))
-    obs = fake_batch(b=1, t=1)["observation"][:, 0]
-    obs["qvel"][:] = 0.0
-    obs["ft_wrench"][:] = 0.0
-    policy.reset()
-    policy.act(obs)
-    policy._last_gripper[:] = -1.0  # it commanded the gripper closed
-    rises = []
-    for _ in range(policy.config.hold_wait):  # latched steps 1, ..., hold_wait
-        out = policy.act(obs)  # the TCP stays at the latch point
-        policy._last_gripper[:] = -1.0
-        rises.append(float(out["action"][0, 2]))
-    assert all(abs(z) < 1e-6 for z in rises[:-1]), rises  # waits at the latch point ...
-    assert rises[-1] > 0.05  # ... then servoes up towards latch point + hold offset
 
 
 def test_dagger_refuses_what_it_cannot_label():

@@ -7,7 +7,7 @@ from torchrl.envs import ParallelEnv
 from torchrl.envs.utils import check_env_specs
 
 from bvcf.envs import WRIST, ManiSkillTorchRLEnv, flatten_observation, flatten_state
-from bvcf.model.policy import OBS_KEYS
+from bvcf.envs import OBS_KEYS
 
 
 def test_specs_match_the_data_and_a_rollout_runs():

@@ -2,6 +2,7 @@
 whatever was imported before it."""
 
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -78,3 +79,14 @@ def test_every_module_imports_in_a_fresh_interpreter_after_any_first_one(first):
         f"importlib.import_module({n!r})\n" for n in names)
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert result.returncode == 0, result.stderr[-3000:]
+
+
+MEASURED_FIGURE = re.compile(r"\b\d+/100\b|\b\d+/\d+ held-out")
+
+
+def test_no_measured_figure_sits_in_the_code():
+    """Measurements live in docs/ and results/: a docstring says what a thing is, not what it scored."""
+    found = [f"{path.relative_to(ROOT)}:{number}: {line.strip()}"
+             for path in modules().values()
+             for number, line in enumerate(path.read_text().splitlines(), 1) if MEASURED_FIGURE.search(line)]
+    assert not found, "\n".join(found)

@@ -224,7 +224,7 @@ def test_act_returns_the_action_and_its_diagnostics_and_resets_memory():
     torch.testing.assert_close(policy.act(obs)["action"], first["action"])
 
 
-@pytest.mark.parametrize("switch", ["no_uaaf", "no_gat_tf"])
+@pytest.mark.parametrize("switch", ["no_uaaf", "no_gat_tf", "no_graph_attention", "no_temporal_memory", "no_e2e"])
 def test_ablation_switches(switch):
     from bvcf.registry import ABLATIONS
 
@@ -233,31 +233,58 @@ def test_ablation_switches(switch):
     out = policy.act(fake_batch(b=1, t=1)["observation"][:, 0])
     if switch == "no_uaaf":
         torch.testing.assert_close(out["w_v"], torch.tensor([0.5]))
-    else:
-        assert "attention" not in out.keys()
+    assert ("attention" in out.keys()) == (switch not in ("no_gat_tf", "no_graph_attention"))
+    assert hasattr(policy.temporal, "lstm") == (switch not in ("no_gat_tf", "no_temporal_memory"))
     assert torch.isfinite(policy.loss(fake_batch())["loss"])
 
 
-def test_without_a_lateral_offset_the_servo_aims_straight_above_the_visual_target():
-    torch.manual_seed(0)
-    obs = fake_batch(b=3, t=1)["observation"][:, 0]
-    for lateral, exact in ((0.0, True), (0.2, False)):
-        policy = BVCFPolicy(BVCFConfig(lateral_offset=lateral))
-        with torch.no_grad():  # an offset network that asks for a large move in every direction
-            policy.target_offset[-1].bias.fill_(3.0)
-        step = policy._step_features(obs)
-        across = (step["target"] - step["estimate"])[:, :2]
-        assert bool((across.abs() < 1e-7).all()) == exact
-        assert bool(((step["target"] - step["estimate"])[:, 2] > 0.15).all())  # the height offset stays
+def _gradients(policy: BVCFPolicy, batch, term: str) -> dict:
+    policy.zero_grad()
+    policy.loss(batch)[term].backward()
+    return {name: p.grad for name, p in policy.named_parameters()}
 
 
-@pytest.mark.parametrize("gat_tf", [True, False])
-def test_act_step_by_step_equals_the_training_forward_over_the_same_window(gat_tf):
+def _reached(grads: dict, prefix: str) -> bool:
+    return any(g is not None and float(g.abs().sum()) > 0 for name, g in grads.items() if name.startswith(prefix))
+
+
+def test_without_end_to_end_perception_learns_from_its_own_losses_and_control_stops_at_its_features():
+    """``no_e2e`` removes only the control path into vision: the keypoint head and its projection still learn
+    from the target estimate's error (and the feature maps from the reconstruction), while the action error
+    and the Lyapunov hinge no longer reach any visual parameter; with e2e they do."""
     torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig(gat_tf=gat_tf)).eval()
+    batch = fake_batch(b=2, t=3)
+    batch["target_position"] = torch.randn(2, 3, 3) * 0.05
+    e2e, detached = BVCFPolicy(BVCFConfig()), BVCFPolicy(BVCFConfig(e2e=False))
+    whole = _gradients(detached, batch, "loss")
+    assert _reached(whole, "perception.") and _reached(whole, "target_weights.")
+    for name in ("perception.keypoint_logits.weight", "perception.project.0.weight", "target_weights.weight"):
+        assert whole[name] is not None and float(whole[name].abs().sum()) > 0, f"{name} learns nothing"
+    batch_without_label = batch.exclude("target_position")
+    # the control losses alone: no label, no reconstruction
+    detached.config.lambda_2 = e2e.config.lambda_2 = 0.0
+    assert not _reached(_gradients(detached, batch_without_label, "loss"), "perception.")
+    assert _reached(_gradients(e2e, batch_without_label, "loss"), "perception.")
+
+
+@pytest.mark.parametrize("switch, kept", [("no_graph_attention", "temporal.lstm."),
+                                          ("no_temporal_memory", "temporal.attention.")])
+def test_each_half_of_gat_tf_learns_without_the_other(switch, kept):
+    from bvcf.registry import ABLATIONS
+
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig(**ABLATIONS[switch]))
+    grads = _gradients(policy, fake_batch(b=2, t=3), "loss")
+    assert _reached(grads, kept)
+    removed = "temporal.attention." if switch == "no_graph_attention" else "temporal.lstm."
+    assert not any(name.startswith(removed) for name in grads)
+
+
+@pytest.mark.parametrize("graph, memory", [(True, True), (False, True), (True, False), (False, False)])
+def test_act_step_by_step_equals_the_training_forward_over_the_same_window(graph, memory):
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig(graph_attention=graph, temporal_memory=memory)).eval()
     window = fake_batch(b=2, t=5)["observation"]
-    window["hold_latched"] = torch.zeros(2, 5, dtype=torch.bool)
-    window["hold_position"] = torch.zeros(2, 5, 3)
     with torch.no_grad():
         expected, *_ = policy.forward(window)
         policy.reset()
@@ -265,154 +292,30 @@ def test_act_step_by_step_equals_the_training_forward_over_the_same_window(gat_t
     torch.testing.assert_close(torch.stack(stepped, 1), expected, atol=1e-5, rtol=1e-5)
 
 
-def test_bvcf_executes_a_binary_gripper_command_when_asked():
-    """binary_gripper: the demonstrations open (+1) or close (-1); the output's side of 0 is executed."""
-    from bvcf.model.policy import BVCFConfig, BVCFPolicy
-
-    torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig(binary_gripper=True))
-    policy.eval()
-    obs = fake_batch(b=4, t=1)["observation"][:, 0]
-    with torch.no_grad():
-        policy.head[-1].bias[6] = 0.3  # a raw output of about tanh(0.3) = 0.29 ...
-        policy.head[-1].weight[6] = 0.0
-    policy.reset()
-    gripper = policy.act(obs)["action"][:, 6]
-    assert gripper.tolist() == [1.0] * 4  # ... is executed as open
-    with torch.no_grad():
-        policy.head[-1].bias[6] = -0.3
-    policy.reset()
-    assert policy.act(obs)["action"][:, 6].tolist() == [-1.0] * 4
-
-
-def test_the_yaw_servo_turns_by_the_experts_law_on_its_estimate_and_learns_the_recorded_turn():
-    """With ``yaw_servo_period`` the rotation about the vertical is FEEDBACK_GAIN of the estimated turn per step
-    (what the expert commands from the true one), and the loss fits the estimate to ``target_yaw_error``."""
-    import math
-
-    from bvcf.model.policy import BVCFConfig, BVCFPolicy
-
-    torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig(yaw_servo_period=math.pi / 2)).eval()
-    turn = 0.1  # rad
-    with torch.no_grad():
-        policy.yaw_head.weight.zero_()
-        policy.yaw_head.bias.copy_(torch.tensor([math.cos(4 * turn), math.sin(4 * turn)]))
-        policy.head[-1].weight[5] = 0.0
-        policy.head[-1].bias[5] = 0.0
-    obs = fake_batch(b=2, t=1)["observation"][:, 0]
-    policy.reset()
-    rotation = policy.act(obs)["action"][:, 5]
-    torch.testing.assert_close(rotation, torch.full((2,), -0.5 * turn / 0.1))  # the TCP's z axis points down
-    batch = fake_batch(b=2, t=3)
-    policy.train()
-    batch["target_yaw_error"] = torch.full((2, 3), turn)
-    fitted = float(policy.loss(batch)["loss_task"])
-    batch["target_yaw_error"] = torch.full((2, 3), -turn)
-    assert float(policy.loss(batch)["loss_task"]) > fitted + 0.2  # a wrong estimate costs
-    assert BVCFPolicy(BVCFConfig()).yaw_head is None  # off by default: the grasp checkpoints keep their weights
-
-
 def test_checkpoints_written_with_the_old_fusion_switches_keep_their_fusion():
     from bvcf.registry import method_config, method_label
 
     assert method_config("bvcf", uaaf=False, static_fusion=False).fusion == "equal"
     assert method_label("bvcf", dict(uaaf=False, static_fusion=False, gat_tf=True, e2e=True)) == "bvcf-no_uaaf"
+    assert method_label("bvcf", dict(gat_tf=False)) == "bvcf-no_gat_tf"
     assert method_config("static_attention", uaaf=True, static_fusion=True).fusion == "learned"
     assert method_config("bvcf", uaaf=True, static_fusion=False).fusion == "uncertainty"
 
 
-def test_the_refined_target_is_the_world_estimate_plus_a_correction_in_the_tcps_heading_frame():
-    """With ``refine_target`` the servo aims straight at the keypoints' estimate plus the head's correction,
-    which is expressed along the TCP's heading (the camera turns with it), and a miss costs millimetres."""
+def test_the_goal_is_an_input_of_the_joint_node_and_never_the_servos_target():
+    """``goal``: the goal reaches the policy through its proprioceptive node; the control branch's target is
+    the keypoints' estimate whatever the goal (the carry to it is the task scaffold's)."""
     torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig(refine_target=True)).eval()
-    batch = fake_batch(b=2, t=1)
-    obs = batch["observation"][:, 0]
-    heading = 0.7  # rad: the TCP (z down) turned about the vertical
-    obs["tcp_pose"][:, 3:] = torch.tensor([0.0, math.cos(heading / 2), math.sin(heading / 2), 0.0])
-    with torch.no_grad():
-        policy.refine_head[-1].weight.zero_()
-        policy.refine_head[-1].bias.zero_()
-        plain = policy._step_features(obs)
-        policy.refine_head[-1].bias.copy_(torch.tensor([0.5, 0.0]))  # 5 mm ahead along the heading
-        refined = policy._step_features(obs)
-    shift = torch.tensor([0.005 * math.cos(heading), 0.005 * math.sin(heading), 0.0]).expand(2, 3)
-    torch.testing.assert_close(refined["estimate"] - plain["estimate"], shift)
-    torch.testing.assert_close(refined["target"][:, :2], refined["estimate"][:, :2])  # no learned lateral offset
-    assert refined["correction"][:, :2].abs().max() == 0  # nor eq. 11's visual term across
-    with torch.no_grad():
-        policy.head[-1].bias[:3] = 2.0
-    v_cmd = refined["ctrl"].v_cmd[:, None]
-    action = policy._action(policy.head(torch.zeros(2, 1, policy.head[0].in_features)), v_cmd, None)
-    torch.testing.assert_close(action[..., :2], (v_cmd[..., :2] * 0.05 / 0.1).clamp(-1, 1))  # the servo's alone
-
-    with torch.no_grad():
-        estimate = policy._step_features(batch["observation"].reshape(-1))["estimate"].reshape(2, 1, 3)
-    batch["target_position"] = estimate + torch.tensor([0.03, 0.0, 0.0])  # the hole: not what the TCP aims at
-
-    def miss_cost(miss):
-        batch["held_target_position"] = estimate + torch.tensor([miss, 0.0, 0.0])  # where the TCP puts the peg in
-        with torch.no_grad():
-            return float(policy.loss(batch)["loss_task"])
-
-    rise = miss_cost(0.01) - miss_cost(0.0)  # 1 cm off
-    torch.testing.assert_close(rise, 0.01 + 0.01 * (10 - 0.5) / 2, atol=1e-4, rtol=0)  # dm-scale L2 + mm Huber
-    assert BVCFPolicy(BVCFConfig()).refine_head is None  # off by default
-
-
-def test_with_a_goal_the_latched_arm_carries_the_object_to_the_goal_after_the_jaws_close():
-    """``goal``: latched, the target is the latch point while the jaws close, then the goal's horizontal
-    position at the learned carry height above the latch point; unlatched, the goal changes nothing of the
-    target (the keypoints' object) and reaches the policy through its proprioceptive node."""
-    torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig(goal=True, hold_latch=True)).eval()
+    policy = BVCFPolicy(BVCFConfig(goal=True)).eval()
     assert "goal_position" in policy.required_keys
     obs = fake_batch(b=2, t=1)["observation"][:, 0]
     obs["goal_position"] = torch.tensor([[0.3, -0.1, 0.02], [-0.2, 0.15, 0.03]])
-    point = torch.tensor([[0.05, 0.02, 0.03], [0.0, -0.04, 0.02]])
-    obs["hold_latched"], obs["hold_position"] = torch.ones(2, dtype=torch.bool), point
-    with torch.no_grad():
-        obs["hold_steps"] = torch.full((2,), policy.config.hold_wait - 1)
-        torch.testing.assert_close(policy._step_features(obs)["target"], point)  # the jaws are closing
-        obs["hold_steps"] = torch.full((2,), policy.config.hold_wait)
-        target = policy._step_features(obs)["target"]
-    torch.testing.assert_close(target[:, :2], obs["goal_position"][:, :2])
-    assert ((target[:, 2] - point[:, 2]) > 0.05).all()  # carried high at first (12 cm at initialisation)
-    obs["hold_latched"] = torch.zeros(2, dtype=torch.bool)
     with torch.no_grad():
         free = policy._step_features(obs)
         obs["goal_position"] = obs["goal_position"] + 0.1
         moved = policy._step_features(obs)
     torch.testing.assert_close(free["target"], moved["target"])
     assert not torch.allclose(free["nodes"][:, 1], moved["nodes"][:, 1])
-
-
-def test_close_to_the_target_act_servoes_to_the_estimate_it_made_from_higher_up():
-    """``approach_anchor``: below the anchor height the target estimate is the last one made from above it;
-    closing the gripper drops the anchor, so after a release close up the current estimate is used."""
-    torch.manual_seed(0)
-    frames = fake_batch(b=1, t=3)["observation"][0]
-    policy = BVCFPolicy(BVCFConfig(approach_anchor=0.07)).eval()
-    with torch.no_grad():
-        estimates = [policy._step_features(frames[k:k + 1])["estimate"] for k in range(3)]
-        policy.head[-1].weight[6] = 0.0
-
-        def act(k, height, gripper):  # frame k, the TCP that high above the first frame's estimate
-            obs = frames[k:k + 1].clone()
-            obs["tcp_pose"][0, :3] = estimates[0][0] + torch.tensor([0.0, 0.0, height])
-            policy.head[-1].bias[6] = gripper
-            return policy.act(obs)["visual_target"]
-
-        torch.testing.assert_close(act(0, 0.2, 10.0), estimates[0])  # from above: the current estimate
-        torch.testing.assert_close(act(1, 0.03, -10.0), estimates[0])  # close up: the one from above
-        torch.testing.assert_close(act(2, 0.03, 10.0), estimates[2])  # the jaws closed: anchor dropped
-        torch.testing.assert_close(act(1, 0.03, 10.0), estimates[1])  # released close up: no anchor yet
-        policy.config.approach_anchor = 0.0
-        policy.reset()
-        act(0, 0.2, 10.0)
-        torch.testing.assert_close(act(1, 0.03, 10.0), estimates[1])  # off: always the current estimate
-    assert not torch.allclose(estimates[0], estimates[1])
 
 
 def test_compiled_inference_acts_as_the_eager_policy():
@@ -426,29 +329,6 @@ def test_compiled_inference_acts_as_the_eager_policy():
         assert policy.compile_inference()
         compiled = torch.stack([policy.act(frames[k:k + 1])["action"] for k in range(3)])
     torch.testing.assert_close(compiled, eager, atol=1e-5, rtol=1e-5)
-
-
-def test_keypoints_near_the_goal_can_be_weighted_out_of_the_target_estimate():
-    """``goal_keypoints``: a keypoint's weight in the object estimate depends on its distance to the goal
-    (the goal's marker is never where the object is picked); no effect until trained."""
-    torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig(goal=True, goal_keypoints=True)).eval()
-    obs = fake_batch(b=1, t=1)["observation"][:, 0]
-    with torch.no_grad():
-        per = policy.perception(obs["rgb"], obs["depth"], obs["intrinsic"], obs["extrinsic"])
-        weights = torch.softmax(policy.target_weights(per.features), -1)[0]
-        marked = int(weights.argmax())  # the keypoint the estimate leans on most: put the goal there
-        obs["goal_position"] = per.keypoints_world[:, marked].clone()
-        plain = policy._step_features(obs)["estimate"]
-        torch.testing.assert_close(plain, (weights[:, None] * per.keypoints_world[0]).sum(0, keepdim=True))
-        # as if learned: within 5 cm of the goal (0.5 dm) the logit falls, elsewhere nothing changes
-        policy.goal_keypoint[0].weight.fill_(-1.0)
-        policy.goal_keypoint[0].bias.fill_(0.5)
-        policy.goal_keypoint[-1].weight.fill_(-10.0)
-        shifted = policy._step_features(obs)["estimate"]
-    gap = lambda e: float(torch.linalg.norm(e[0, :2] - obs["goal_position"][0, :2]))  # noqa: E731
-    assert gap(shifted) > gap(plain)  # the estimate moved away from the keypoint at the goal
-    assert BVCFPolicy(BVCFConfig(goal=True)).goal_keypoint is None  # off unless asked (older checkpoints)
 
 
 def test_the_window_recurrence_of_act_is_the_lstm_from_a_zero_state():

@@ -8,6 +8,7 @@ import pytest
 from scipy import stats as sps
 
 from bvcf.report import cell_rows, paper_task_order, write_report
+from bvcf.seeds import PROTOCOL
 from bvcf.stats import mcnemar_exact_p, rank_sum_p, ratio_interval, wilson_interval
 
 Z95 = 1.959963984540054
@@ -54,7 +55,8 @@ def test_robustness_ratio_and_its_interval():
 
 
 def trial(method, task, seed, success, level="default", disturbance="none", error=10.0, time=2.0):
-    return dict(method=method, task=task, level=level, disturbance=disturbance, seed=seed, trial=seed,
+    return dict(protocol=PROTOCOL, method=method, task=task, level=level, disturbance=disturbance, seed=seed,
+                trial=seed,
                 success=success, steps=50, completion_time=time if success else math.nan,
                 trajectory_error=error, peak_contact_force=1.0, wall_s=1.0, steps_per_s=50.0, policy_hz=400.0)
 
@@ -147,6 +149,20 @@ def test_python_m_bvcf_report_regenerates_the_tables_from_the_trial_files_alone(
     empty = subprocess.run([sys.executable, "-m", "bvcf.report", str(tmp_path / "nothing")], capture_output=True,
                            text=True, timeout=300)
     assert empty.returncode == 1 and "no trial files" in empty.stderr
+
+
+def test_a_cell_run_before_the_fair_protocol_is_marked_in_the_table_and_its_note(tmp_path):
+    from bvcf.report import OLD_PROTOCOL_MARK, _table, table_note
+
+    trials = two_task_trials()
+    for t in trials:
+        if t["method"] == "dvs":
+            del t["protocol"]
+    rows = cell_rows(trials, ("bvcf", "dvs"), ["A"], "default")
+    names = [cells[0] for cells in _table(rows)[1]]
+    assert names == ["bvcf", f"dvs {OLD_PROTOCOL_MARK}"]
+    note = table_note(rows, dict(config=dict(seed_start=0), command="c"), "default")
+    assert OLD_PROTOCOL_MARK in note and "docs/protocol.md" in note
 
 
 def test_figure_6s_substitute_counts_success_at_each_disturbance_level_a_trial_met(tmp_path):

@@ -131,9 +131,9 @@ def test_baselines_train_and_checkpoint_through_the_same_loop(demos, tmp_path, m
 
 
 def test_a_method_that_needs_keys_the_demonstrations_lack_is_refused(demos, tmp_path, monkeypatch):
-    from bvcf.baselines.dvs import DVSPolicy
+    import bvcf.baselines.dvs as dvs
 
-    monkeypatch.setattr(DVSPolicy, "required_keys", ("rgb", "tactile_image"))
+    monkeypatch.setattr(dvs, "policy_inputs", lambda goal: ("rgb", "tactile_image"))
     with pytest.raises(ValueError, match="tactile_image"):
         train(tiny(demos, tmp_path, method="dvs"))
 
@@ -166,12 +166,12 @@ def test_an_option_of_another_method_is_refused_naming_who_uses_it():
                              (dict(method="diffusion_policy", no_gat_tf=True), "--no-gat-tf does not apply"),
                              (dict(method="bvcf", rl_frames=5), "--rl-frames does not apply.*rl_ppo"),
                              (dict(method="rl_ppo", epochs=3), "--epochs: rl_ppo learns in the simulator"),
-                             (dict(method="bvcf", state_token=True), "--state-token does not apply.*vla_fusion")):
+                             (dict(method="bvcf", state_token=False), "--state-token does not apply.*vla_fusion")):
         with pytest.raises(ValueError, match=message):
             check_config(TrainConfig(**changes))
     check_config(TrainConfig(method="static_attention", beta=2.0))  # its config has the field
     check_config(TrainConfig(method="rl_ppo", rl_frames=400))
-    check_config(TrainConfig(method="vla_fusion", state_token=True))
+    check_config(TrainConfig(method="vla_fusion", state_token=False))
 
 
 
@@ -237,3 +237,35 @@ def test_each_task_trains_by_default_with_the_budget_it_was_measured_with():
     assert (given.demos, given.epochs) == (7, 3)  # given on the command line: kept
     with pytest.raises(ValueError, match="--demos must be >= 1"):
         check_config(TrainConfig(demos=0))
+
+
+def test_no_method_on_any_task_evaluates_on_a_test_seed_while_training(demos, tmp_path, monkeypatch):
+    """The end-of-training and --eval-every evaluations draw validation seeds (bvcf.seeds) for every method and
+    task; a range that meets the test seeds is refused naming both, unless asked for explicitly."""
+    import bvcf.train as training
+    import bvcf.train_ppo as training_ppo
+    from bvcf.registry import METHODS, is_trainable
+    from bvcf.seeds import TEST_SEEDS, VALIDATION_SEEDS
+    from bvcf.tasks import TASK_IDS
+
+    for method in [m for m in METHODS if is_trainable(m)]:
+        for task in TASK_IDS:
+            config = TrainConfig(method=method, task=task)
+            check_config(config)
+            seeds = range(config.eval_seed_start, config.eval_seed_start + config.eval_episodes)
+            assert seeds.start in VALIDATION_SEEDS and seeds.stop - 1 in VALIDATION_SEEDS, (method, task)
+            with pytest.raises(ValueError, match=r"99950\.\.100049 overlap the test seeds 100000\.\.199999"):
+                check_config(dataclasses.replace(config, eval_seed_start=99_950))
+            check_config(dataclasses.replace(config, eval_seed_start=99_950, allow_test_seeds=True))
+    used = []
+
+    def record(policy, task, episodes, seed_start, *args, **kwargs):
+        used.extend(range(seed_start, seed_start + episodes))
+        return dict(success_rate=0.0, successes=0, episodes=episodes, mean_steps_to_success=float("nan"))
+
+    monkeypatch.setattr(training, "evaluate_policy", record)
+    monkeypatch.setattr(training_ppo, "evaluate_policy", record)
+    train(tiny(demos, tmp_path / "bc", epochs=2, eval_every=1, eval_episodes=8))
+    train(TrainConfig(method="rl_ppo", rl_frames=40, rl_frames_per_batch=20, eval_episodes=2,
+                      run_dir=tmp_path / "ppo"))
+    assert used and not set(used) & set(TEST_SEEDS)

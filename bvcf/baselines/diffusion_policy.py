@@ -35,12 +35,11 @@ from tensordict import TensorDict
 from torch import nn
 
 from bvcf.data.normalization import ObservationNormalizer
-from bvcf.envs import PROPRIO_SIZES
 from bvcf.model.perception import VisualPerception
-from bvcf.envs import ACTION_DIM
+from bvcf.envs import ACTION_DIM, policy_inputs
 from bvcf.policy import Policy, register_policy
 
-from bvcf.layers import conv_encoder
+from bvcf.layers import ROBOT_STATE_KEYS, TargetLabelHead, conv_encoder, robot_state, robot_state_size
 
 
 @dataclass
@@ -58,6 +57,8 @@ class DiffusionPolicyConfig:
     inference_steps: int = 10
     """DDIM steps when acting"""
     ema_decay: float = 0.995
+    goal: bool = False
+    """the task gives ``goal_position``, an input of every observation step (set by bvcf.train)"""
 
 
 class SinusoidalStepEmbedding(nn.Module):
@@ -131,29 +132,31 @@ class ConditionalUnet1D(nn.Module):
         return self.final(x).transpose(1, 2)
 
 
-STATE_KEYS = ("qpos", "tcp_pose")
-"""the arm's state each observation step gives the denoiser, beside the image features"""
-
-
 class ObservationEncoder(nn.Module):
-    """(B, obs_horizon) observations -> (B, cond_dim): per step, image features and the arm's state."""
+    """(B, obs_horizon) observations -> (B, cond_dim): per step, image features and the robot's state
+    (:func:`bvcf.layers.robot_state`, the goal included where the task gives one)."""
 
-    def __init__(self, channels: int, obs_horizon: int):
+    def __init__(self, channels: int, obs_horizon: int, goal: bool = False):
         super().__init__()
+        self.goal = goal
         self.image = conv_encoder(channels)
-        self.normalizer = ObservationNormalizer(STATE_KEYS)
-        self.dim = obs_horizon * (2 * channels + sum(PROPRIO_SIZES[k] for k in STATE_KEYS))
+        self.normalizer = ObservationNormalizer(ROBOT_STATE_KEYS)
+        self.step_dim = 2 * channels + robot_state_size(goal)
+        self.dim = obs_horizon * self.step_dim
 
-    def forward(self, obs: TensorDict) -> torch.Tensor:
+    def steps(self, obs: TensorDict) -> torch.Tensor:
+        """(B, T) observations -> (B, T, step_dim) features of each step."""
         b, t = obs.batch_size[:2]
         flat = obs.reshape(b * t)
         features = self.image(VisualPerception.image_tensor(flat["rgb"], flat["depth"]))
-        return torch.cat([features, self.normalizer.cat(flat, STATE_KEYS)], -1).reshape(b, -1)
+        return torch.cat([features, robot_state(self.normalizer, flat, self.goal)], -1).reshape(b, t, -1)
+
+    def forward(self, obs: TensorDict) -> torch.Tensor:
+        return self.steps(obs).flatten(1)
 
 
 @register_policy("diffusion_policy", DiffusionPolicyConfig)
 class DiffusionPolicy(Policy):
-    required_keys = ("rgb", "depth", "qpos", "tcp_pose")
 
     def __init__(self, config: Optional[DiffusionPolicyConfig] = None):
         super().__init__()
@@ -162,7 +165,9 @@ class DiffusionPolicy(Policy):
         self.config = c = config or DiffusionPolicyConfig()
         if not 1 <= c.action_horizon <= c.pred_horizon - c.obs_horizon + 1:
             raise ValueError(f"action_horizon must be in 1..pred_horizon - obs_horizon + 1, got {c.action_horizon}")
-        self.encoder = ObservationEncoder(c.channels, c.obs_horizon)
+        self.required_keys = policy_inputs(c.goal)
+        self.encoder = ObservationEncoder(c.channels, c.obs_horizon, c.goal)
+        self.target_head = TargetLabelHead(self.encoder.step_dim)
         self.denoiser = ConditionalUnet1D(ACTION_DIM, self.encoder.dim, c.down_dims, c.kernel_size, c.step_embed_dim)
         # the acting copy, an EMA of the trained weights; not trained itself
         self.ema = nn.ModuleDict(dict(encoder=copy.deepcopy(self.encoder), denoiser=copy.deepcopy(self.denoiser)))
@@ -224,12 +229,20 @@ class DiffusionPolicy(Policy):
         c = self.config
         obs, chunk = self.chunk_target(batch)
         actions = self.normalize(chunk)
-        cond = self.encoder(obs)
+        features = self.encoder.steps(obs)
+        cond = features.flatten(1)
         noise = torch.randn_like(actions)
         steps = torch.randint(0, c.train_steps, (actions.shape[0],), device=actions.device)
         noisy = self.train_scheduler.add_noise(actions, noise, steps)
         loss = F.mse_loss(self.denoiser(noisy, steps, cond), noise)
-        return TensorDict(loss=loss, loss_task=loss.detach(), batch_size=[])
+        terms = dict(loss_task=loss.detach())
+        if "target_position" in batch.keys():  # the scaffold's label at the current (last observed) step
+            now = c.obs_horizon - 1
+            target = self.target_head.loss(features[:, now], obs["tcp_pose"][:, now, :3],
+                                           batch["target_position"][:, now])
+            loss = loss + target
+            terms["loss_target"] = target.detach()
+        return TensorDict(loss=loss, **terms, batch_size=[])
 
     @torch.no_grad()
     def after_optimizer_step(self) -> None:

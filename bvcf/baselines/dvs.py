@@ -3,10 +3,12 @@
 Behaviour cloning on the demonstrations, as in end-to-end visual servoing
 (Bateux et al., ICRA 2018; Saxena et al., IROS 2017): the image goes through
 a convolutional encoder, the arm's state (joint positions, TCP pose) is
-appended after it, and an MLP outputs the normalised ``pd_ee_delta_pose``
-action. It is one-way: the command never feeds back into vision; there is no
+appended after it (with the wrist wrench and, where the task gives one, the
+goal: the inputs every learned method gets), and an MLP outputs the normalised
+``pd_ee_delta_pose`` action. It is one-way: the command never feeds back into vision; there is no
 uncertainty, fusion weight or memory. The loss is the weighted action error
-of BVCF's L_task (:func:`bvcf.model.policy.weighted_action_error`).
+of BVCF's L_task (:func:`bvcf.layers.weighted_action_error`), plus, where the
+task scaffold gives the label, an auxiliary head's error on the target position.
 """
 
 from __future__ import annotations
@@ -19,41 +21,50 @@ from tensordict import TensorDict
 from torch import nn
 
 from bvcf.data.normalization import ObservationNormalizer
-from bvcf.envs import ACTION_DIM, PROPRIO_SIZES
+from bvcf.envs import ACTION_DIM, policy_inputs
 from bvcf.model.perception import VisualPerception
-from bvcf.layers import conv_encoder, weighted_action_error
+from bvcf.layers import (ROBOT_STATE_KEYS, TargetLabelHead, conv_encoder, robot_state, robot_state_size,
+                         weighted_action_error)
 from bvcf.policy import Policy, register_policy
 
 
 @dataclass
 class DVSConfig:
+    """Args:
+        channels: image encoder width (features: 2 x channels).
+        hidden: MLP width.
+        translation_weight: weight of the translation dimensions in the action error.
+        goal: the task gives ``goal_position``, an input (set by bvcf.train).
+    """
+
     channels: int = 32
     hidden: int = 256
     translation_weight: float = 10.0
-
-
-STATE_KEYS = ("qpos", "tcp_pose")
-"""the arm's state appended to the image features"""
+    goal: bool = False
 
 
 @register_policy("dvs", DVSConfig)
 class DVSPolicy(Policy):
-    required_keys = ("rgb", "depth", "qpos", "tcp_pose")
 
     def __init__(self, config: Optional[DVSConfig] = None):
         super().__init__()
         self.config = c = config or DVSConfig()
+        self.required_keys = policy_inputs(c.goal)
         self.encoder = conv_encoder(c.channels)
-        self.normalizer = ObservationNormalizer(STATE_KEYS)
-        state_dim = sum(PROPRIO_SIZES[k] for k in STATE_KEYS)
-        self.head = nn.Sequential(nn.Linear(2 * c.channels + state_dim, c.hidden), nn.ReLU(),
+        self.normalizer = ObservationNormalizer(ROBOT_STATE_KEYS)
+        features = 2 * c.channels + robot_state_size(c.goal)
+        self.head = nn.Sequential(nn.Linear(features, c.hidden), nn.ReLU(),
                                   nn.Linear(c.hidden, c.hidden), nn.ReLU(), nn.Linear(c.hidden, ACTION_DIM))
+        self.target_head = TargetLabelHead(features)
+
+    def features(self, obs: TensorDict) -> torch.Tensor:
+        """(B,) observations -> (B, F): image features and the robot's state."""
+        image = VisualPerception.image_tensor(obs["rgb"], obs["depth"])
+        return torch.cat([self.encoder(image), robot_state(self.normalizer, obs, self.config.goal)], -1)
 
     def forward(self, obs: TensorDict) -> torch.Tensor:
         """(B,) observations -> (B, 7) actions in [-1, 1]."""
-        image = VisualPerception.image_tensor(obs["rgb"], obs["depth"])
-        state = self.normalizer.cat(obs, STATE_KEYS)
-        return torch.tanh(self.head(torch.cat([self.encoder(image), state], -1)))
+        return torch.tanh(self.head(self.features(obs)))
 
     def fit_to_data(self, steps: TensorDict) -> None:
         """The observation statistics of the demonstrations."""
@@ -67,9 +78,15 @@ class DVSPolicy(Policy):
         return TensorDict(action=self.forward(obs), batch_size=obs.batch_size)
 
     def loss(self, batch: TensorDict) -> TensorDict:
-        obs = batch["observation"]
-        flat = obs.reshape(-1)
-        action = self.forward(flat)
+        flat = batch["observation"].reshape(-1)
+        features = self.features(flat)
+        action = torch.tanh(self.head(features))
         loss = weighted_action_error(action, batch["action"].reshape(-1, ACTION_DIM).float(),
                                      self.config.translation_weight)
-        return TensorDict(loss=loss, loss_task=loss.detach(), batch_size=[])
+        terms = dict(loss_task=loss.detach())
+        if "target_position" in batch.keys():
+            terms["loss_target"] = self.target_head.loss(features, flat["tcp_pose"][:, :3],
+                                                         batch["target_position"].reshape(-1, 3))
+            loss = loss + terms["loss_target"]
+            terms["loss_target"] = terms["loss_target"].detach()
+        return TensorDict(loss=loss, **terms, batch_size=[])

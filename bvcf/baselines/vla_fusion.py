@@ -3,8 +3,8 @@
 What is kept from OpenVLA:
 
 - the inputs: image patch tokens and a language instruction, as in OpenVLA
-  itself; proprioception (as in its fine-tuned variants) is an option,
-  ``state_token``, off by default (below);
+  itself, and a robot-state token (as in its fine-tuned variants) with the
+  inputs every learned method gets (``state_token``; off, OpenVLA's own);
 - late fusion: the image goes through its own transformer (the vision
   backbone's role) before its tokens meet the language and state tokens in a
   fusion transformer (the language model's role);
@@ -20,19 +20,10 @@ optional extra, ``pip install bvcf[vla]``); each task's sentence is its
 ``instruction`` attribute. Action dimensions are read out from 7 learned
 query tokens at once, not autoregressively.
 
-Why no proprioception by default: trained with a state token on the insertion
-demonstrations, the policy read the goal from the arm's pose and not from the
-camera. Every task starts the arm from one pose, so after the expert's first
-step the pose says where the expert is heading; the policy matched the
-expert's commands on the expert's own held-out states (mean error 0.01 in x
-and y) while its action did not change at all when another seed's image was
-swapped in, and at the first step, where every seed's pose is the same, it
-gave one action for every seed. In closed loop that is 0/100 (causal
-confusion, de Haan et al., NeurIPS 2019). Without the state token the image is
-the only input that differs between seeds; trained that way on the same
-demonstrations it reads the image (``python -m bvcf.probe``) and inserts 18 times
-in 100; on grasp, at that task's smaller budget, it reads the image weakly and
-grasps 4 times in 100 (0 with the token and 30 epochs).
+A state token invites causal confusion (de Haan et al., NeurIPS 2019): every
+task starts the arm from one pose, so the pose alone says where the expert is
+heading; ``python -m bvcf.probe`` measures whether a trained policy reads the
+image (docs/experiments.md has what was measured with and without it).
 """
 
 from __future__ import annotations
@@ -47,9 +38,9 @@ from tensordict import TensorDict
 from torch import nn
 
 from bvcf.data.normalization import ObservationNormalizer
-from bvcf.envs import PROPRIO_SIZES
 from bvcf.model.perception import VisualPerception
-from bvcf.envs import ACTION_DIM
+from bvcf.envs import ACTION_DIM, policy_inputs
+from bvcf.layers import ROBOT_STATE_KEYS, TargetLabelHead, robot_state, robot_state_size
 from bvcf.policy import Policy, register_policy
 
 SENTENCE_DIM = 384  # all-MiniLM-L6-v2
@@ -114,8 +105,11 @@ class VLAFusionConfig:
     fusion_layers: int = 2
     bins: int = 256
     image_size: int = 64
-    state_token: bool = False
-    """a proprioception token (qpos, TCP pose) beside the image and instruction tokens"""
+    state_token: bool = True
+    """a robot-state token (joint state, TCP pose, wrist wrench, the goal where the task gives one: the inputs
+    every learned method gets) beside the image and instruction tokens"""
+    goal: bool = False
+    """the task gives ``goal_position`` (set by bvcf.train)"""
 
 
 def _encoder(dim: int, heads: int, layers: int) -> nn.TransformerEncoder:
@@ -123,14 +117,8 @@ def _encoder(dim: int, heads: int, layers: int) -> nn.TransformerEncoder:
     return nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
 
 
-STATE_KEYS = ("qpos", "tcp_pose")
-"""the proprioception token's inputs"""
-
-
 @register_policy("vla_fusion", VLAFusionConfig)
 class VLAFusionPolicy(Policy):
-    required_keys = ("rgb", "depth")
-    legacy_fields = {"state_token": True}  # checkpoints written before the option had the token
 
     def __init__(self, config: Optional[VLAFusionConfig] = None):
         super().__init__()
@@ -140,10 +128,11 @@ class VLAFusionPolicy(Policy):
         self.patch_position = nn.Parameter(torch.randn((c.image_size // c.patch) ** 2, c.dim) * 0.02)
         self.vision = _encoder(c.dim, c.heads, c.vision_layers)
         self.language = nn.Linear(SENTENCE_DIM, c.dim)
+        self.required_keys = policy_inputs(c.goal) if c.state_token else ("rgb", "depth")
         if c.state_token:
-            self.required_keys = self.required_keys + STATE_KEYS
-            self.normalizer = ObservationNormalizer(STATE_KEYS)
-            self.proprio = nn.Linear(sum(PROPRIO_SIZES[k] for k in STATE_KEYS), c.dim)
+            self.normalizer = ObservationNormalizer(ROBOT_STATE_KEYS)
+            self.proprio = nn.Linear(robot_state_size(c.goal), c.dim)
+        self.target_head = TargetLabelHead(c.dim)
         self.action_queries = nn.Parameter(torch.randn(ACTION_DIM, c.dim) * 0.02)
         self.type_embedding = nn.Parameter(torch.randn(4, c.dim) * 0.02)  # vision, language, state, action
         self.fusion = _encoder(c.dim, c.heads, c.fusion_layers)
@@ -156,8 +145,8 @@ class VLAFusionPolicy(Policy):
         if self.config.state_token:
             self.normalizer.fit(steps["observation"])
 
-    def logits(self, obs: TensorDict) -> torch.Tensor:
-        """(B,) observations -> (B, 7, bins)."""
+    def logits(self, obs: TensorDict, with_tokens: bool = False):
+        """(B,) observations -> (B, 7, bins) (and, ``with_tokens``, the fused tokens (B, N, dim))."""
         c = self.config
         image = VisualPerception.image_tensor(obs["rgb"], obs["depth"])
         if image.shape[-1] != c.image_size or image.shape[-2] != c.image_size:
@@ -168,9 +157,11 @@ class VLAFusionPolicy(Policy):
         queries = self.action_queries.expand(b, -1, -1)
         parts = [vision + self.type_embedding[0], language + self.type_embedding[1]]
         if c.state_token:
-            parts.append(self.proprio(self.normalizer.cat(obs, STATE_KEYS))[:, None] + self.type_embedding[2])
-        tokens = torch.cat(parts + [queries + self.type_embedding[3]], 1)
-        return self.readout(self.fusion(tokens)[:, -ACTION_DIM:])
+            state = robot_state(self.normalizer, obs, c.goal)
+            parts.append(self.proprio(state)[:, None] + self.type_embedding[2])
+        tokens = self.fusion(torch.cat(parts + [queries + self.type_embedding[3]], 1))
+        logits = self.readout(tokens[:, -ACTION_DIM:])
+        return (logits, tokens) if with_tokens else logits
 
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
         """Nothing to forget: one step in, one action out."""
@@ -184,7 +175,13 @@ class VLAFusionPolicy(Policy):
     def loss(self, batch: TensorDict) -> TensorDict:
         obs = batch["observation"].reshape(-1)
         target = self.tokenizer.encode(batch["action"].reshape(-1, ACTION_DIM))
-        logits = self.logits(obs)
+        logits, tokens = self.logits(obs, with_tokens=True)
         loss = F.cross_entropy(logits.reshape(-1, self.config.bins), target.reshape(-1))
         accuracy = (logits.argmax(-1) == target).float().mean()
-        return TensorDict(loss=loss, loss_task=loss.detach(), token_accuracy=accuracy.detach(), batch_size=[])
+        terms = dict(loss_task=loss.detach(), token_accuracy=accuracy.detach())
+        if "target_position" in batch.keys():  # the scaffold's label, from the mean of the fused tokens
+            target_loss = self.target_head.loss(tokens.mean(1), obs["tcp_pose"][:, :3],
+                                                batch["target_position"].reshape(-1, 3))
+            loss = loss + target_loss
+            terms["loss_target"] = target_loss.detach()
+        return TensorDict(loss=loss, **terms, batch_size=[])

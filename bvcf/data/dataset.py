@@ -1,8 +1,9 @@
 """Demonstrations from ManiSkill trajectory files into a torchrl replay buffer of time windows.
 
 ``load_demonstrations`` reads a ``bvcf.collect`` file (rgbd obs) into one
-flat TensorDict of steps with the policy's observation keys (and the hold
-latch of :mod:`bvcf.model.hold`, from the executed actions), the action
+flat TensorDict of steps with the policy's observation keys (and the task
+scaffold's hold latch, :mod:`bvcf.tasks.scaffold`, from the executed actions,
+and its privileged training labels), the action
 label (the expert's clean command, ``expert_actions``, where the file has
 it; else the executed action), the executed action and an ``episode`` index; ``window_buffer`` puts it in a ``LazyTensorStorage``
 with a ``SliceSampler`` that draws windows of consecutive steps from one
@@ -26,7 +27,7 @@ from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 from bvcf.envs import flatten_observation
 from bvcf.files import hdf5_external_reference
 from bvcf.tasks.experts.pick_place import object_yaw, wrap_angle
-from bvcf.model.hold import hold_latch
+from bvcf.tasks.scaffold import hold_latch
 
 LABEL_DATASET = "expert_actions"
 """per-episode dataset (T, A) beside ManiSkill's ``actions`` (what was executed): the labeller's command"""
@@ -58,11 +59,11 @@ def visual_target_actor(env_id: str):
 
 def load_demonstrations(path: Path, task: str = "<task>", first: Optional[int] = None) -> TensorDict:
     """All steps of all episodes in ``path`` (of the ``first`` ones where given): observation keys, ``action``,
-    ``episode``, ``step``,
-    ``target_position`` (the task's target state, from the recorded env states) where the task names one, and
-    ``target_yaw_error`` (rad the held body must turn about the vertical) where it names ``visual_yaw_actors``, and
-    ``held_target_position`` (the TCP position that puts the held body's working point on the target) where it
-    names ``visual_held_actor``."""
+    ``episode``, ``step``, and the scaffold's labels (:data:`bvcf.tasks.scaffold.LABELS`, from the recorded env
+    states): ``target_position`` where the task names a ``visual_target_actor`` (m, world: the actor's position,
+    or, where the task names a ``visual_held_actor``, the TCP position that puts the held body's working point
+    on it), and ``target_yaw_error`` (rad the held body must turn about the vertical) where it names
+    ``visual_yaw_actors``."""
     path = Path(path)
     json_path = path.with_suffix(".json")
     if not path.exists() or not json_path.exists():
@@ -97,12 +98,11 @@ def load_demonstrations(path: Path, task: str = "<task>", first: Optional[int] =
                                         episode=torch.full((steps,), index, dtype=torch.long),
                                         step=torch.arange(steps), batch_size=[steps])
                 if target_actor is not None:
-                    episode_td["target_position"] = torch.from_numpy(
-                        group["env_states"]["actors"][target_actor][:steps, :3]).float()
-                if held_actor is not None and target_actor is not None:
-                    held = torch.from_numpy(group["env_states"]["actors"][held_actor][:steps, :7]).float()
-                    episode_td["held_target_position"] = (episode_td["target_position"] + td["tcp_pose"][:, :3].float()
-                                                          - held_point(held))
+                    target = torch.from_numpy(group["env_states"]["actors"][target_actor][:steps, :3]).float()
+                    if held_actor is not None:
+                        held = torch.from_numpy(group["env_states"]["actors"][held_actor][:steps, :7]).float()
+                        target = target + td["tcp_pose"][:, :3].float() - held_point(held)
+                    episode_td["target_position"] = target
                 if yaw_actors is not None:
                     target, held = (torch.from_numpy(group["env_states"]["actors"][name][:steps, 3:7]).double()
                                     for name in yaw_actors)

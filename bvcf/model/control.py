@@ -54,8 +54,8 @@ an object leave the impedance target where it is. The yield is bounded,
 smoothly, to ``max_yield``: pressing on the table or an object can reach
 hundreds of newtons in the simulator, which K_d^-1 F alone would turn into a
 target half a metre away. ``max_yield = 0`` turns the yield off; BVCF's
-config chooses (``BVCFConfig.impedance_yield``, off by default: on the grasp
-task a 5 mm yield measured 69/100 held-out grasps against 89/100 without).
+config chooses (``BVCFConfig.impedance_yield``, off by default; what it
+measured is in docs/experiments.md).
 
 Extended error (eq. 11): e_f = e_c - R_wc J_v^+ (s_v - s_v*), with s_v the
 keypoints' normalised image coordinates, s_v* their learned desired values,

@@ -5,8 +5,11 @@ graph with self-loops, so N(i) is every node. Each of K heads scores a pair
 by LeakyReLU(a^T [W h_i || W h_j]) and normalises over j (eq. 15); node i's
 update is the concatenation over heads of sigma(sum_j alpha_ij W h_j)
 (eq. 16, sigma = ELU). The updated nodes, flattened, step an LSTM over time
-(eq. 17). ``enabled=False`` is the no-GAT-TF ablation: the nodes are
-concatenated into an MLP and there is no LSTM.
+(eq. 17). Each half is a switch of its own, so that each ablation removes
+only what it names: ``graph=False`` (no graph attention) feeds the nodes,
+concatenated, to the LSTM; ``memory=False`` (no temporal memory) feeds the
+updated nodes to an MLP of the current step alone; both off (the paper's
+w/o GAT-TF, and static attention fusion) is an MLP on the concatenated nodes.
 """
 
 from __future__ import annotations
@@ -48,43 +51,46 @@ class GATTemporalFusion(nn.Module):
     """Nodes (B, N, dim) per time step -> a fused feature (B, hidden), with an LSTM state across steps."""
 
     def __init__(self, dim: int, num_nodes: int = 4, heads: int = 4, head_dim: int = 16, hidden: int = 128,
-                 enabled: bool = True):
+                 graph: bool = True, memory: bool = True):
         super().__init__()
-        self.enabled = enabled
+        self.graph, self.memory = graph, memory
         self.num_nodes, self.heads = num_nodes, heads
         self.hidden = hidden
-        if enabled:
+        width = num_nodes * (heads * head_dim if graph else dim)
+        if graph:
             self.attention = GraphAttention(dim, heads, head_dim)
-            self.lstm = nn.LSTM(num_nodes * heads * head_dim, hidden, batch_first=True)
+        if memory:
+            self.lstm = nn.LSTM(width, hidden, batch_first=True)
         else:
-            self.mlp = nn.Sequential(nn.Linear(num_nodes * dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+            self.mlp = nn.Sequential(nn.Linear(width, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
 
     def attend(self, nodes: torch.Tensor) -> tuple[torch.Tensor, Optional[torch.Tensor]]:
         """One time step's graph attention: nodes (B, N, dim) -> (the updated nodes flattened (B, N * heads *
-        head_dim), attention (B, heads, N, N)); without GAT-TF, the nodes flattened and no attention. A step's
-        update depends on that step alone, so a rollout computes it once per step (``BVCFPolicy.act``)."""
-        if not self.enabled:
+        head_dim), attention (B, heads, N, N)); without graph attention, the nodes flattened and no attention. A
+        step's update depends on that step alone, so a rollout computes it once per step (``BVCFPolicy.act``)."""
+        if not self.graph:
             return nodes.flatten(1), None
         updated, alpha = self.attention(nodes)
         return updated.flatten(1), alpha
 
     def recur(self, updated: torch.Tensor, state: Optional[tuple[torch.Tensor, torch.Tensor]] = None):
-        """The updated nodes over time (B, T, F) -> (out (B, T, hidden), new LSTM state) (eq. 17)."""
-        if not self.enabled:
+        """The updated nodes over time (B, T, F) -> (out (B, T, hidden), new LSTM state) (eq. 17); without
+        temporal memory, the MLP of each step alone and no state."""
+        if not self.memory:
             return self.mlp(updated), None
         return self.lstm(updated, state)
 
     def step_input(self, updated: torch.Tensor) -> torch.Tensor:
         """What of one step's updated nodes (B, F) a window's recurrence reuses: the LSTM's input gates,
-        W_ih x + b_ih + b_hh (B, 4 hidden), computed once per step; without GAT-TF, the nodes themselves."""
-        if not self.enabled:
+        W_ih x + b_ih + b_hh (B, 4 hidden), computed once per step; without temporal memory, the nodes themselves."""
+        if not self.memory:
             return updated
         return F.linear(updated, self.lstm.weight_ih_l0, self.lstm.bias_ih_l0 + self.lstm.bias_hh_l0)
 
     @property
     def step_input_size(self) -> int:
         """The width of a :meth:`step_input`."""
-        return 4 * self.hidden if self.enabled else self.mlp[0].in_features
+        return 4 * self.hidden if self.memory else self.mlp[0].in_features
 
     def window_output(self, inputs: torch.Tensor, counts: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The output at the last step of a window (B, T, .) of :meth:`step_input`s, the LSTM run from a zero
@@ -92,8 +98,9 @@ class GATTemporalFusion(nn.Module):
         last step (the same to float precision), with the input half of the LSTM's products done once per step
         instead of once per window (``BVCFPolicy.act`` re-runs the window at every step). The state stays zero
         through a window's steps before its last ``counts``, so every env runs the same T steps: one batch
-        whatever the counts, and one graph for ``torch.compile``. Without GAT-TF, the MLP on the last step."""
-        if not self.enabled:
+        whatever the counts, and one graph for ``torch.compile``. Without temporal memory, the MLP on the last
+        step."""
+        if not self.memory:
             return self.mlp(inputs[:, -1])
         weight = self.lstm.weight_hh_l0
         steps = inputs.shape[1]

@@ -5,10 +5,12 @@
 
 Every knob is a field of :class:`DisturbanceConfig`; any field can be passed
 to ``gym.make`` as a keyword and overrides the preset. Random draws come from
-a generator seeded with the episode seed, so every method evaluated on the
-same seeds sees the same disturbances.
+generators seeded with the episode seed, one for each kind of effect (and each
+camera's own), so every method evaluated on the same seeds sees the same
+disturbances, and a seed fixes the episode whatever is rendered or recorded:
+a camera turned on or off draws noise only from its own generators.
 
-How each knob acts (all per environment, all drawn from a generator seeded
+How each knob acts (all per environment, all drawn from generators seeded
 with that environment's episode seed):
 
 - ``rgb_noise_std``: additive Gaussian noise on every RGB pixel, each frame.
@@ -39,7 +41,8 @@ with that environment's episode seed):
 Modules: :mod:`.config` (the knobs, ranges and presets), :mod:`.sensors`
 (image noise), :mod:`.scene` (lights, occluder, camera jitter),
 :mod:`.pushes` (external forces), :mod:`.delay` (control delay) and
-:mod:`.driver`, which the task calls and which owns the per-env generators.
+:mod:`.driver`, which the task calls and which owns the per-env generators
+(:class:`.driver.EpisodeStreams`).
 """
 
 from .config import (D435_DEPTH_NOISE_COEFF, DEFAULT_LEVEL, FIELD_NAMES, FIELD_RANGES, PRESETS, DisturbanceConfig,

@@ -1,8 +1,9 @@
-"""The driver a task calls: owns each env's generator (seeded by its episode seed) and runs the sensor noise,
-scene effects and pushes at the right points of loading, reset, stepping and observing."""
+"""The driver a task calls: owns each env's generators (seeded by its episode seed, one per kind of draw) and
+runs the sensor noise, scene effects and pushes at the right points of loading, reset, stepping and observing."""
 
 from __future__ import annotations
 
+import zlib
 
 import numpy as np
 import torch
@@ -15,6 +16,41 @@ from .sensors import perturb_depth, perturb_rgb
 EVENTS = ("object_push", "arm_push", "occluded")
 """Disturbance events reported per control step: an object velocity kick began, a wrist force is
 acting, the occluder is within half its sweep of the scene camera's line of sight."""
+
+
+def stream_seed(episode_seed: int, *names: str) -> int:
+    """The seed of the draws called ``names`` (a kind of effect, and the camera where it is one camera's) in the
+    episode of ``episode_seed``: a hash of both, the same in every process."""
+    key = [int(episode_seed) % 2**64, *(zlib.crc32(name.encode()) for name in names)]
+    return int(np.random.SeedSequence(key).generate_state(1, np.uint64)[0])
+
+
+class EpisodeStreams:
+    """Per env, one ``torch.Generator`` for each kind of draw, seeded by :func:`stream_seed` from the env's
+    episode seed: ``streams("pushes")`` is the list of the envs' push generators, ``streams("rgb_noise", uid)``
+    that of one camera's RGB noise."""
+
+    # Each kind its own stream, rather than one generator per env for all: how many draws a kind makes depends
+    # on what the env renders (which cameras exist, which textures they give) and on which knobs are on, and
+    # with one shared generator an extra camera (the scene camera a recording turns on) shifted the pushes and
+    # so changed the episode.
+
+    def __init__(self, num_envs: int):
+        self.episode_seeds = [0] * num_envs
+        self.generators: dict[tuple[str, ...], list[torch.Generator]] = {}
+
+    def reset(self, i: int, episode_seed: int) -> None:
+        """Start env ``i``'s streams of the episode of ``episode_seed``."""
+        self.episode_seeds[i] = int(episode_seed)
+        for names, generators in self.generators.items():
+            generators[i].manual_seed(stream_seed(episode_seed, *names))
+
+    def __call__(self, *names: str) -> list[torch.Generator]:
+        # a stream first asked for mid-episode starts where it would have at the reset: nothing drew from it
+        if names not in self.generators:
+            self.generators[names] = [torch.Generator().manual_seed(stream_seed(seed, *names))
+                                      for seed in self.episode_seeds]
+        return self.generators[names]
 
 
 class DisturbanceDriver:
@@ -30,7 +66,7 @@ class DisturbanceDriver:
     def __init__(self, config: DisturbanceConfig, num_envs: int):
         self.config = config
         self.num_envs = num_envs
-        self.generators = [torch.Generator() for _ in range(num_envs)]
+        self.streams = EpisodeStreams(num_envs)
         self.scene = SceneEffects(config, num_envs)
         self.pushes = Pushes(config, num_envs)
 
@@ -55,15 +91,14 @@ class DisturbanceDriver:
         # ManiSkill keeps the episode seeds only privately; None before the first seeded reset
         seeds = env._episode_seed if env._episode_seed is not None else np.zeros(self.num_envs, dtype=np.int64)
         for i in env_idx.tolist():
-            generator = self.generators[i]
-            generator.manual_seed(int(seeds[i]) * 2 + 1)  # a stream of its own, apart from the task's numpy draws
-            self.scene.reset(env, i, generator)
+            self.streams.reset(i, int(seeds[i]))
+            self.scene.reset(env, i, self.streams)
         self.pushes.reset(env_idx)
         self.scene.update(env, env_idx)
 
     def before_control_step(self, env) -> None:
         self.scene.update(env)
-        self.pushes.before_control_step(env, self.generators)
+        self.pushes.before_control_step(env, self.streams("pushes"))
 
     def before_simulation_step(self, env) -> None:
         self.pushes.before_simulation_step(env)
@@ -71,11 +106,12 @@ class DisturbanceDriver:
     # observations ---------------------------------------------------------------
     def perturb_images(self, data: dict) -> dict:
         c = self.config
-        for camera in data.values():
+        for uid, camera in data.items():
             for key, perturb, args in (("rgb", perturb_rgb, (c.rgb_noise_std,)),
                                        ("depth", perturb_depth, (c.depth_noise_coeff, c.depth_dropout_prob))):
                 if key in camera and any(a > 0 for a in args):
-                    camera[key] = torch.cat([perturb(camera[key][i:i + 1], *args, self.generators[i])
+                    generators = self.streams(f"{key}_noise", uid)
+                    camera[key] = torch.cat([perturb(camera[key][i:i + 1], *args, generators[i])
                                              for i in range(camera[key].shape[0])])
         return data
 

@@ -1,10 +1,11 @@
 """Scene effects: the lights' intensity, colour and direction, the moving occluder, the cameras' calibration
-error. All drawn per episode from the env's own generator and updated each control step."""
+error. All drawn per episode from the env's own generators (one per effect, and per camera) and updated each
+control step."""
 
 from __future__ import annotations
 
 import math
-from typing import Optional
+from typing import TYPE_CHECKING, Optional
 
 import numpy as np
 import sapien
@@ -15,6 +16,9 @@ from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_matrix,
 from mani_skill.utils.structs.pose import Pose
 
 from .config import DisturbanceConfig
+
+if TYPE_CHECKING:
+    from .driver import EpisodeStreams
 
 OCCLUDER_PERIOD_S = 3.0  # s for one back-and-forth sweep
 OCCLUDER_SWEEP = 0.2  # m either side of the line of sight
@@ -115,19 +119,22 @@ class SceneEffects:
                               for uid in self.nominal_camera_poses}
 
     # episodes -------------------------------------------------------------------
-    def reset(self, env, i: int, generator: torch.Generator) -> None:
+    def reset(self, env, i: int, streams: EpisodeStreams) -> None:
         """Draw env ``i``'s episode: light scale, colour, tilt and phase, whether and when the occluder sweeps,
-        each camera's calibration error."""
+        each camera's calibration error; the lights, the occluder and each camera from a stream of their own."""
         c = self.config
-        u = torch.rand(8, generator=generator, dtype=torch.float64)
+        lights = streams("lights")[i]
+        u = torch.rand(6, generator=lights, dtype=torch.float64)
         self.light_scale[i] = 1 + c.light_intensity_range * (2 * u[0] - 1)
         self.light_color[i] = 1 + c.light_color_jitter * (2 * u[1:4] - 1)
-        tilt_axis = torch.nn.functional.normalize(torch.cross(unit_vectors(1, generator)[0], UP, dim=0), dim=0)
+        tilt_axis = torch.nn.functional.normalize(torch.cross(unit_vectors(1, lights)[0], UP, dim=0), dim=0)
         self.light_tilt[i] = rotation_about(tilt_axis, math.radians(c.light_direction_jitter_deg) * u[4])
         self.light_phase[i] = 2 * math.pi * u[5]
-        self.occluding[i] = bool(u[6] < c.occlusion_prob)
-        self.occluder_phase[i] = 2 * math.pi * u[7]
+        occluding, phase = torch.rand(2, generator=streams("occluder")[i], dtype=torch.float64).tolist()
+        self.occluding[i] = occluding < c.occlusion_prob
+        self.occluder_phase[i] = 2 * math.pi * phase
         for uid, poses in self.nominal_camera_poses.items():
+            generator = streams("camera_jitter", uid)[i]
             jitter = torch.eye(4, dtype=torch.float64)
             jitter[:3, :3] = rotation_about(unit_vectors(1, generator)[0], math.radians(c.camera_rotation_jitter_deg))
             jitter[:3, 3] = unit_vectors(1, generator)[0] * c.camera_position_jitter_mm / 1000.0

@@ -1,4 +1,5 @@
-"""Sensor noise: RGB noise, D435-like depth noise and dropouts, each frame, from the env's own generator."""
+"""Sensor noise: RGB noise, D435-like depth noise and dropouts, each frame, from the env's own generator (one per
+camera and image)."""
 
 from __future__ import annotations
 

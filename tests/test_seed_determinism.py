@@ -1,0 +1,39 @@
+"""A seed fixes an episode whatever is rendered or recorded: the privileged expert's TCP path at the strong
+disturbance level is the same with and without the scene camera, and with and without a recording."""
+
+import numpy as np
+import pytest
+
+from bvcf.envs import ManiSkillTorchRLEnv
+from bvcf.rollout import PrivilegedExpertPolicy, record_episode, run_episode
+
+TASK = "UR5eGrasp-v1"
+SEEDS = (3, 7)
+STEPS = 40  # 2 s of control, the expert still grasping: time at strong for pushes, light drift and the occluder
+
+
+def _path(scene_camera: bool, seed: int, folder=None) -> np.ndarray:
+    """The expert's TCP positions over the first ``STEPS`` control steps of ``seed``, recorded under ``folder``
+    when one is given."""
+    env = ManiSkillTorchRLEnv(TASK, camera_size=32, disturbance="strong", seed=seed, scene_camera=scene_camera)
+    try:
+        policy, positions, steps = PrivilegedExpertPolicy(env), [], []
+        stop = lambda: len(steps) >= STEPS  # noqa: E731
+        if folder is None:
+            run_episode(env, policy, seed, positions=positions, on_step=steps.append, should_stop=stop)
+        else:
+            record_episode(env, policy, seed, folder, dict(method="expert", task=TASK), disturbance="strong",
+                           positions=positions, on_step=steps.append, should_stop=stop)
+        return np.stack(positions)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("seed", SEEDS)
+def test_the_scene_camera_and_the_recording_leave_the_episode_unchanged(seed, tmp_path):
+    bare = _path(scene_camera=False, seed=seed)
+    with_camera = _path(scene_camera=True, seed=seed)
+    recorded = _path(scene_camera=True, seed=seed, folder=tmp_path)
+    assert len(bare) == STEPS
+    np.testing.assert_array_equal(with_camera, bare, err_msg="the scene camera changed the episode")
+    np.testing.assert_array_equal(recorded, with_camera, err_msg="recording changed the episode")
