@@ -83,7 +83,7 @@ python_env() {
     fi
   fi
   # torch is already there, so the range in pyproject.toml installs nothing more.
-  $pip install -e ".[dev,vla]"
+  $pip install -e ".[all]"
 }
 
 system_packages

@@ -102,9 +102,9 @@ class UR5eTableEnv(BaseEnv):
     hold_lift: float = 0.0
     """m the task scaffold's hold (:mod:`bvcf.tasks.scaffold`) rises above the point where the gripper closed"""
     visual_held_actor: Optional[str] = None
-    """the held actor whose working point (:meth:`held_point`) must meet the target within millimetres, so that a
-    policy refines its estimate of the TCP position that puts it there (``BVCFConfig.refine_target``); None
-    where the TCP itself is what meets the target"""
+    """the held actor whose working point (:meth:`held_point`) must meet the target within millimetres: the task
+    scaffold's ``target_position`` label is then the TCP position that puts it there; None where the TCP itself
+    is what meets the target"""
 
     @staticmethod
     def held_point(pose: torch.Tensor) -> torch.Tensor:
