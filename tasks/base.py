@@ -16,7 +16,7 @@ import torch
 
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
-from mani_skill.utils import sapien_utils
+from mani_skill.utils import common, sapien_utils
 from mani_skill.utils.geometry.rotation_conversions import quaternion_to_axis_angle
 from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
@@ -293,6 +293,20 @@ class UR5eTableEnv(BaseEnv):
         if sensor is not None:
             self.agent.ft_sensor.set_state(sensor, env_idx)
 
+    def set_state(self, state, env_idx: Optional[torch.Tensor] = None):
+        """Set the flat state vector of ``get_state`` (``get_state_dict`` flattened), the F/T sensor's included."""
+        # ManiSkill's flat set_state rebuilds only the actors and articulations from the vector's head and drops
+        # the rest, the sensor's state with it; the whole vector is read back here, in the layout of the state
+        # dict ManiSkill keeps from load for that (get_state_dict itself fails mid-reset, where ManiSkill sets a
+        # flat state before a target controller has a target)
+        state = common.to_tensor(state, device=self.device)
+        if state.ndim == 1:
+            state = state[None]
+        layout = self._init_raw_state
+        if state.shape[-1] != common.flatten_state_dict(layout, use_torch=True).shape[-1]:
+            return super().set_state(state, env_idx)  # a vector without the sensor's state (recorded before it was)
+        self.set_state_dict(unflatten_state(layout, state), env_idx)
+
     def target_pose(self) -> torch.Tensor:
         """(N, 7) pose (position, wxyz) of the body the task is about, the ``visual_target_actor``: privileged
         state, from which :mod:`bvcf.envs` derives the noisy object-pose estimate of state-based policies."""
@@ -330,6 +344,29 @@ class UR5eTableEnv(BaseEnv):
 
     def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return self.compute_dense_reward(obs, action, info)
+
+
+def unflatten_state(layout: dict, flat: torch.Tensor) -> dict:
+    """The state dict of ``layout``'s keys and shapes (nested dicts of (N, D) or (N,) tensors) holding the entries
+    of ``flat`` (N, total), laid out as ManiSkill's ``flatten_state_dict`` flattens ``layout``: the inverse of
+    that flattening."""
+    start = 0
+
+    def take(node: dict) -> dict:
+        nonlocal start
+        out = {}
+        for key, value in node.items():
+            if isinstance(value, dict):
+                out[key] = take(value)
+                continue
+            value = torch.as_tensor(value)
+            width = 1 if value.ndim == 1 else value.shape[-1]
+            piece = flat[:, start:start + width]
+            out[key] = piece[:, 0] if value.ndim == 1 else piece
+            start += width
+        return out
+
+    return take(layout)
 
 
 def sample_planar_pose(rng, count: int, center, half, yaw_range: float) -> tuple[torch.Tensor, torch.Tensor]:

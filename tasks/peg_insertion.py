@@ -71,6 +71,16 @@ class UR5ePegInsertionEnv(UR5eTableEnv):
         return pose[:, :3] - PEG_HALF_LENGTH * axis
     hold_gripper = -1.0  # the peg starts in the closed gripper
 
+    def __init__(self, *args, reconfiguration_freq=None, num_envs: int = 1, **kwargs):
+        # The peg starts pressed between the pads, and how PhysX resolves that contact in the first steps
+        # depends on internal state that outlives a reset and is not in the env state: in a scene kept from
+        # the episode before, the same seed and actions gave another episode. A scene rebuilt at every reset
+        # (one env; batched envs reset in place) makes a seed fix its episode, as the tabletop tasks'
+        # per-episode object does for them.
+        if reconfiguration_freq is None:
+            reconfiguration_freq = 1 if num_envs == 1 else 0
+        super().__init__(*args, reconfiguration_freq=reconfiguration_freq, num_envs=num_envs, **kwargs)
+
     def _load_scene(self, options: dict):
         super()._load_scene(options)
         self.fixture = self._build_fixture()

@@ -215,17 +215,19 @@ class WristFTSensor:
         return dict(reading=reading, filter=memory)
 
     def set_state(self, state: dict, env_idx: Optional[torch.Tensor] = None) -> None:
-        """Restore what :meth:`state` returned (for the given environments, all if None)."""
+        """Restore what :meth:`state` returned (for the given environments, all if None). With ``env_idx`` the
+        state has a row per environment, or a row per environment set (as ManiSkill's reset to given states)."""
         if self._reading is None:
             self.reset(None)
         idx = slice(None) if env_idx is None else env_idx
         reading = torch.as_tensor(state["reading"], dtype=torch.float32, device=self.device).reshape(-1, 6)
         memory = torch.as_tensor(state["filter"], dtype=torch.float32, device=self.device).reshape(-1, 6)
-        self._reading[idx] = reading[idx]
+        rows = idx if reading.shape[0] == self._reading.shape[0] else slice(None)
+        self._reading[idx] = reading[rows]
         if self.config.lowpass_cutoff_hz is not None:
             if self._filtered is None:
                 self._filtered = torch.full_like(self._reading, float("nan"))
-            self._filtered[idx] = memory[idx]
+            self._filtered[idx] = memory[rows]
         self._sum, self._count = None, 0
 
     def read(self, generators: Optional[Sequence[torch.Generator]] = None) -> torch.Tensor:
