@@ -21,6 +21,7 @@ from typing import Any
 
 import torch
 
+from bvcf.cli import NotFoundError
 from bvcf.files import remove_stale_temporaries, temporary_path
 from bvcf.registry import METHODS, build_policy, method_config, method_label, parse_label
 
@@ -30,6 +31,10 @@ RESULT_NAME = "result.json"  # a run's outcome; ``finished`` marks a run that ne
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, unsafe, truncated or not ours; the message names the file."""
+
+
+class MissingCheckpointError(NotFoundError):
+    """No trained checkpoint of a method on a task where one was looked for; the message says how to train it."""
 
 
 def identity_label(identity: dict) -> str:

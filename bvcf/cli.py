@@ -1,11 +1,13 @@
 """The one place where an error becomes a message and an exit code.
 
 Library code raises ordinary exceptions (ValueError for bad input,
-FileNotFoundError, LookupError, and our CheckpointError / RecordingError /
-DemonstrationError, which name the file); every command's ``__main__``
-calls :func:`run_command`, which parses the options with tyro and prints
-such an error as one line on stderr with exit status 1 instead of a
-traceback. ``BVCF_TRACEBACK=1`` shows the traceback as well.
+FileNotFoundError and other OSErrors, and our CheckpointError /
+MissingCheckpointError / RecordingError / DemonstrationError, which name the
+file); every command's ``__main__`` calls :func:`run_command`, which parses
+the options with tyro and prints such an error as one line on stderr with
+exit status 1 instead of a traceback. Anything else (an internal KeyError,
+say) is a bug and keeps its traceback. ``BVCF_TRACEBACK=1`` shows the
+traceback of a reported error as well.
 """
 
 from __future__ import annotations
@@ -18,8 +20,14 @@ import tyro
 
 Config = TypeVar("Config")
 
-USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, LookupError, OSError, ArithmeticError)
-"""what bad input, a missing or unreadable file, a refused request or a diverged run raise"""
+class NotFoundError(LookupError):
+    """Something a command looked for and did not find (a checkpoint not trained yet); the message says what to
+    do. A plain KeyError or IndexError is a bug, not this."""
+
+
+USER_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, FloatingPointError, NotFoundError)
+"""what bad input, a missing or unreadable file, something not trained yet or a diverged run raise: the errors a
+command reports as one line"""
 
 
 def report_error(error: BaseException) -> int:

@@ -33,7 +33,7 @@ import torch
 from tqdm import tqdm
 
 from bvcf import rollout
-from bvcf.checkpoint import (TRAINING_COST_KEYS, checkpoint_identity, discover_checkpoints, load_policy,
+from bvcf.checkpoint import (TRAINING_COST_KEYS, MissingCheckpointError, checkpoint_identity, discover_checkpoints, load_policy,
                              training_cost)
 from bvcf.cli import run_command
 from bvcf.data.recording import recording_name
@@ -203,14 +203,14 @@ def _discard_cell(out: Path, label: str, task: str) -> None:
 
 
 def make_policy(label: str, task: str, checkpoints: dict):
-    """The policy evaluated as ``label`` on ``task``; raises LookupError naming how to train it."""
+    """The policy evaluated as ``label`` on ``task``; raises MissingCheckpointError naming how to train it."""
 
     method, _ = parse_label(label)
     if not is_trainable(method):
         return build_policy(method, method_config(method, task=task)), None
     path = checkpoints.get((label, task))
     if path is None:
-        raise LookupError(f"no checkpoint of {label} on {task} under the runs folder; train it with: "
+        raise MissingCheckpointError(f"no checkpoint of {label} on {task} under the runs folder; train it with: "
                           f"{train_command(label, task)}")
     policy, _ = load_policy(path)
     return policy, path
@@ -262,7 +262,7 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
         return dict(label=label, task=task, level=level, ran=0)
     try:
         policy, checkpoint = (None, None) if label == EXPERT_LABEL else make_policy(label, task, checkpoints)
-    except (LookupError, ImportError) as error:
+    except (MissingCheckpointError, ImportError) as error:
         if progress is not None:
             progress.update(len(todo))
         return dict(label=label, task=task, level=level, ran=0, missing=str(error))

@@ -61,6 +61,10 @@ def robot_state(normalizer, obs, goal: bool) -> torch.Tensor:
     return torch.cat([state, (obs["goal_position"].float() - obs["tcp_pose"][..., :3].float()) * 10.0], -1)
 
 
+TARGET_LABEL_WEIGHT = 0.1
+"""weight of a baseline's auxiliary target term beside its own loss (BVCF's target term has weight 1 in L_task)"""
+
+
 class TargetLabelHead(nn.Module):
     """An auxiliary head on a method's features: the task scaffold's ``target_position`` label (m, world) as an
     offset from the TCP. Every method that learns from demonstrations has one, so that the privileged label
@@ -75,6 +79,7 @@ class TargetLabelHead(nn.Module):
         return tcp_position.float() + self.net(features) / 10.0
 
     def loss(self, features: torch.Tensor, tcp_position: torch.Tensor, label: torch.Tensor) -> torch.Tensor:
-        """The squared miss in dm (a 10 cm miss costs 1), as BVCF's target term of L_task."""
+        """The squared miss in dm (a 10 cm miss costs 1), as BVCF's target term of L_task, times
+        :data:`TARGET_LABEL_WEIGHT`."""
         miss = (self(features, tcp_position) - label.float()) * 10.0
-        return (miss ** 2).sum(-1).mean()
+        return TARGET_LABEL_WEIGHT * (miss ** 2).sum(-1).mean()

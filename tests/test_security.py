@@ -483,3 +483,27 @@ def test_malformed_recordings_are_listed_as_unreadable_and_the_app_serves_the_re
     finally:
         app.close()
         server.stop()
+
+
+def test_an_internal_error_keeps_its_traceback_and_a_user_error_is_one_line(capsys):
+    """run_command reports bad input in one line; a KeyError from inside the code is a bug and is not
+    dressed up as a message (it once read ``error: 'rgb'``)."""
+    from dataclasses import dataclass
+
+    from bvcf.cli import run_command
+
+    @dataclass
+    class Nothing:
+        pass
+
+    def bad_input(_):
+        raise ValueError("--episodes must be >= 1, got 0")
+
+    def bug(_):
+        return {}["rgb"]
+
+    with pytest.raises(SystemExit) as stopped:
+        run_command(bad_input, Nothing, args=[])
+    assert stopped.value.code == 1 and capsys.readouterr().err.strip() == "error: --episodes must be >= 1, got 0"
+    with pytest.raises(KeyError, match="rgb"):
+        run_command(bug, Nothing, args=[])
