@@ -3,8 +3,10 @@
 With no arguments: BVCF on UR5eGrasp-v1 at 64 x 64, the demonstrations
 collected first when missing (``python -m bvcf.collect``), then evaluated on
 validation seeds (bvcf.seeds). One loop serves every trainable method of
-:mod:`bvcf.registry`; ``--no-uaaf``, ``--no-gat-tf``, ``--no-e2e`` are the
-ablations.
+:mod:`bvcf.registry`, each inside its task's scaffold (:mod:`bvcf.scaffold`);
+``--no-uaaf``, ``--no-gat-tf``, ``--no-graph-attention``,
+``--no-temporal-memory`` and ``--no-e2e`` are the ablations, ``--no-scaffold``
+the run without the scaffold.
 
 The run folder holds ``checkpoint.pt`` (written atomically every
 ``--checkpoint-every`` steps, with the optimizer and every random state, so
@@ -173,7 +175,7 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_action_noise", "demo_hold_steps", "epochs",
                          "batch_size", "window", "augment_shift", "dagger_rounds", "dagger_episodes", "dagger_epochs",
-                         "no_scaffold")
+                         "no_scaffold", "scaffold_parts")
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
 
 

@@ -12,7 +12,7 @@ import pytest
 from bvcf.data.recording import (CameraImages, Recording, RecordingError, SceneObject, load_recording,
                                  recording_name)
 from bvcf.web.catalog import Catalog
-from bvcf.web.colors import CONTROL_COLOR, VISION_COLOR, attention_strip, depth_image, weight_colors
+from bvcf.web.colors import CONTROL_COLOR, VISION_COLOR, depth_image, weight_colors
 
 STEPS = 60
 
@@ -107,14 +107,18 @@ def test_weight_colour_map_runs_from_control_blue_to_vision_orange():
     assert colors.dtype == np.uint8
 
 
-def test_depth_and_attention_images():
+def test_depth_images_and_the_attention_heatmaps_named_after_the_nodes():
+    from bvcf.model.gat_tf import NODE_NAMES
+    from bvcf.web.plots import attention_figure
+
     depth = np.array([[0, 400], [600, 800]], np.uint16)
     image = depth_image(depth)
     assert image.shape == (2, 2, 3) and image[0, 0].tolist() == [0, 0, 0]
     assert image[0, 1].sum() < image[1, 1].sum()  # near is dark
-    strip = attention_strip(np.eye(4)[None].repeat(3, 0), cell=5, gap=2)
-    assert strip.shape == (20, 3 * 20 + 2 * 2, 3)
-    assert strip[0, 0].sum() > strip[0, 5].sum()  # the diagonal is bright
+    fig = attention_figure(np.eye(4)[None].repeat(3, 0))
+    assert len(fig.data) == 3 and all(list(h.x) == list(NODE_NAMES) == list(h.y) for h in fig.data)
+    assert fig.layout.coloraxis.cmin == 0 and fig.layout.coloraxis.cmax == 1  # one colour scale for every head
+    assert fig.layout.coloraxis.colorbar.title.text == "attention"
 
 
 def _free_port() -> int:
@@ -194,6 +198,18 @@ def test_page_shows_the_scene_and_follows_the_timeline(tmp_path):
             assert images() != before_images, "the camera images did not follow the timeline"
             assert cursor() != before_cursor, "the plots' cursor did not follow the timeline"
             page.get_by_text(f"step {STEPS - 1} of {STEPS - 1}").first.wait_for(timeout=10_000)
+            # the attention heatmaps are labelled with the graph's nodes and carry a colour scale
+            ticks = page.eval_on_selector_all(".js-plotly-plot .xtick text, .js-plotly-plot .ytick text",
+                                              "els => els.map(e => e.textContent)")
+            assert {"visual", "joint", "force", "control"} <= set(ticks), ticks
+            assert page.eval_on_selector_all(".js-plotly-plot .colorbar", "els => els.length") >= 1
+            # the timeline plots' titles do not overlap one another
+            boxes = page.eval_on_selector_all(
+                ".js-plotly-plot .annotation-text", "els => els.filter(e => /^(fusion weights|uncertainty|trajectory"
+                " error|wrist force)/.test(e.textContent)).map(e => { const r = e.getBoundingClientRect();"
+                " return [r.top, r.bottom]; })")
+            boxes.sort()
+            assert len(boxes) == 4 and all(a[1] <= b[0] for a, b in zip(boxes, boxes[1:])), boxes
             page.screenshot(path=str(tmp_path / "web.png"))
             browser.close()
         assert (tmp_path / "web.png").stat().st_size > 10_000

@@ -31,10 +31,10 @@ from bvcf.model.gat_tf import NODE_NAMES
 from bvcf.tasks.disturbances import DEFAULT_LEVEL, PRESETS, level_disturbance
 
 from .catalog import Catalog, Entry
-from .colors import attention_strip, depth_image, upscale
+from .colors import depth_image, upscale
 from .live import run_live
 from .markup import plain
-from .plots import series, timeline_figure
+from .plots import attention_figure, series, timeline_figure
 from .scene import SLOT_OFFSET, EpisodeView
 
 IMAGE_PIXELS = 192  # camera images are shown at least this wide, pixels kept sharp
@@ -99,7 +99,7 @@ class WebApp:
                            ("scene_camera", "depth"): gui.add_image(blank, label="scene depth")}
         with gui.add_folder("GAT-TF attention"):
             self.attention_note = gui.add_markdown("")
-            self.attention = gui.add_image(np.zeros((24, 24, 3), np.uint8), label="heads")
+            self.attention = gui.add_plotly(go.Figure(), aspect=1.0)
         with gui.add_folder("Plots"):
             self.plot = gui.add_plotly(go.Figure(), aspect=0.7)
         with gui.add_folder("Live", expand_by_default=False):
@@ -245,7 +245,7 @@ class WebApp:
                 handle.image = upscale(image, IMAGE_PIXELS)
             attention = r.diagnostics.get("attention")
             if attention is not None:
-                self.attention.image = attention_strip(attention[t])
+                self.attention.figure = attention_figure(attention[t])
                 self.attention_note.content = (f"{attention.shape[1]} heads, step {t}; rows attend to columns, "
                                                f"nodes: {', '.join(NODE_NAMES)}")
             else:

@@ -1,4 +1,4 @@
-"""Colour maps of the web app: fusion weight -> colour, depth and attention -> images."""
+"""Colour maps of the web app: fusion weight -> colour, depth -> images."""
 
 from __future__ import annotations
 
@@ -30,24 +30,6 @@ def depth_image(depth_mm: np.ndarray, far_mm: float | None = None) -> np.ndarray
     rgb = colormaps["viridis"](t)[..., :3]
     rgb[~valid] = 0
     return np.round(rgb * 255).astype(np.uint8)
-
-
-def heatmap_image(matrix: np.ndarray, cell: int = 24) -> np.ndarray:
-    """(N, N) weights in [0, 1] -> (N * cell, N * cell, 3) uint8 (magma), one block per entry."""
-    m = np.clip(np.nan_to_num(np.asarray(matrix, dtype=np.float64)), 0, 1)
-    rgb = colormaps["magma"](m)[..., :3]
-    return np.round(np.kron(rgb, np.ones((cell, cell, 1))) * 255).astype(np.uint8)
-
-
-def attention_strip(attention: np.ndarray, cell: int = 24, gap: int = 6) -> np.ndarray:
-    """(heads, N, N) -> one image with each head's heatmap side by side, separated by white gaps."""
-    tiles = [heatmap_image(head, cell) for head in np.asarray(attention)]
-    height = tiles[0].shape[0]
-    spacer = np.full((height, gap, 3), 255, dtype=np.uint8)
-    parts = []
-    for k, tile in enumerate(tiles):
-        parts += ([spacer] if k else []) + [tile]
-    return np.concatenate(parts, 1)
 
 
 def upscale(image: np.ndarray, min_width: int) -> np.ndarray:

@@ -1,5 +1,5 @@
-"""The web app's plots over time: fusion weights, uncertainty, trajectory error and wrist force, with the
-disturbance events marked and a cursor at the current step."""
+"""The web app's plots: over time (fusion weights, uncertainty, trajectory error and wrist force, with the
+disturbance events marked and a cursor at the current step), and GAT-TF's attention at one step."""
 
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import plotly.graph_objects as go
 from plotly.subplots import make_subplots
 
 from bvcf.data.recording import Recording
+from bvcf.model.gat_tf import NODE_NAMES
 
 from .markup import html_text
 
@@ -30,8 +31,9 @@ def cursor_shape(x: float) -> dict:
 
 def timeline_figure(primary: Recording, compare: Optional[Recording], step: int) -> go.Figure:
     """Four stacked plots over time, disturbance events of ``primary`` marked, a cursor at ``step``."""
-    fig = make_subplots(rows=4, cols=1, shared_xaxes=True, vertical_spacing=0.04,
+    fig = make_subplots(rows=4, cols=1, shared_xaxes=True, vertical_spacing=0.09,
                         subplot_titles=("fusion weights", "uncertainty", "trajectory error (mm)", "wrist force (N)"))
+    fig.update_annotations(font_size=12, yshift=4)  # the titles sit in the gaps, clear of the curves
     for recording, dash, tag in ((primary, "solid", ""), (compare, "dot", " (compare)")):
         if recording is None:
             continue
@@ -61,7 +63,31 @@ def timeline_figure(primary: Recording, compare: Optional[Recording], step: int)
                                    fillcolor=color, line_width=0, layer="below"))
     shapes.append(cursor_shape(primary.clamp_step(step) * dt))
     fig.update_layout(shapes=shapes)
-    fig.update_layout(height=620, margin=dict(l=40, r=10, t=30, b=30), legend=dict(font=dict(size=9)),
-                      showlegend=True)
+    fig.update_layout(height=760, margin=dict(l=40, r=10, t=30, b=30),
+                      legend=dict(font=dict(size=9), orientation="h", y=-0.08), showlegend=True)
     fig.update_xaxes(title_text="time (s)", row=4, col=1)
+    return fig
+
+
+def attention_figure(attention: np.ndarray) -> go.Figure:
+    """(heads, N, N) graph attention at one step -> a heatmap per head, two to a row: row i is the node that
+    attends, column j the node it attends to (eq. 15), both named after the graph's nodes, on one colour
+    scale from 0 to 1 (each row sums to 1)."""
+    attention = np.asarray(attention, dtype=np.float64)
+    heads, nodes = attention.shape[0], attention.shape[-1]
+    names = list(NODE_NAMES) if nodes == len(NODE_NAMES) else [f"node {k}" for k in range(nodes)]
+    cols = min(2, heads)
+    rows = -(-heads // cols)
+    fig = make_subplots(rows=rows, cols=cols, subplot_titles=[f"head {k + 1}" for k in range(heads)],
+                        horizontal_spacing=0.2, vertical_spacing=0.22)
+    for k in range(heads):
+        fig.add_trace(go.Heatmap(z=attention[k], x=names, y=names, coloraxis="coloraxis",
+                                 hovertemplate="%{y} attends to %{x}: %{z:.2f}<extra></extra>"),
+                      row=k // cols + 1, col=k % cols + 1)
+    fig.update_yaxes(autorange="reversed", tickfont=dict(size=9))
+    fig.update_xaxes(tickfont=dict(size=9), tickangle=-40)
+    fig.update_annotations(font_size=11)
+    fig.update_layout(coloraxis=dict(colorscale="Magma", cmin=0.0, cmax=1.0,
+                                     colorbar=dict(title=dict(text="attention", side="right"), thickness=10)),
+                      height=240 * rows + 40, margin=dict(l=10, r=10, t=30, b=10))
     return fig
