@@ -292,7 +292,7 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
                       trial=seed - config.seed_start, success=success, steps=steps,
                       completion_time=metric("completion_time"),
                       trajectory_error=time_aligned_error(positions, reference(out, task, level, seed)),
-                      path_deviation=metric("trajectory_error"),
+                      path_deviation=metric("path_deviation"),
                       peak_contact_force=metric("peak_contact_force"), wall_s=wall,
                       steps_per_s=steps / max(wall - timings["record_s"], 1e-9),
                       policy_hz=steps / max(timings["policy_s"], 1e-9))

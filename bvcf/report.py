@@ -336,11 +336,11 @@ def figure_trajectory_error(out: Path, trials, methods, task: str, level: str, p
     recordings = _first_recordings(out, trials, methods, task, level)
     fig, ax = plt.subplots(figsize=(8, 3.6))
     for method, r in recordings.items():
-        ax.plot(r.time, r.trajectory_error, label=method, lw=2.5 if method == REFERENCE else 1.2)
+        ax.plot(r.time, r.path_deviation, label=method, lw=2.5 if method == REFERENCE else 1.2)
     if recordings:
         _mark_events(ax, next(iter(recordings.values())))
         seed = next(iter(recordings.values())).meta.get("seed")
-        ax.set_title(f"Figure 3: trajectory error over time, {task}, seed {seed} (events marked)")
+        ax.set_title(f"Figure 3: path deviation over time, {task}, seed {seed} (events marked)")
     ax.set(xlabel="time (s)", ylabel="distance to the reference path (mm)")
     if ax.get_legend_handles_labels()[0]:
         ax.legend(fontsize=7, ncol=2)

@@ -71,7 +71,7 @@ class UR5eTableEnv(BaseEnv):
 
     - ``success`` (bool).
     - ``completion_time``: s from reset to the first step with success, ``nan`` before.
-    - ``trajectory_error``: mm, the *path deviation*: the mean over the
+    - ``path_deviation``: mm, the mean over the
       control steps so far of the distance from the TCP position to the
       episode's *reference path*, the polyline through the task's waypoints
       computed at reset from the seed's initial state (start TCP position,
@@ -275,7 +275,7 @@ class UR5eTableEnv(BaseEnv):
         elapsed = steps.float() * self.control_timestep
         self._completion_time = torch.where(success & torch.isnan(self._completion_time), elapsed, self._completion_time)
         info.update(success=success, tcp_pose=tcp_pose, completion_time=self._completion_time.clone(),
-                    trajectory_error=1000.0 * self._path_error_sum / self._path_steps.clamp(min=1),
+                    path_deviation=1000.0 * self._path_error_sum / self._path_steps.clamp(min=1),
                     peak_contact_force=self._peak_force.clone())
         return info
 

@@ -45,5 +45,37 @@ def test_recorder_captures_state_bodies_images_events_and_diagnostics(tmp_path):
         images = loaded.images[camera]
         np.testing.assert_array_equal(images.steps, [0, 4, 8])
         assert images.rgb.shape == (3, 32, 32, 3) and images.depth.dtype == np.uint16
-    assert loaded.trajectory_error[0] < 1.0 < loaded.trajectory_error[-1] + 1.0
-    assert {"trajectory_error", "peak_contact_force", "control_dt", "joint_names"} <= set(loaded.meta)
+    assert loaded.path_deviation[0] < 1.0 < loaded.path_deviation[-1] + 1.0
+    assert {"path_deviation", "peak_contact_force", "control_dt", "joint_names"} <= set(loaded.meta)
+
+
+def test_a_schema_1_recording_reads_its_trajectory_error_as_the_path_deviation(tmp_path):
+    """Schema 1 called the distance to the reference path ``trajectory_error``, the name the tables give the
+    time-aligned error; schema 2 calls it ``path_deviation`` and still reads the older files."""
+    import json
+
+    import h5py
+    from test_web import synthetic_recording
+
+    path = synthetic_recording("bvcf").save(tmp_path / "new.h5")
+    with h5py.File(path, "r+") as f:
+        f.attrs["schema"] = 1
+        meta = json.loads(f.attrs["meta"])
+        meta["trajectory_error"] = meta.pop("path_deviation")
+        f.attrs["meta"] = json.dumps(meta)
+        f.move("path_deviation", "trajectory_error")
+    old = load_recording(path)
+    assert old.meta["path_deviation"] == 8.0 and "trajectory_error" not in old.meta
+    np.testing.assert_allclose(old.path_deviation, synthetic_recording("bvcf").path_deviation)
+
+
+def test_the_tasks_report_the_path_deviation_under_its_own_name():
+    import gymnasium as gym
+
+    import bvcf.tasks  # noqa: F401
+
+    env = gym.make("UR5eGrasp-v1", obs_mode="state", num_envs=1)
+    env.reset(seed=0)
+    _, _, _, _, info = env.step(torch.zeros(1, 7))
+    env.close()
+    assert "path_deviation" in info and "trajectory_error" not in info

@@ -447,7 +447,7 @@ def _malformed(path: Path, how: str, seed: int) -> None:
             del f["events"]
             f.create_dataset("events", data=np.zeros(3))
         elif how == "zero_steps":
-            for name in ("qpos", "tcp", "ft_wrench", "action", "trajectory_error", "success"):
+            for name in ("qpos", "tcp", "ft_wrench", "action", "path_deviation", "success"):
                 shape = f[name].shape
                 del f[name]
                 f.create_dataset(name, shape=(0, *shape[1:]), dtype=np.float32)

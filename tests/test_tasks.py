@@ -73,7 +73,7 @@ def test_expert_succeeds_and_zero_action_does_not(task):
     info = run_episode(env, expert.act, seed=1, steps=400)
     assert bool(info["success"][0])
     assert 0 < float(info["completion_time"][0]) <= 20.0
-    expert_error = float(info["trajectory_error"][0])
+    expert_error = float(info["path_deviation"][0])
 
     zero = torch.zeros(1, env.action_space.shape[-1])
     info = run_episode(env, lambda: zero, seed=1, steps=40)
@@ -81,7 +81,7 @@ def test_expert_succeeds_and_zero_action_does_not(task):
     wander = torch.zeros(1, env.action_space.shape[-1])
     wander[0, 1] = 0.5  # 5 cm a step sideways, off any reference path
     info = run_episode(env, lambda: wander, seed=1, steps=6)
-    assert float(info["trajectory_error"][0]) > expert_error + 20.0
+    assert float(info["path_deviation"][0]) > expert_error + 20.0
     env.close()
 
 
@@ -138,7 +138,7 @@ def test_expert_recovers_from_noise_on_its_approach():
     clean = run_expert_episode(env, expert, seed=2)
     noisy = run_expert_episode(env, expert, seed=2, action_noise=0.05)
     assert bool(clean["success"][0]) and bool(noisy["success"][0])
-    assert float(noisy["trajectory_error"][0]) > float(clean["trajectory_error"][0])
+    assert float(noisy["path_deviation"][0]) > float(clean["path_deviation"][0])
     env.close()
 
 

@@ -37,11 +37,11 @@ def synthetic_recording(method: str = "bvcf", seed: int = 7, steps: int = STEPS)
     attention = np.random.default_rng(seed).dirichlet(np.ones(4), size=(steps, 2, 4)).astype(np.float32)
     return Recording(
         meta=dict(method=method, task="UR5eGrasp-v1", disturbance="moderate", seed=seed, success=True,
-                  completion_time=2.5, trajectory_error=8.0, peak_contact_force=12.0, control_dt=0.05,
+                  completion_time=2.5, path_deviation=8.0, peak_contact_force=12.0, control_dt=0.05,
                   joint_names=["shoulder_pan_joint", "shoulder_lift_joint", "elbow_joint", "wrist_1_joint",
                                "wrist_2_joint", "wrist_3_joint", "left_finger_joint", "right_finger_joint"]),
         qpos=qpos, tcp=tcp, ft_wrench=np.random.default_rng(0).normal(size=(steps, 6)).astype(np.float32),
-        action=np.zeros((steps, 7), np.float32), trajectory_error=(2.0 + t).astype(np.float32),
+        action=np.zeros((steps, 7), np.float32), path_deviation=(2.0 + t).astype(np.float32),
         success=t > steps - 5, reference_path=np.array([[-0.1, 0, 0.3], [-0.1, 0, 0.05]], np.float32),
         robot_base=np.array([-0.55, 0, 0, 1, 0, 0, 0], np.float32), events=events,
         diagnostics=dict(w_v=w_v.astype(np.float32), w_c=(1 - w_v).astype(np.float32),
@@ -205,8 +205,8 @@ def test_page_shows_the_scene_and_follows_the_timeline(tmp_path):
             assert page.eval_on_selector_all(".js-plotly-plot .colorbar", "els => els.length") >= 1
             # the timeline plots' titles do not overlap one another
             boxes = page.eval_on_selector_all(
-                ".js-plotly-plot .annotation-text", "els => els.filter(e => /^(fusion weights|uncertainty|trajectory"
-                " error|wrist force)/.test(e.textContent)).map(e => { const r = e.getBoundingClientRect();"
+                ".js-plotly-plot .annotation-text", "els => els.filter(e => /^(fusion weights|uncertainty|path"
+                " deviation|wrist force)/.test(e.textContent)).map(e => { const r = e.getBoundingClientRect();"
                 " return [r.top, r.bottom]; })")
             boxes.sort()
             assert len(boxes) == 4 and all(a[1] <= b[0] for a, b in zip(boxes, boxes[1:])), boxes

@@ -219,8 +219,8 @@ class WebApp:
             outcome = "success" if m.get("success") else "failure"
             return (f"**{plain(m.get('method', '?'))}** on {plain(m.get('task', '?'))} "
                     f"({plain(m.get('disturbance', '?'))}, seed {plain(m.get('seed', '?'))}): {outcome}, "
-                    f"{len(r)} steps, completion {_number(m.get('completion_time')):.2f} s, trajectory error "
-                    f"{_number(m.get('trajectory_error')):.1f} mm, peak force "
+                    f"{len(r)} steps, completion {_number(m.get('completion_time')):.2f} s, path deviation "
+                    f"{_number(m.get('path_deviation')):.1f} mm, peak force "
                     f"{_number(m.get('peak_contact_force')):.1f} N")
         text = line(primary)
         if compare is not None:
@@ -254,7 +254,7 @@ class WebApp:
             shown = ", ".join(f"{k} {v[t]:.3f}" for k, v in values.items() if v is not None)
             events = ", ".join(plain(name) for name, flags in r.events.items() if flags[t]) or "none"
             self.readout.content = (f"t = {r.time[t]:.2f} s (step {t} of {len(r) - 1}); {shown}; "
-                                    f"error {r.trajectory_error[t]:.1f} mm; events: {events}")
+                                    f"path deviation {r.path_deviation[t]:.1f} mm; events: {events}")
             if not self.playing:
                 self._refresh_plot(t)
 

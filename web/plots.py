@@ -32,7 +32,7 @@ def cursor_shape(x: float) -> dict:
 def timeline_figure(primary: Recording, compare: Optional[Recording], step: int) -> go.Figure:
     """Four stacked plots over time, disturbance events of ``primary`` marked, a cursor at ``step``."""
     fig = make_subplots(rows=4, cols=1, shared_xaxes=True, vertical_spacing=0.09,
-                        subplot_titles=("fusion weights", "uncertainty", "trajectory error (mm)", "wrist force (N)"))
+                        subplot_titles=("fusion weights", "uncertainty", "path deviation (mm)", "wrist force (N)"))
     fig.update_annotations(font_size=12, yshift=4)  # the titles sit in the gaps, clear of the curves
     for recording, dash, tag in ((primary, "solid", ""), (compare, "dot", " (compare)")):
         if recording is None:
@@ -46,7 +46,7 @@ def timeline_figure(primary: Recording, compare: Optional[Recording], step: int)
                 if values is not None:
                     fig.add_trace(go.Scatter(x=t, y=values[::stride], name=f"{name} {label}", mode="lines",
                                              line=dict(dash=dash)), row=row, col=1)
-        fig.add_trace(go.Scatter(x=t, y=recording.trajectory_error[::stride], name=f"error {label}", mode="lines",
+        fig.add_trace(go.Scatter(x=t, y=recording.path_deviation[::stride], name=f"path deviation {label}", mode="lines",
                                  line=dict(dash=dash)), row=3, col=1)
         for axis, name in enumerate("xyz"):
             fig.add_trace(go.Scatter(x=t, y=recording.ft_wrench[::stride, axis], name=f"F{name} {label}",

@@ -49,7 +49,7 @@ def long_recording(path, steps: int = 3000, recorded: int = 60):
         camera.steps, camera.rgb, camera.depth = camera.steps[keep], camera.rgb[keep], camera.depth[keep]
     long = dataclasses.replace(
         short, meta=dict(short.meta, steps=steps), qpos=tile(short.qpos), tcp=tile(short.tcp),
-        ft_wrench=tile(short.ft_wrench), action=tile(short.action), trajectory_error=tile(short.trajectory_error),
+        ft_wrench=tile(short.ft_wrench), action=tile(short.action), path_deviation=tile(short.path_deviation),
         success=tile(short.success), events={k: tile(v) for k, v in short.events.items()},
         diagnostics={k: tile(v) for k, v in short.diagnostics.items()},
         objects=[dataclasses.replace(o, poses=tile(o.poses)) for o in short.objects], images=images)

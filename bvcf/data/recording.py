@@ -3,11 +3,11 @@
 A recording is one HDF5 file per episode (``*.h5``):
 
 - attributes: ``schema`` (:data:`SCHEMA_VERSION`), ``meta`` (JSON: method,
-  task, disturbance, seed, success, completion_time, trajectory_error (mean,
+  task, disturbance, seed, success, completion_time, path_deviation (mean,
   mm), peak_contact_force, control_dt, joint_names, image_stride, checkpoint);
 - per control step t = 0..T-1, the state *before* the step's action:
   ``qpos`` (T, J), ``tcp`` (T, 7: position, wxyz), ``ft_wrench`` (T, 6),
-  ``action`` (T, A), ``trajectory_error`` (T,) mm to the reference path,
+  ``action`` (T, A), ``path_deviation`` (T,) mm to the reference path,
   ``success`` (T,) after the step;
 - ``reference_path`` (P, 3) and ``robot_base`` (7,);
 - ``events/<name>`` (T,) bool, the disturbance events of
@@ -41,7 +41,9 @@ from bvcf.files import hdf5_external_reference, temporary_path
 from bvcf.tasks.base import distance_to_polyline
 from bvcf.tasks.disturbances import EVENTS
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: the path deviation is named ``path_deviation`` (schema 1 called it ``trajectory_error``; still read)"""
+READABLE_SCHEMAS = (1, SCHEMA_VERSION)
 DIAGNOSTICS = ("w_v", "w_c", "sigma_v", "sigma_c", "V", "attention", "keypoints", "visual_target")
 SKIPPED_ACTORS = ("floor",)  # the web app draws its own ground grid
 CAMERAS = {"wrist_camera": ("rgb", "depth"), "scene_camera": ("scene_rgb", "scene_depth")}
@@ -78,7 +80,7 @@ class Recording:
     tcp: np.ndarray
     ft_wrench: np.ndarray
     action: np.ndarray
-    trajectory_error: np.ndarray
+    path_deviation: np.ndarray
     success: np.ndarray
     reference_path: np.ndarray
     robot_base: np.ndarray
@@ -115,7 +117,7 @@ class Recording:
         with h5py.File(tmp, "w") as f:
             f.attrs["schema"] = SCHEMA_VERSION
             f.attrs["meta"] = json.dumps(self.meta)
-            for name in ("qpos", "tcp", "ft_wrench", "action", "trajectory_error", "success", "reference_path",
+            for name in ("qpos", "tcp", "ft_wrench", "action", "path_deviation", "success", "reference_path",
                          "robot_base"):
                 f.create_dataset(name, data=getattr(self, name))
             for group, values in (("events", self.events), ("diagnostics", self.diagnostics)):
@@ -150,12 +152,14 @@ def read_meta(f: h5py.File, path: Path) -> dict:
     if unsafe is not None:
         raise RecordingError(f"{path}: refused, {unsafe} (a recording must hold its own data)")
     schema = f.attrs.get("schema", -1)
-    if not isinstance(schema, (int, np.integer)) or int(schema) != SCHEMA_VERSION:
+    if not isinstance(schema, (int, np.integer)) or int(schema) not in READABLE_SCHEMAS:
         raise RecordingError(f"{path}: recording schema {schema}, this version reads {SCHEMA_VERSION}")
     if "meta" not in f.attrs:
         raise RecordingError(f"{path}: no meta attribute")
     try:
         meta = json.loads(f.attrs["meta"])
+        if int(schema) == 1 and isinstance(meta, dict) and "trajectory_error" in meta:
+            meta["path_deviation"] = meta.pop("trajectory_error")  # what schema 1 called the path deviation
     except (TypeError, ValueError) as error:
         raise RecordingError(f"{path}: meta is not JSON ({error})") from None
     if not isinstance(meta, dict):
@@ -172,7 +176,7 @@ def _check_shapes(recording: Recording, path: Path) -> None:
     if recording.qpos.ndim != 2 or steps < 1:
         raise RecordingError(f"{path}: qpos has shape {recording.qpos.shape}; a recording has steps x joints, "
                              f"at least one step")
-    expected = dict(tcp=(steps, 7), ft_wrench=(steps, 6), trajectory_error=(steps,), success=(steps,))
+    expected = dict(tcp=(steps, 7), ft_wrench=(steps, 6), path_deviation=(steps,), success=(steps,))
     for name, shape in expected.items():
         if getattr(recording, name).shape != shape:
             raise RecordingError(f"{path}: {name} has shape {getattr(recording, name).shape}, expected {shape}")
@@ -238,7 +242,8 @@ def load_recording(path: Path) -> Recording:
             images = _groups(f["images"], path, "images")
             recording = Recording(
                 meta=meta, qpos=read("qpos"), tcp=read("tcp"), ft_wrench=read("ft_wrench"),
-                action=read("action"), trajectory_error=read("trajectory_error"), success=read("success"),
+                action=read("action"), path_deviation=read("path_deviation" if "path_deviation" in f
+                                                           else "trajectory_error"), success=read("success"),
                 reference_path=read("reference_path"), robot_base=read("robot_base"),
                 events=_datasets(f["events"], path, "events"),
                 diagnostics=_datasets(f["diagnostics"], path, "diagnostics"),
@@ -335,7 +340,7 @@ class EpisodeRecorder:
         self._append(state, "action", action[i])
         self._append(state, "success", success.reshape(-1)[i])
         error = distance_to_polyline(tcp[None, :3].float(), torch.as_tensor(self.reference_path)[None])[0]
-        self._append(state, "trajectory_error", 1000.0 * error)
+        self._append(state, "path_deviation", 1000.0 * error)
         for name in EVENTS:
             self._append(rows["events"], name, u.disturbances.events[name][i])
         if policy_out is not None:
@@ -364,7 +369,7 @@ class EpisodeRecorder:
         meta = dict(self.meta, steps=len(state["qpos"]), control_dt=float(u.control_timestep),
                     joint_names=[j.name for j in u.agent.robot.active_joints], image_stride=self.image_stride,
                     success=bool(state["success"].any()))
-        for key in ("completion_time", "trajectory_error", "peak_contact_force"):
+        for key in ("completion_time", "path_deviation", "peak_contact_force"):
             if key in info:
                 meta[key] = float(_numpy(info[key]).reshape(-1)[i])
         images = {}
@@ -377,7 +382,7 @@ class EpisodeRecorder:
         objects = [SceneObject(name, *mesh, poses=poses[name]) for name, (_, mesh) in self.meshes.items()]
         return Recording(meta=meta, qpos=state["qpos"].astype(np.float32), tcp=state["tcp"].astype(np.float32),
                          ft_wrench=state["ft_wrench"].astype(np.float32), action=state["action"].astype(np.float32),
-                         trajectory_error=state["trajectory_error"].astype(np.float32),
+                         path_deviation=state["path_deviation"].astype(np.float32),
                          success=state["success"].astype(bool), reference_path=self.reference_path,
                          robot_base=self.robot_base, events=stack(self.rows["events"], bool),
                          diagnostics=stack(self.rows["diagnostics"], np.float32), objects=objects, images=images)

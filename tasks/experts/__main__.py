@@ -35,7 +35,7 @@ def run_expert(task: str, level: str, seeds: range) -> dict:
         outcomes.append(success)
         if success:
             times.append(float(info["completion_time"][0]))
-            errors.append(float(info["trajectory_error"][0]))
+            errors.append(float(info["path_deviation"][0]))
         else:
             failed.append(seed)
     env.close()
