@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from bvcf.checkpoint import load_policy
 from bvcf.cli import run_command
-from bvcf.data.collect import CONTROL_MODE
+from bvcf.data.demonstrations import CONTROL_MODE
 from bvcf.envs import POLICY_CAMERA_SIZE, flatten_observation
 from bvcf.seeds import VALIDATION_SEEDS
 from bvcf.files import atomic_write_json

@@ -1,7 +1,7 @@
 """Method name -> policy: train, evaluate, bench and web build every policy from here.
 
-Every method is a :class:`bvcf.policy.Policy` registered under its name with its config dataclass
-(:func:`bvcf.policy.register_policy`); importing this module loads them all. Here too: the ablations
+Every method is a :class:`bvcf.policy_interface.Policy` registered under its name with its config dataclass
+(:func:`bvcf.policy_interface.register_policy`); importing this module loads them all. Here too: the ablations
 and the label of a trained policy.
 """
 
@@ -18,7 +18,7 @@ from bvcf.baselines.diffusion_policy import DiffusionPolicy, DiffusionPolicyConf
 from bvcf.baselines.vla_fusion import VLAFusionConfig, VLAFusionPolicy  # noqa: F401
 from bvcf.baselines.ibvs import IBVSConfig, IBVSPolicy  # noqa: F401
 from bvcf.baselines.rl_ppo import RLPPOConfig, RLPPOPolicy  # noqa: F401
-from bvcf.policy import METHODS, Policy, build
+from bvcf.policy_interface import METHODS, Policy, build
 
 ABLATIONS = {"no_uaaf": dict(fusion="equal"),
              "no_gat_tf": dict(graph_attention=False, temporal_memory=False),

@@ -1,7 +1,7 @@
 """A policy wrapped in its task's scaffold: the one way every learned method receives what the task tells it.
 
 :class:`bvcf.tasks.scaffold.TaskScaffold` states what a task tells a policy beyond its observations (the hold
-and the goal carry, privileged training labels). :class:`ScaffoldedPolicy` wraps any :class:`bvcf.policy.Policy`
+and the goal carry, privileged training labels). :class:`ScaffoldedPolicy` wraps any :class:`bvcf.policy_interface.Policy`
 with it: in ``act`` it keeps the hold latch from the policy's own gripper commands, hands the latch state to the
 policy in the observation (``hold_latched``, ``hold_position``, ``hold_steps``) and, while latched, commands the
 arm's translation to the hold target and holds its rotation still; the gripper stays the policy's. In training
@@ -18,7 +18,7 @@ from typing import Optional
 import torch
 from tensordict import TensorDict
 
-from bvcf.policy import Policy
+from bvcf.policy_interface import Policy
 from bvcf.tasks import task_class
 from bvcf.tasks.scaffold import LABELS, TaskScaffold, hold_action, scaffold_of, step_latch
 

@@ -37,7 +37,7 @@ import tyro
 from torch import nn
 from tqdm import tqdm
 
-from bvcf.data.collect import CollectConfig, collect, task_options, trajectory_stem
+from bvcf.data.demonstrations import CollectConfig, collect, task_options, trajectory_stem
 from bvcf.data.dagger import check_labellable, collect_round, round_file
 from bvcf.data.dataset import augment, load_demonstrations, pad_episodes, window_buffer
 from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, clean_run_folder,  # noqa: F401

@@ -212,7 +212,7 @@ def test_ibvs_grasps_from_the_wrist_camera_and_has_nothing_to_train(tmp_path):
 def test_every_registered_method_is_a_policy_that_declares_the_interface():
     import dataclasses
 
-    from bvcf.policy import Policy, register_policy
+    from bvcf.policy_interface import Policy, register_policy
     from bvcf.registry import METHODS, is_trainable, learns_online
 
     for name, (config_class, cls) in METHODS.items():
@@ -221,7 +221,7 @@ def test_every_registered_method_is_a_policy_that_declares_the_interface():
         assert is_trainable(name) == (cls.learns != "none") and learns_online(name) == (cls.learns == "online")
     assert METHODS["ibvs"][1].learns == "none" and METHODS["rl_ppo"][1].learns == "online"
     assert METHODS["static_attention"][1].name == "bvcf"  # one class, two registered configs
-    with pytest.raises(TypeError, match="not a bvcf.policy.Policy"):
+    with pytest.raises(TypeError, match="not a bvcf.policy_interface.Policy"):
         register_policy("plain", object)(type("Plain", (), {}))
     with pytest.raises(ValueError, match="registered already"):
         register_policy("dvs", object)(type("Another", (Policy,), {}))

@@ -11,7 +11,7 @@ import dataclasses
 import torch
 from tensordict import TensorDict
 
-from bvcf.data.collect import CollectConfig, collect
+from bvcf.data.demonstrations import CollectConfig, collect
 from bvcf.data.dataset import load_demonstrations
 from bvcf.envs import ManiSkillTorchRLEnv
 from bvcf.rollout import run_episode

@@ -14,7 +14,7 @@ import pytest
 import torch
 
 import bvcf  # noqa: F401
-from bvcf.data.collect import CollectConfig, collect
+from bvcf.data.demonstrations import CollectConfig, collect
 from bvcf.tasks.experts import EXPERTS
 from mani_skill.trajectory.utils import dict_to_list_of_dicts
 

@@ -10,7 +10,7 @@ import h5py
 import pytest
 import torch
 
-from bvcf.data.collect import CollectConfig, collect
+from bvcf.data.demonstrations import CollectConfig, collect
 from bvcf.data.dagger import DAGGER_SEED_BASE, dagger_seed, round_file
 from bvcf.data.dataset import LABEL_DATASET, load_demonstrations
 from bvcf.train import TrainConfig, check_config, train

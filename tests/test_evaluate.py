@@ -40,7 +40,7 @@ def test_evaluation_seeds_are_disjoint_from_training_seeds():
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """A runs folder with a tiny BVCF checkpoint on UR5eGrasp-v1 at 32 x 32."""
-    from bvcf.data.collect import CollectConfig, collect
+    from bvcf.data.demonstrations import CollectConfig, collect
     from bvcf.train import TrainConfig, train
 
     root = tmp_path_factory.mktemp("runs")

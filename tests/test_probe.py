@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDict
 from test_model import fake_batch
 
-from bvcf.policy import Policy
+from bvcf.policy_interface import Policy
 from bvcf.probe import partner_index, swap_sensitivities
 
 

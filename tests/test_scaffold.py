@@ -11,7 +11,7 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from bvcf.policy import Policy
+from bvcf.policy_interface import Policy
 from bvcf.registry import METHODS, build_policy, method_config
 from bvcf.scaffold import LATCH_KEYS, ScaffoldedPolicy, scaffold_batch, task_scaffold
 from bvcf.tasks import TASK_IDS

@@ -209,7 +209,7 @@ def test_every_ablation_label_parses_and_its_flag_exists():
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
-    from bvcf.data.collect import CollectConfig, collect
+    from bvcf.data.demonstrations import CollectConfig, collect
 
     out = tmp_path_factory.mktemp("demos")
     return collect(CollectConfig(task="UR5eGrasp-v1", episodes=1, obs_mode="rgbd", camera_size=32, out=out)).trajectory_path
@@ -296,7 +296,7 @@ def test_replace_discards_only_the_retrained_cell(tmp_path):
 # 9. collection killed inside merge ----------------------------------------------------------------------------
 
 def test_a_merge_that_dies_while_removing_parts_does_not_duplicate_episodes(tmp_path, monkeypatch):
-    from bvcf.data import collect as module
+    from bvcf.data import demonstrations as module
 
     config = module.CollectConfig(task="UR5eGrasp-v1", episodes=2, out=tmp_path)
     module.collect(config)
@@ -393,7 +393,7 @@ COLLECT_CASES = [
 
 @pytest.mark.parametrize("args, message", COLLECT_CASES)
 def test_bad_collect_input_is_one_line_naming_it(tmp_path, capsys, args, message):
-    from bvcf.data.collect import CollectConfig, main
+    from bvcf.data.demonstrations import CollectConfig, main
 
     code, err = _cli(main, CollectConfig, [*args, "--out", str(tmp_path)], capsys)
     assert code == 1 and message in err and len(err.splitlines()) == 1, err

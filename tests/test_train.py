@@ -9,7 +9,7 @@ import pytest
 import torch
 
 from bvcf.checkpoint import CheckpointError
-from bvcf.data.collect import CollectConfig, collect
+from bvcf.data.demonstrations import CollectConfig, collect
 from bvcf.data.dataset import DemonstrationError, load_demonstrations, window_buffer
 from bvcf.model.policy import BVCFPolicy
 from bvcf.registry import build_policy, method_config

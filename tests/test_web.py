@@ -223,7 +223,7 @@ def test_live_mode_runs_a_checkpoint_and_saves_what_it_showed(tmp_path):
 
     import viser
 
-    from bvcf.data.collect import CollectConfig, collect
+    from bvcf.data.demonstrations import CollectConfig, collect
     from bvcf.data.recording import find_recordings
     from bvcf.train import TrainConfig, train
     from bvcf.web.app import WebApp

@@ -37,7 +37,7 @@ from torch import nn
 from bvcf.data.normalization import ObservationNormalizer
 from bvcf.model.perception import VisualPerception
 from bvcf.envs import ACTION_DIM, policy_inputs
-from bvcf.policy import Policy, register_policy
+from bvcf.policy_interface import Policy, register_policy
 
 from bvcf.layers import ROBOT_STATE_KEYS, TargetLabelHead, conv_encoder, robot_state, robot_state_size
 

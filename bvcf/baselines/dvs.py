@@ -25,7 +25,7 @@ from bvcf.envs import ACTION_DIM, policy_inputs
 from bvcf.model.perception import VisualPerception
 from bvcf.layers import (ROBOT_STATE_KEYS, TargetLabelHead, conv_encoder, robot_state, robot_state_size,
                          weighted_action_error)
-from bvcf.policy import Policy, register_policy
+from bvcf.policy_interface import Policy, register_policy
 
 
 @dataclass

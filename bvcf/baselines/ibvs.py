@@ -52,7 +52,7 @@ from bvcf.model.control import point_interaction_matrix
 from bvcf.model.perception import normalize_pixels
 from bvcf.model.perception import back_project, camera_to_world, pixel_grid
 from bvcf.envs import ACTION_DIM
-from bvcf.policy import Policy, register_policy
+from bvcf.policy_interface import Policy, register_policy
 from mani_skill.utils.geometry.rotation_conversions import quaternion_to_matrix
 
 SERVO, DESCEND, CLOSE, LIFT, CARRY, LOWER, OPEN, RISE, INSERTED = range(9)

@@ -29,7 +29,7 @@ from tensordict.nn import NormalParamExtractor, TensorDictModule, TensorDictSequ
 from torch import nn
 
 from bvcf.envs import ACTION_DIM, ESTIMATE_SIZE, GOAL_SIZE, PROPRIO_SIZES, state_size
-from bvcf.policy import Policy, register_policy
+from bvcf.policy_interface import Policy, register_policy
 
 RL_SEED_BASE = 1_000_000
 """training episodes' seeds start here (x the run's seed + 1), far from the evaluation's"""

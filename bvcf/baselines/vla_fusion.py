@@ -41,7 +41,7 @@ from bvcf.data.normalization import ObservationNormalizer
 from bvcf.model.perception import VisualPerception
 from bvcf.envs import ACTION_DIM, policy_inputs
 from bvcf.layers import ROBOT_STATE_KEYS, TargetLabelHead, robot_state, robot_state_size
-from bvcf.policy import Policy, register_policy
+from bvcf.policy_interface import Policy, register_policy
 
 SENTENCE_DIM = 384  # all-MiniLM-L6-v2
 

@@ -4,7 +4,7 @@ Behaviour cloning learns from the states the expert visits; a policy that
 errs a little reaches states no demonstration shows and errs more there
 (Ross et al., AISTATS 2011). Each round runs the policy for ``episodes``
 episodes and records them in ManiSkill's trajectory format, exactly as
-:mod:`bvcf.data.collect` records demonstrations: ``actions`` are the
+:mod:`bvcf.data.demonstrations` records demonstrations: ``actions`` are the
 policy's commands (what was executed), ``expert_actions`` the expert's
 command in the same state, which training uses as the label. The expert
 acts on the true state, so it labels any state the policy reaches. It runs
@@ -30,7 +30,7 @@ import torch
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from bvcf.data.collect import CONTROL_MODE, store_labels
+from bvcf.data.demonstrations import CONTROL_MODE, store_labels
 from bvcf.envs import flatten_observation
 from bvcf.files import atomic_write_json
 from bvcf.tasks import make_task

@@ -51,7 +51,7 @@ from bvcf.agents.ur5e.kinematics import position_jacobian
 from bvcf.data.normalization import ObservationNormalizer
 from bvcf.envs import ACTION_DIM, GOAL_SIZE, policy_inputs, state_size
 from bvcf.layers import weighted_action_error
-from bvcf.policy import Policy, register_policy
+from bvcf.policy_interface import Policy, register_policy
 
 from .control import SlidingModeImpedance, lyapunov, lyapunov_hinge, visual_error_correction, wrench_to_world
 from .fusion import FUSION_MODES, UAAF

@@ -80,7 +80,7 @@ def register_policy(name: str, config_class: type):
 
     def register(cls: type) -> type:
         if not (isinstance(cls, type) and issubclass(cls, Policy)):
-            raise TypeError(f"{cls!r} is not a bvcf.policy.Policy")
+            raise TypeError(f"{cls!r} is not a bvcf.policy_interface.Policy")
         if name in METHODS:
             raise ValueError(f"a method named {name!r} is registered already ({METHODS[name][1].__name__})")
         METHODS[name] = (config_class, cls)
