@@ -183,8 +183,7 @@ def load_policy(path: Path, device: str = "cpu") -> tuple[Any, dict]:
     identity = checkpoint["identity"]
     check_current(path, identity)
     try:
-        fields = {**METHODS[identity["method"]][1].legacy_fields, **identity.get("policy", {})}
-        policy = build_policy(identity["method"], method_config(identity["method"], **fields))
+        policy = build_policy(identity["method"], method_config(identity["method"], **identity.get("policy", {})))
         policy.load_state_dict(checkpoint["model"])
     except (KeyError, TypeError, RuntimeError, ValueError) as error:
         raise CheckpointError(f"{path}: does not fit {identity['method']} ({_first_line(error)})") from None

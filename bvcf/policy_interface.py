@@ -32,8 +32,6 @@ class Policy(nn.Module):
             (:func:`bvcf.data.dataset.pad_episodes`).
         replan_every: control steps one inference serves (an action chunk's horizon; 1 for a policy that
             infers at every step), for the benchmarks' per-step cost.
-        legacy_fields: config fields added after checkpoints were written, with the value those checkpoints
-            were trained with (a stored config without the field loads with it, not with the new default).
     """
 
     name: ClassVar[str] = ""
@@ -43,7 +41,6 @@ class Policy(nn.Module):
     window: Optional[int] = None
     padding: tuple[int, int] = (0, 0)
     replan_every: int = 1
-    legacy_fields: ClassVar[dict[str, Any]] = {}
 
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
         """Forget the memory of the given envs (all if None)."""

@@ -393,9 +393,10 @@ def train(config: TrainConfig) -> dict:
     identity["scaffold"] = scaffold is not None
     if scaffold is not None and config.scaffold_parts is not None:
         identity["scaffold_parts"] = list(scaffold.parts)
-    identity["demonstrations"] = [dict(level=level, episodes=episodes) for level, episodes, _ in demo_shares(config)]
+    shares = demo_shares(config)
+    identity["demonstrations"] = [dict(level=level, episodes=episodes) for level, episodes, _ in shares]
 
-    paths = [path for _, _, path in demo_shares(config)]
+    paths = [path for _, _, path in shares]
     collect_started = time.monotonic()
     if main_rank:
         ensure_demonstrations(config)
