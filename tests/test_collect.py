@@ -127,3 +127,26 @@ def test_peg_demonstrations_carry_the_turn_the_expert_servoes_on(tmp_path):
     unclipped = (rotation.abs() > 0.05) & (rotation.abs() < 0.95)
     assert int(unclipped.sum()) >= 2
     torch.testing.assert_close(rotation[unclipped], -0.5 * turn[unclipped] / 0.1, atol=1e-4, rtol=0)
+
+
+def _episodes(result) -> list:
+    meta = json.loads(result.trajectory_path.with_suffix(".json").read_text())
+    with h5py.File(result.trajectory_path, "r") as f:
+        return [(ep["reset_kwargs"]["seed"], f[f"traj_{ep['episode_id']}"]["actions"][:].tolist(),
+                 f[f"traj_{ep['episode_id']}"]["expert_actions"][:].tolist()) for ep in meta["episodes"]]
+
+
+def test_a_collection_in_two_worker_processes_is_the_single_env_collection(tmp_path):
+    def run(num_envs: int):
+        config = CollectConfig(task="UR5eGrasp-v1", episodes=3, obs_mode="state", disturbance="strong",
+                               action_noise=0.05, out=tmp_path / f"n{num_envs}", num_envs=num_envs)
+        result = collect(config)
+        return result, json.loads((config.out / "collect_manifest.json").read_text())["attempts"]
+
+    (one, tried_one), (two, tried_two) = run(1), run(2)
+    assert (two.kept, two.attempted) == (one.kept, one.attempted) == (3, 3)
+    assert _episodes(two) == _episodes(one)
+    assert tried_two == tried_one  # a seed past the single-env run's last is not in the manifest
+    assert [p.name for p in two.trajectory_path.parent.glob("*.h5")] == [two.trajectory_path.name]
+    with pytest.raises(ValueError, match="--num-envs"):
+        collect(CollectConfig(task="UR5eGrasp-v1", episodes=1, num_envs=0, out=tmp_path / "bad"))

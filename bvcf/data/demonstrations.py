@@ -73,6 +73,9 @@ class CollectConfig:
     """tabletop-object tasks: draw the object from these only (a narrowed setting; default: all)"""
     pose_scale: float = 1.0
     """tabletop-object tasks: scale of the object's placement ranges (0: the centre, yaw 0)"""
+    num_envs: int = 1
+    """episodes collected side by side, one CPU worker process each (each writes its own part file); the
+    collection is the one a single env gives: the same seeds tried, the same episodes kept"""
 
 
 @dataclass
@@ -204,7 +207,8 @@ class Collection:
         tmp = self.folder / f"{self.stem}.merging.h5"
         merge_trajectories(str(tmp), [str(p) for p in files])
         data = json.loads(tmp.with_suffix(".json").read_text())
-        data["episodes"].sort(key=lambda ep: ep["episode_id"])
+        # seed order, whichever part (or worker) an episode came from
+        data["episodes"].sort(key=lambda ep: (int(ep["reset_kwargs"]["seed"]), ep["episode_id"]))
         atomic_write_json(tmp.with_suffix(".json"), data)
         os.replace(tmp, final)
         os.replace(tmp.with_suffix(".json"), final.with_suffix(".json"))
@@ -242,12 +246,64 @@ def check_config(config: CollectConfig) -> None:
         raise ValueError(f"--seed-start must be >= 0, got {config.seed_start}")
     if config.hold_steps < 0:
         raise ValueError(f"--hold-steps must be >= 0, got {config.hold_steps}")
+    if config.num_envs < 1:
+        raise ValueError(f"--num-envs must be >= 1, got {config.num_envs}")
     task_options(config)
 
 
-def collect(config: CollectConfig) -> CollectResult:
-    from mani_skill.utils.wrappers.record import RecordEpisode
+class _Recorder:
+    """One env with ManiSkill's RecordEpisode writing to one part file, and the task's expert: runs a seeded
+    episode, then keeps or drops it."""
 
+    def __init__(self, config: CollectConfig, folder: Path, part: Path):
+        from mani_skill.utils.wrappers.record import RecordEpisode
+
+        kwargs = dict(obs_mode=config.obs_mode, control_mode=CONTROL_MODE, render_mode="rgb_array",
+                      camera_width=config.camera_size, camera_height=config.camera_size, **task_options(config))
+        if config.disturbance is not None:
+            kwargs["disturbance"] = config.disturbance
+        self.config = config
+        self.env = RecordEpisode(make_task(config.task, **kwargs), str(folder), trajectory_name=part.name,
+                                 save_video=False, save_on_reset=False, source_type="motion_planning",
+                                 source_desc=f"bvcf scripted expert {EXPERTS[config.task].__name__}")
+        self.expert = EXPERTS[config.task](self.env)
+
+    def run(self, seed: int) -> bool:
+        """Run the episode of ``seed``; whether it succeeded."""
+        self.labels: list = []
+        info = run_expert_episode(self.env, self.expert, seed, self.env.max_episode_steps, self.config.action_noise,
+                                  self.labels, self.config.hold_steps)
+        return bool(info["success"][0])
+
+    def finish(self, keep: bool) -> None:
+        self.env.flush_trajectory(save=keep)
+        if keep:  # the expert's clean commands beside the executed (perturbed) ones
+            store_labels(self.env, self.labels)
+        self.env._h5_file.flush()
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def _recorder_worker(conn, config: CollectConfig, folder: Path, part: Path) -> None:
+    """A worker process of a parallel collection: ("run", seed) -> success, ("finish", keep) -> None."""
+    import traceback
+
+    torch.set_num_threads(1)
+    try:
+        recorder = _Recorder(config, folder, part)
+        while True:
+            command, arg = conn.recv()
+            if command == "close":
+                recorder.close()
+                conn.send(("ok", None))
+                return
+            conn.send(("ok", recorder.run(arg) if command == "run" else recorder.finish(arg)))
+    except Exception:  # noqa: BLE001  the driver raises it with the worker's traceback
+        conn.send(("error", traceback.format_exc()))
+
+
+def collect(config: CollectConfig) -> CollectResult:
     check_config(config)
     collection = Collection(config)
     done = collection.prepare()
@@ -255,45 +311,115 @@ def collect(config: CollectConfig) -> CollectResult:
     attempts_left = (config.max_attempts or 2 * config.episodes + 10) - len(done)
     if kept >= config.episodes:
         return CollectResult(collection.merge(), kept, len(done))
-
-    kwargs = dict(obs_mode=config.obs_mode, control_mode=CONTROL_MODE, render_mode="rgb_array",
-                  camera_width=config.camera_size, camera_height=config.camera_size, **task_options(config))
-    if config.disturbance is not None:
-        kwargs["disturbance"] = config.disturbance
-    env = make_task(config.task, **kwargs)
-    part = collection.next_part()
-    env = RecordEpisode(env, str(collection.folder), trajectory_name=part.name, save_video=False,
-                        save_on_reset=False, source_type="motion_planning",
-                        source_desc=f"bvcf scripted expert {EXPERTS[config.task].__name__}")
-    expert = EXPERTS[config.task](env)
-    max_steps = env.max_episode_steps
-    seed = config.seed_start
     progress = tqdm(total=config.episodes, initial=kept, desc=f"{config.task} demos", unit="ep")
+    run = _collect_in_workers if config.num_envs > 1 else _collect_here
     try:
-        while kept < config.episodes and attempts_left > 0:
-            while seed in done:
-                seed += 1
-            labels: list = []
-            info = run_expert_episode(env, expert, seed, max_steps, config.action_noise, labels, config.hold_steps)
-            success = bool(info["success"][0])
-            keep = success or config.keep_failures
-            env.flush_trajectory(save=keep)
-            if keep:  # the expert's clean commands beside the executed (perturbed) ones
-                store_labels(env, labels)
-            env._h5_file.flush()
-            done[seed] = keep
-            collection.save_manifest(done)
-            kept += keep
-            attempts_left -= 1
-            progress.update(int(keep))
-            progress.set_postfix(seed=seed, success_rate=f"{sum(done.values())}/{len(done)}")
+        kept = run(config, collection, done, kept, attempts_left, progress)
     finally:
         progress.close()
-        env.close()
     if kept < config.episodes:
         raise ValueError(f"only {kept} of {config.episodes} episodes succeeded in {len(done)} tries; "
                          f"run again to go on or raise --max-attempts")
     return CollectResult(collection.merge(), kept, len(done))
+
+
+def _note(config, collection, done, seed, keep, progress) -> None:
+    done[seed] = keep
+    collection.save_manifest(done)
+    progress.update(int(keep))
+    progress.set_postfix(seed=seed, success_rate=f"{sum(done.values())}/{len(done)}")
+
+
+def _collect_here(config, collection, done, kept, attempts_left, progress) -> int:
+    recorder = _Recorder(config, collection.folder, collection.next_part())
+    seed = config.seed_start
+    try:
+        while kept < config.episodes and attempts_left > 0:
+            while seed in done:
+                seed += 1
+            keep = recorder.run(seed) or config.keep_failures
+            recorder.finish(keep)
+            _note(config, collection, done, seed, keep, progress)
+            kept += keep
+            attempts_left -= 1
+    finally:
+        recorder.close()
+    return kept
+
+
+def _collect_in_workers(config, collection, done, kept, attempts_left, progress) -> int:
+    """The seeds go out in order to ``num_envs`` workers; the outcomes are settled in seed order, so an episode
+    is kept exactly when the single-env collection keeps it, and a seed past the single-env run's last is
+    dropped and left out of the manifest (a later, larger collection tries it afresh)."""
+    import multiprocessing
+
+    context = multiprocessing.get_context("spawn")
+    base = collection.next_part()
+    number = int(base.name.rsplit(".part", 1)[1])
+    workers = []
+    for k in range(config.num_envs):
+        conn, child = context.Pipe()
+        part = base.with_name(f"{collection.stem}.part{number + k:03d}")
+        process = context.Process(target=_recorder_worker, args=(child, config, collection.folder, part),
+                                  daemon=True)
+        process.start()
+        child.close()
+        workers.append((conn, process))
+
+    def receive(k: int):
+        try:
+            status, value = workers[k][0].recv()
+        except EOFError:
+            raise RuntimeError(f"collection worker {k} died (exit code {workers[k][1].exitcode})") from None
+        if status == "error":
+            raise RuntimeError(f"collection worker {k} failed:\n{value}")
+        return value
+
+    def seeds():
+        seed = config.seed_start
+        while True:
+            while seed in done:
+                seed += 1
+            yield seed
+            seed += 1
+
+    upcoming = seeds()
+    running: dict[int, int] = {}  # worker -> seed
+    outcomes: dict[int, tuple[int, bool]] = {}  # seed -> (worker, success), waiting to be settled in order
+    handed = 0
+    try:
+        while True:
+            waiting = {worker for worker, _ in outcomes.values()}  # holds an episode not yet kept or dropped
+            for k in range(config.num_envs):
+                if k not in running and k not in waiting and handed < attempts_left and kept < config.episodes:
+                    running[k] = next(upcoming)
+                    handed += 1
+                    workers[k][0].send(("run", running[k]))
+            if not running and not outcomes:
+                return kept
+            for k in list(running):
+                outcomes[running.pop(k)] = (k, receive(k))
+                # settle every outcome whose lower seeds are all settled
+                while outcomes and min(outcomes) == min(set(outcomes) | set(running.values())):
+                    seed = min(outcomes)
+                    worker, success = outcomes.pop(seed)
+                    wanted = kept < config.episodes
+                    keep = wanted and (success or config.keep_failures)
+                    workers[worker][0].send(("finish", keep))
+                    receive(worker)
+                    if wanted:
+                        _note(config, collection, done, seed, keep, progress)
+                        kept += keep
+    finally:
+        for conn, process in workers:
+            try:
+                conn.send(("close", None))
+                conn.poll(30) and conn.recv()
+            except (OSError, EOFError):
+                pass
+            process.join(5)
+            if process.is_alive():
+                process.terminate()
 
 
 def main(config: CollectConfig) -> None:
