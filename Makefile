@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.bvcf-setup-done
 RUN_DIR ?= runs/train
 
-.PHONY: run first-run test bench web evaluate reproduce setup clean
+.PHONY: run first-run test bench gpu-check web evaluate reproduce setup clean
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	VENV=$(VENV) bash scripts/setup.sh
@@ -25,6 +25,9 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bvcf.bench
+
+gpu-check: $(STAMP)
+	PY=$(PY) bash scripts/gpu_check.sh
 
 evaluate: $(STAMP)
 	$(PY) -m bvcf.evaluate --runs runs --out runs/evaluation

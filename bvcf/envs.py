@@ -144,9 +144,20 @@ class ManiSkillTorchRLEnv(EnvBase):
                           batch_size=self.batch_size, device=self.device)
 
     def _reset(self, tensordict: Optional[TensorDictBase] = None, **kwargs) -> TensorDict:
-        obs, info = self._env.reset(seed=self._next_seed)
-        self._estimate_noise.manual_seed(self._next_seed)
+        td = self._reset_from(self._next_seed)
         self._next_seed += 1
+        return td
+
+    def reset_with_seeds(self, seeds: list[int]) -> TensorDict:
+        """Reset every sub-env, sub-env ``i`` from ``seeds[i]`` (one seed per env: the batched episodes of
+        ``bvcf.evaluate --num-envs`` on physx_cuda); returns the first observation."""
+        if len(seeds) != self.batch_size[0]:
+            raise ValueError(f"reset_with_seeds: {len(seeds)} seeds for {self.batch_size[0]} envs")
+        return self._reset_from([int(seed) for seed in seeds])
+
+    def _reset_from(self, seed) -> TensorDict:
+        obs, info = self._env.reset(seed=seed)
+        self._estimate_noise.manual_seed(seed if isinstance(seed, int) else seed[0])
         td = self._observation_td(obs, info["success"])
         done = torch.zeros(*self.batch_size, 1, dtype=torch.bool, device=self.device)
         td.update(dict(done=done, terminated=done.clone(), truncated=done.clone()))

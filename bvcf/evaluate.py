@@ -1,8 +1,8 @@
 """Closed-loop evaluation: ``python -m bvcf.evaluate`` measures the paper's Tables 1-2 and Figures 2-5.
 
-Rollouts (:func:`bvcf.rollout.run_episode`, :func:`bvcf.rollout.record_episode`)
-live in :mod:`bvcf.rollout`. The harness runs methods x tasks x disturbance levels x trials. Every
-method sees the same seeds (``seed_start`` on, disjoint from every training
+Episodes run through :func:`bvcf.batched_rollout.run_episodes` (one after another, or ``--num-envs`` side
+by side with the policy acting on them as one batch). The harness runs methods x tasks x disturbance levels
+x trials. Every method sees the same seeds (``seed_start`` on, disjoint from every training
 seed: demonstrations use 0, 1, ..., RL training episodes start at
 :data:`bvcf.baselines.rl_ppo.RL_SEED_BASE`), and the disturbances draw from
 per-episode generators seeded by the seed, so two methods meet the same
@@ -24,7 +24,6 @@ import json
 import math
 import os
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
@@ -32,12 +31,13 @@ from typing import Optional
 import torch
 from tqdm import tqdm
 
-from bvcf import rollout
+from bvcf.batched_rollout import EnvSpec, EpisodeResult, RecordingSpec, run_episodes
 from bvcf.checkpoint import (TRAINING_COST_KEYS, MissingCheckpointError, checkpoint_identity, discover_checkpoints, load_policy,
                              training_cost)
 from bvcf.cli import run_command
 from bvcf.data.recording import recording_name
-from bvcf.envs import POLICY_CAMERA_SIZE, ManiSkillTorchRLEnv
+from bvcf.data.video import VideoSpec
+from bvcf.envs import POLICY_CAMERA_SIZE
 from bvcf.files import append_jsonl, atomic_write_json, read_jsonl, temporary_path
 from bvcf.registry import (EXPERT_LABEL, TABLE1_ROWS, ablation_flag, build_policy, is_trainable, method_config,
                            parse_label)
@@ -45,7 +45,7 @@ from bvcf.report import read_trials, write_report
 from bvcf.rollout import PrivilegedExpertPolicy
 from bvcf.tasks.disturbances import DEFAULT_LEVEL, PRESETS, level_disturbance
 from bvcf.tasks.experts import expert_reference
-from bvcf.tasks import TASK_IDS
+from bvcf.tasks import TASK_IDS, task_class
 from bvcf.tasks.base import time_aligned_error
 from bvcf.seeds import PROTOCOL, TEST_SEEDS
 
@@ -77,10 +77,21 @@ class EvaluateConfig:
     image_stride: int = 10
     """every this many steps an image goes into the episode recordings"""
     record: bool = True
+    video: int = 0
+    """the first this many trials of each (method, task, level) cell are filmed as they run: an mp4 each under
+    <out>/videos/, named as its recording, the wrist and the scene camera side by side, a frame per step
+    (python -m bvcf.replay --mp4 makes one from any recording afterwards)"""
     quick: bool = False
     """a <= 10-minute preset: 5 trials of UR5eGrasp-v1 at its default level"""
     workers: int = 1
     """processes running (method, task, level) cells side by side"""
+    num_envs: int = 1
+    """episodes of one cell run side by side, the policy acting on them as one batch: on the CPU one worker
+    process per env (per-seed outcomes as with 1), on physx_cuda one env of this many sub-scenes"""
+    sim_backend: str = "physx_cpu"
+    """physx_cpu, or physx_cuda (needs a CUDA GPU) for GPU-batched episodes"""
+    device: str = "cpu"
+    """where the policies run (cuda with physx_cuda)"""
     overwrite: bool = False
     """discard the trials already in --out (needed when the settings or a checkpoint differ)"""
     replace: bool = False
@@ -107,11 +118,17 @@ def resolved(config: EvaluateConfig) -> EvaluateConfig:
     for level in config.levels:
         if level not in (DEFAULT_LEVEL, *PRESETS):
             raise ValueError(f"--levels: unknown level {level!r}; valid: {DEFAULT_LEVEL}, {', '.join(PRESETS)}")
-    for name, low in (("trials", 1), ("camera_size", 8), ("image_stride", 1), ("workers", 1)):
+    if config.sim_backend not in ("physx_cpu", "physx_cuda"):
+        raise ValueError(f"--sim-backend must be physx_cpu or physx_cuda, got {config.sim_backend!r}")
+    if config.sim_backend == "physx_cuda" and not torch.cuda.is_available():
+        raise ValueError("--sim-backend physx_cuda needs a CUDA GPU; none is visible to torch here")
+    for name, low in (("trials", 1), ("camera_size", 8), ("image_stride", 1), ("workers", 1), ("num_envs", 1)):
         if getattr(config, name) is not None and getattr(config, name) < low:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(config, name)}")
     if config.seed_start < 0:
         raise ValueError(f"--seed-start must be >= 0, got {config.seed_start}")
+    if config.video < 0:
+        raise ValueError(f"--video must be >= 0, got {config.video}")
     if not Path(config.runs).is_dir() and not config.checkpoint:
         trained = [label for label in config.methods if label != EXPERT_LABEL and is_trainable(parse_label(label)[0])]
         if trained:
@@ -202,7 +219,7 @@ def _discard_cell(out: Path, label: str, task: str) -> None:
         stale.unlink()
 
 
-def make_policy(label: str, task: str, checkpoints: dict):
+def make_policy(label: str, task: str, checkpoints: dict, device: str = "cpu"):
     """The policy evaluated as ``label`` on ``task``; raises MissingCheckpointError naming how to train it."""
 
     method, _ = parse_label(label)
@@ -212,7 +229,7 @@ def make_policy(label: str, task: str, checkpoints: dict):
     if path is None:
         raise MissingCheckpointError(f"no checkpoint of {label} on {task} under the runs folder; train it with: "
                           f"{train_command(label, task)}")
-    policy, _ = load_policy(path)
+    policy, _ = load_policy(path, device)
     return policy, path
 
 
@@ -261,7 +278,8 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
     if not todo:
         return dict(label=label, task=task, level=level, ran=0)
     try:
-        policy, checkpoint = (None, None) if label == EXPERT_LABEL else make_policy(label, task, checkpoints)
+        policy, checkpoint = (None, None) if label == EXPERT_LABEL else \
+            make_policy(label, task, checkpoints, config.device)
     except (MissingCheckpointError, ImportError) as error:
         if progress is not None:
             progress.update(len(todo))
@@ -269,41 +287,42 @@ def run_cell(config: EvaluateConfig, label: str, task: str, level: str, checkpoi
     if config.compile and policy is not None:
         policy.compile_inference()
     disturbance = level_disturbance(level)
-    env = ManiSkillTorchRLEnv(task, camera_size=camera_size_of(config, checkpoint), seed=todo[0],
-                              disturbance=disturbance, scene_camera=config.record)  # only recordings keep it
-    if label == EXPERT_LABEL:
-        policy = PrivilegedExpertPolicy(env)
-    level_name = rollout.level_name(env, disturbance)
+    level_name = disturbance or task_class(task).default_disturbance
+    filmed = tuple(seed for seed in todo if seed - config.seed_start < config.video)
+    video = VideoSpec(out / "videos", label, task, level_name, filmed) if filmed else None
+    # only recordings and videos need the scene camera (it leaves the episodes as they are)
+    spec = EnvSpec(task, camera_size_of(config, checkpoint), disturbance,
+                   scene_camera=config.record or video is not None, sim_backend=config.sim_backend)
+    recording = None if not config.record else RecordingSpec(
+        out / "recordings", dict(method=label, task=task, checkpoint=str(checkpoint) if checkpoint else None),
+        level_name, config.image_stride)
+    if policy is not None:
+        policy.eval()
     cell_file.parent.mkdir(parents=True, exist_ok=True)
-    policy.eval()
-    for seed in todo:
-        start, timings, positions = time.perf_counter(), {}, []
-        if config.record:
-            meta = dict(method=label, task=task, checkpoint=str(checkpoint) if checkpoint else None)
-            success, first, steps, path, info = rollout.record_episode(
-                env, policy, seed, out / "recordings", meta, disturbance, config.image_stride, timings=timings,
-                positions=positions)
-        else:
-            success, first, steps = rollout.run_episode(env, policy, seed, timings=timings, positions=positions)
-            info, path = env.maniskill_env.unwrapped.get_info(), None
-        wall = time.perf_counter() - start
-        metric = lambda key: float(info[key].reshape(-1)[0]) if key in info else math.nan  # noqa: E731
-        record = dict(protocol=PROTOCOL, method=label, task=task, level=level, disturbance=level_name, seed=seed,
-                      trial=seed - config.seed_start, success=success, steps=steps,
-                      completion_time=metric("completion_time"),
-                      trajectory_error=time_aligned_error(positions, reference(out, task, level, seed)),
-                      path_deviation=metric("path_deviation"),
-                      peak_contact_force=metric("peak_contact_force"), wall_s=wall,
-                      steps_per_s=steps / max(wall - timings["record_s"], 1e-9),
-                      policy_hz=steps / max(timings["policy_s"], 1e-9))
-        if path is not None:
-            record["recording"] = str(path.relative_to(out))
-        append_jsonl(cell_file, record)  # on disk before the next trial starts
+    for episode in run_episodes(spec, todo, policy, PrivilegedExpertPolicy if label == EXPERT_LABEL else None,
+                                config.num_envs, recording, config.device, video):
+        append_jsonl(cell_file, trial_record(config, label, task, level, level_name, episode))  # on disk at once
         if progress is not None:
             progress.update(1)
-            progress.set_postfix(method=label, task=task, success=success)
-    env.close()
+            progress.set_postfix(method=label, task=task, success=episode.success)
     return dict(label=label, task=task, level=level, ran=len(todo))
+
+
+def trial_record(config: EvaluateConfig, label: str, task: str, level: str, level_name: str,
+                 episode: EpisodeResult) -> dict:
+    """One line of a cell's trial file: the episode's outcome, metrics and timings."""
+    metric = lambda key: episode.metrics.get(key, math.nan)  # noqa: E731
+    record = dict(protocol=PROTOCOL, method=label, task=task, level=level, disturbance=level_name,
+                  seed=episode.seed, trial=episode.seed - config.seed_start, success=episode.success,
+                  steps=episode.steps, completion_time=metric("completion_time"),
+                  trajectory_error=time_aligned_error(list(episode.positions),
+                                                      reference(Path(config.out), task, level, episode.seed)),
+                  path_deviation=metric("path_deviation"), peak_contact_force=metric("peak_contact_force"),
+                  wall_s=episode.wall_s, steps_per_s=episode.steps / max(episode.wall_s - episode.record_s, 1e-9),
+                  policy_hz=episode.steps / max(episode.policy_s, 1e-9))
+    if episode.recording is not None:
+        record["recording"] = str(episode.recording.relative_to(config.out))
+    return record
 
 
 def _run_cell_job(args):
@@ -353,18 +372,25 @@ def _earlier_results(out: Path) -> dict:
     return dict(saved, commands=saved.get("commands", [saved["command"]] if "command" in saved else []))
 
 
-def evaluate(config: EvaluateConfig) -> dict:
-    """Run (or finish) the evaluation and write ``results.json`` and the report; returns the results."""
-
+def checked_folder(config: EvaluateConfig) -> tuple[EvaluateConfig, dict, dict[str, str]]:
+    """(the resolved config, its checkpoints, their sha256 by ``label/task``), once the output folder's settings
+    are checked and recorded (:func:`check_settings`): what an evaluation does before its first trial."""
     config = resolved(config)
-    out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
+    Path(config.out).mkdir(parents=True, exist_ok=True)
     checkpoints, ignored = discover_checkpoints(config.runs, config.checkpoint)
     for path, message in ignored.items():
         print(f"ignored: {message}", file=sys.stderr)
     hashes = {f"{label}/{task}": sha256(path) for (label, task), path in checkpoints.items()
               if label in config.methods and task in config.tasks}
     check_settings(config, hashes)
+    return config, checkpoints, hashes
+
+
+def evaluate(config: EvaluateConfig) -> dict:
+    """Run (or finish) the evaluation and write ``results.json`` and the report; returns the results."""
+
+    config, checkpoints, hashes = checked_folder(config)
+    out = Path(config.out)
     cells = [(label, task, level) for task in config.tasks for level in config.levels for label in config.methods]
     outcomes = []
     with tqdm(total=len(cells) * config.trials, desc="evaluate", unit="trial") as progress:

@@ -60,49 +60,80 @@ def closed_loop_threads(device: str):
         torch.set_num_threads(threads)
 
 
+class EpisodeStepper:
+    """The env side of one episode on a :class:`bvcf.envs.ManiSkillTorchRLEnv`, a step at a time: reset with a
+    seed, step the action a policy gave, note the first success, end at ``done`` or the time limit. The policy
+    acts elsewhere: in :func:`run_episode`'s loop, or batched over several envs (:mod:`bvcf.batched_rollout`),
+    so every path runs an episode through the same code.
+
+    ``recorder`` records each step; ``positions`` receives the TCP position (3,) before each step's action.
+    After :meth:`begin`, ``obs`` is the observation the policy acts on next; ``steps``, ``first_success``
+    (steps to the first success or None), ``done`` and ``record_s`` (seconds in the recorder) describe the
+    episode so far."""
+
+    def __init__(self, env, recorder: Optional[EpisodeRecorder] = None, positions: Optional[list] = None):
+        self.env, self.recorder, self.positions = env, recorder, positions
+        self.max_steps = env.maniskill_env._max_episode_steps
+
+    def begin(self, seed: int) -> TensorDict:
+        self.env.set_seed(seed)
+        self.obs = self.env.reset()
+        if self.recorder is not None:
+            self.recorder.start()
+        self.steps, self.first_success, self.done, self.record_s = 0, None, False, 0.0
+        return self.obs
+
+    def step(self, out: TensorDict) -> bool:
+        """Apply ``out["action"]`` (the policy's output for :attr:`obs`); returns whether the episode ended."""
+        td = self.obs
+        if self.positions is not None:
+            self.positions.append(td["tcp_pose"][0, :3].cpu().numpy().copy())
+        td["action"] = out["action"]
+        result = self.env.step(td)["next"]
+        self.steps += 1
+        if self.recorder is not None:
+            start = time.perf_counter()
+            self.recorder.record(td, out, out["action"], result["success"])
+            self.record_s += time.perf_counter() - start
+        if self.first_success is None and bool(result["success"].any()):
+            self.first_success = self.steps
+        self.obs = result.exclude("done", "terminated", "truncated", "reward")
+        self.done = bool(result["done"].all()) or self.steps >= self.max_steps
+        return self.done
+
+
 def run_episode(env, policy, seed: int, device: str = "cpu", recorder: Optional[EpisodeRecorder] = None,
                 on_step: Optional[Callable[[int], None]] = None, should_stop: Optional[Callable[[], bool]] = None,
-                timings: Optional[dict] = None, positions: Optional[list] = None):
+                timings: Optional[dict] = None, positions: Optional[list] = None,
+                on_observation: Optional[Callable[[int, TensorDict], None]] = None):
     """One episode of ``policy`` on a :class:`bvcf.envs.ManiSkillTorchRLEnv` from ``seed``.
 
     Returns (success, steps to first success or None, steps run). ``on_step(t)`` is called after each
     recorded step; ``should_stop()`` ends the episode early when it returns True. ``timings``, when given,
     gains ``policy_s`` (in ``act``) and ``record_s`` (in the recorder), seconds summed over the episode;
-    ``positions`` receives the TCP position (3,) before each step's action."""
-    policy_s = record_s = 0.0
-    env.set_seed(seed)
-    td = env.reset()
+    ``positions`` receives the TCP position (3,) before each step's action; ``on_observation(t, obs)`` is
+    called with each step's observation before the policy acts on it (a video's frames)."""
+    policy_s = 0.0
+    stepper = EpisodeStepper(env, recorder, positions)
+    td = stepper.begin(seed)
     policy.reset()
-    if recorder is not None:
-        recorder.start()
-    max_steps = env.maniskill_env._max_episode_steps
-    first_success = None
-    steps = 0
     with torch.no_grad(), closed_loop_threads(device):
-        for t in range(max_steps):
-            if positions is not None:
-                positions.append(td["tcp_pose"][0, :3].cpu().numpy().copy())
+        while not stepper.done:
+            if on_observation is not None:
+                on_observation(stepper.steps, td)
             start = time.perf_counter()
             out = policy.act(td.to(device)).to(env.device)
             policy_s += time.perf_counter() - start
-            td["action"] = out["action"]
-            result = env.step(td)["next"]
-            steps = t + 1
-            if recorder is not None:
-                start = time.perf_counter()
-                recorder.record(td, out, out["action"], result["success"])
-                record_s += time.perf_counter() - start
+            stepper.step(out)
+            td = stepper.obs
             if on_step is not None:
-                on_step(t)
-            if first_success is None and bool(result["success"].any()):
-                first_success = t + 1
-            td = result.exclude("done", "terminated", "truncated", "reward")
-            if bool(result["done"].all()) or (should_stop is not None and should_stop()):
+                on_step(stepper.steps - 1)
+            if should_stop is not None and should_stop():
                 break
     if timings is not None:
         timings["policy_s"] = timings.get("policy_s", 0.0) + policy_s
-        timings["record_s"] = timings.get("record_s", 0.0) + record_s
-    return first_success is not None, first_success, steps
+        timings["record_s"] = timings.get("record_s", 0.0) + stepper.record_s
+    return stepper.first_success is not None, stepper.first_success, stepper.steps
 
 
 def level_name(env, disturbance: Optional[str]) -> str:
@@ -113,7 +144,8 @@ def level_name(env, disturbance: Optional[str]) -> str:
 def record_episode(env, policy, seed: int, folder: Path, meta: dict, disturbance: Optional[str] = None,
                    image_stride: int = 5, device: str = "cpu", on_step: Optional[Callable] = None,
                    should_stop: Optional[Callable[[], bool]] = None, timings: Optional[dict] = None,
-                   positions: Optional[list] = None, recorder: Optional[EpisodeRecorder] = None):
+                   positions: Optional[list] = None, recorder: Optional[EpisodeRecorder] = None,
+                   on_observation: Optional[Callable[[int, TensorDict], None]] = None):
     """:func:`run_episode` with its :class:`Recording` saved under ``folder`` as
     ``recording_name(method, task, level, seed)`` (``meta`` holds ``method`` and ``task``; the level is
     :func:`level_name`'s). Returns (success, steps to first success or None, steps run, the recording's path,
@@ -122,7 +154,7 @@ def record_episode(env, policy, seed: int, folder: Path, meta: dict, disturbance
     if recorder is None:
         recorder = EpisodeRecorder(env, dict(meta, disturbance=level, seed=seed), image_stride=image_stride)
     success, first, steps = run_episode(env, policy, seed, device, recorder, on_step, should_stop, timings,
-                                        positions)
+                                        positions, on_observation)
     info = env.maniskill_env.unwrapped.get_info()
     path = Path(folder) / recording_name(meta.get("method", "policy"), meta["task"], level, seed)
     recorder.finish(info).save(path)
@@ -143,7 +175,8 @@ def evaluate_policy(policy, task: str, episodes: int, seed_start: int, camera_si
     for k in tqdm(range(episodes), desc="evaluate", leave=False, disable=not progress):
         seed = seed_start + k
         if record_dir is not None:
-            success, first, *_ = record_episode(env, policy, seed, record_dir, dict(meta or {}, task=task),
+            setting = dict(setting=task_options) if task_options else {}  # bvcf.replay makes the episode again
+            success, first, *_ = record_episode(env, policy, seed, record_dir, dict(meta or {}, task=task, **setting),
                                                 disturbance, image_stride, device)
         else:
             success, first, _ = run_episode(env, policy, seed, device)

@@ -120,24 +120,24 @@ def test_the_checkpoint_of_an_unfinished_run_is_not_evaluated_unless_named(runs,
 
 
 def test_resume_reruns_nothing_and_an_interrupted_run_keeps_its_finished_trials(runs, tmp_path, monkeypatch):
-    import bvcf.rollout as module
+    from bvcf.rollout import EpisodeStepper
 
     calls = []
-    original = module.run_episode
+    original = EpisodeStepper.begin
 
-    def counting(env, policy, seed, *args, **kwargs):
+    def counting(stepper, seed):
         calls.append(seed)
         if len(calls) == 2:
             raise KeyboardInterrupt  # killed during the second trial
-        return original(env, policy, seed, *args, **kwargs)
+        return original(stepper, seed)
 
-    monkeypatch.setattr(module, "run_episode", counting)
+    monkeypatch.setattr(EpisodeStepper, "begin", counting)
     config = tiny(runs, tmp_path, methods=("ibvs",))
     with pytest.raises(KeyboardInterrupt):
         evaluate(config)
     assert [t["seed"] for t in read_trials(tmp_path)] == [EVAL_SEED_START]  # the finished one is on disk
     calls.clear()
-    monkeypatch.setattr(module, "run_episode", lambda *a, **k: (calls.append(a[2]), original(*a, **k))[1])
+    monkeypatch.setattr(EpisodeStepper, "begin", lambda stepper, seed: (calls.append(seed), original(stepper, seed))[1])
     evaluate(config)
     assert calls == [EVAL_SEED_START + 1]  # only what was missing
     calls.clear()

@@ -42,3 +42,15 @@ def test_the_torchrl_env_batches_rgbd_on_the_gpu():
     out = env.step(td)["next"]
     assert out["reward"].shape == (NUM_ENVS, 1) and bool(torch.isfinite(out["qpos"]).all())
     env.close()
+
+
+def test_batched_evaluation_runs_waves_of_seeds_on_the_gpu():
+    from bvcf.batched_rollout import EnvSpec, run_episodes
+    from bvcf.rollout import PrivilegedExpertPolicy
+
+    seeds = list(range(90000, 90000 + NUM_ENVS + 3))  # one full wave and a padded one
+    spec = EnvSpec("UR5eGrasp-v1", 64, sim_backend="physx_cuda")
+    results = list(run_episodes(spec, seeds, env_policy=PrivilegedExpertPolicy, num_envs=NUM_ENVS, device="cuda"))
+    assert [r.seed for r in results] == seeds
+    assert all(r.steps == len(r.positions) > 0 for r in results)
+    assert sum(r.success for r in results) >= 0.9 * len(seeds)  # the expert solves the task on the GPU too

@@ -8,11 +8,13 @@ same seed can be shown beside it. The side panel has the episode picker, the
 timeline (slider, play/pause, speed), the cameras' RGB and depth, the GAT-TF
 attention of each head, plots over time of w_v/w_c, sigma_v/sigma_c,
 trajectory error and the wrist force with disturbance events marked and a
-cursor at the current step, and the live mode.
+cursor at the current step, the live mode, and a download of the selected
+episode as an mp4.
 
 Modules: :mod:`.scene` (one episode in the 3-D scene), :mod:`.plots` (the
-plots over time), :mod:`.live` (the live rollout), this one (the panel and
-playback), :mod:`.catalog`, :mod:`.colors` and :mod:`.markup` beside them.
+plots over time), :mod:`.live` (the live rollout), :mod:`.download` (the
+mp4), this one (the panel and playback), :mod:`.catalog`, :mod:`.colors` and
+:mod:`.markup` beside them.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from bvcf.tasks.disturbances import DEFAULT_LEVEL, PRESETS, level_disturbance
 
 from .catalog import Catalog, Entry
 from .colors import depth_image, upscale
+from .download import send_video
 from .live import run_live
 from .markup import plain
 from .plots import attention_figure, series, timeline_figure
@@ -63,6 +66,7 @@ class WebApp:
         self.figure: Optional[go.Figure] = None
         self.live_stop = threading.Event()
         self.live_thread: Optional[threading.Thread] = None
+        self.download_thread: Optional[threading.Thread] = None
         self.closed = False
         self.picking = False  # dropdowns being narrowed: their callbacks wait for the end
         server.scene.set_up_direction("+z")
@@ -84,6 +88,8 @@ class WebApp:
             self.seed = gui.add_dropdown("Seed", ["-"])
             self.compare_method = gui.add_dropdown("Compare with", [NO_COMPARISON])
             self.reload = gui.add_button("Rescan recordings")
+            self.download = gui.add_button("Download mp4")
+            self.download_status = gui.add_markdown("")
             self.summary = gui.add_markdown("")
             self.error = gui.add_markdown("")
         with gui.add_folder("Timeline"):
@@ -113,6 +119,7 @@ class WebApp:
         for dropdown in (self.method, self.task, self.level, self.seed, self.compare_method):
             dropdown.on_update(lambda _: None if self.picking else self._refresh_picker())
         self.reload.on_click(lambda _: self._rescan())
+        self.download.on_click(lambda event: self._start_download(event.client))
         self.step.on_update(lambda _: self._show_step(self.step.value))
         self.play.on_click(lambda _: self._toggle_play())
         self.live_run.on_click(lambda _: self._start_live())
@@ -302,10 +309,35 @@ class WebApp:
                     self._refresh_plot(int(position))
                     last_plot = now
 
+    # download -------------------------------------------------------------------
+    def _simulating(self) -> Optional[str]:
+        """What holds the simulator now (one episode runs in it at a time), None when nothing does."""
+        if self.live_thread is not None and self.live_thread.is_alive():
+            return "a live run is going; Stop it first"
+        if self.download_thread is not None and self.download_thread.is_alive():
+            return "a video is being made; wait for it"
+        return None
+
+    def _start_download(self, client) -> None:
+        """Make the selected episode's mp4 in the background and send it to ``client``, who clicked."""
+        busy = self._simulating()
+        if client is None or busy:
+            self.download_status.content = busy or ""
+            return
+        with self.lock:
+            entry = self._entry(self.method.value)
+        if entry is None:
+            self.download_status.content = "no recording selected"
+            return
+        self.download_thread = threading.Thread(target=send_video, args=(self, entry.path, client), daemon=True,
+                                                name="download")
+        self.download_thread.start()
+
     # live -----------------------------------------------------------------------
     def _start_live(self) -> None:
-        if self.live_thread is not None and self.live_thread.is_alive():
-            self.live_status.content = "a live run is going; Stop it first"
+        busy = self._simulating()
+        if busy:
+            self.live_status.content = busy
             return
         checkpoint = self.checkpoint.value
         if checkpoint not in self.listed_checkpoints:

@@ -31,6 +31,10 @@ of ``bvcf.evaluate``, no recording) next to the bare env's steps/s with
 random actions and the policy's own rate on the same observations, measured
 in the same run. Target: >= 100 closed-loop steps/s at 128 x 128.
 
+batched_eval: evaluation trials/s of UR5eGrasp-v1 with ``--num-envs`` 1 and 2
+(one worker process per env on the CPU), the privileged expert and IBVS,
+with and without the workers' start-up.
+
 web_open: seconds for the web app to open a 3000-step recording (read it
 and put its first step in the scene, plots and images), next to reading the
 same file's arrays with h5py alone. Target: <= 3 s.

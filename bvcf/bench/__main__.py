@@ -10,7 +10,8 @@ from bvcf.cli import run_command
 
 @dataclass
 class BenchConfig:
-    only: Optional[Literal["capture", "env_steps", "policy", "methods", "closed_loop", "web_open"]] = None
+    only: Optional[Literal["capture", "env_steps", "policy", "methods", "closed_loop", "batched_eval",
+                           "web_open"]] = None
     """run one section only"""
     resolution: int = 128
     repeats: int = 100
@@ -21,6 +22,7 @@ class BenchConfig:
 
 
 def main(cfg: BenchConfig) -> None:
+    from .batched_eval import bench_batched_eval
     from .capture import bench_capture
     from .closed_loop import bench_closed_loop
     from .env_steps import bench_env_steps
@@ -33,6 +35,7 @@ def main(cfg: BenchConfig) -> None:
                 "policy": lambda: bench_policy(64, cfg.repeats),
                 "methods": lambda: bench_methods(64),
                 "closed_loop": lambda: bench_closed_loop(cfg.resolution, cfg.steps),
+                "batched_eval": lambda: bench_batched_eval(),
                 "web_open": lambda: bench_web_open()}
     for name, run in sections.items():
         if cfg.only in (None, name):

@@ -4,7 +4,8 @@ A recording is one HDF5 file per episode (``*.h5``):
 
 - attributes: ``schema`` (:data:`SCHEMA_VERSION`), ``meta`` (JSON: method,
   task, disturbance, seed, success, completion_time, path_deviation (mean,
-  mm), peak_contact_force, control_dt, joint_names, image_stride, checkpoint);
+  mm), peak_contact_force, control_dt, joint_names, image_stride, checkpoint, and setting where the task
+  ran in a narrowed setting: its ``objects`` / ``pose_scale`` gym.make kwargs);
 - per control step t = 0..T-1, the state *before* the step's action:
   ``qpos`` (T, J), ``tcp`` (T, 7: position, wxyz), ``ft_wrench`` (T, 6),
   ``action`` (T, A), ``path_deviation`` (T,) mm to the reference path,
