@@ -211,6 +211,22 @@ def test_page_shows_the_scene_and_follows_the_timeline(tmp_path):
             boxes.sort()
             assert len(boxes) == 4 and all(a[1] <= b[0] for a, b in zip(boxes, boxes[1:])), boxes
             page.screenshot(path=str(tmp_path / "web.png"))
+            # the timeline opens in its own wide view (viser's expand button on a plot)
+            timeline = page.locator(".mantine-Paper-root", has=page.locator(".js-plotly-plot", has_text="wrist force"))
+            panel_width = timeline.last.bounding_box()["width"]
+            timeline.last.hover()
+            timeline.last.locator(".mantine-ActionIcon-root").click()
+            expanded = page.locator(".mantine-Modal-content .js-plotly-plot").first
+            expanded.wait_for(timeout=30_000)
+            page.wait_for_function("document.querySelectorAll('.mantine-Modal-content .annotation-text').length >= 4",
+                                   timeout=30_000)
+            width = expanded.bounding_box()["width"]
+            assert width >= 1.5 * panel_width and width >= 600, (width, panel_width)
+            titles = page.eval_on_selector_all(
+                ".mantine-Modal-content .annotation-text", "els => els.map(e => { const r = e.getBoundingClientRect();"
+                " return [r.top, r.bottom]; })")
+            titles.sort()
+            assert all(a[1] <= b[0] for a, b in zip(titles, titles[1:])), titles
             browser.close()
         assert (tmp_path / "web.png").stat().st_size > 10_000
     finally:
