@@ -262,17 +262,23 @@ def demo_shares(config: TrainConfig) -> list[tuple[Optional[str], Optional[int],
     return [share for share in shares if share[1] > 0]
 
 
+def demo_collections(config: TrainConfig) -> list[CollectConfig]:
+    """The collection that fills (or tops up) each share's folder of the default demonstrations, one per level;
+    none for a ``--demo-path``, which is used as it is."""
+    if config.demo_path is not None:
+        return []
+    return [CollectConfig(task=config.task, episodes=episodes, obs_mode="rgbd", disturbance=level,
+                          seed_start=DEMO_LEVEL_SEED_START[level], camera_size=config.camera_size, out=path.parent,
+                          action_noise=config.demo_action_noise, hold_steps=config.demo_hold_steps,
+                          objects=config.objects, pose_scale=config.pose_scale)
+            for level, episodes, path in demo_shares(config)]
+
+
 def ensure_demonstrations(config: TrainConfig) -> list[Path]:
     """The demonstration files; by default each level's collected, or topped up to its share, first."""
-    shares = demo_shares(config)
-    if config.demo_path is None:
-        for level, episodes, path in shares:
-            collect(CollectConfig(task=config.task, episodes=episodes, obs_mode="rgbd", disturbance=level,
-                                  seed_start=DEMO_LEVEL_SEED_START[level], camera_size=config.camera_size,
-                                  out=path.parent, action_noise=config.demo_action_noise,
-                                  hold_steps=config.demo_hold_steps, objects=config.objects,
-                                  pose_scale=config.pose_scale))
-    return [path for _, _, path in shares]
+    for collection in demo_collections(config):
+        collect(collection)
+    return [path for _, _, path in demo_shares(config)]
 
 
 def load_shares(config: TrainConfig):
