@@ -57,3 +57,19 @@ def test_a_failing_worker_reports_its_traceback():
     spec = EnvSpec("UR5eGrasp-v1", 32, disturbance="no_such_level")
     with pytest.raises(WorkerError, match="no_such_level"):
         list(run_episodes(spec, SEEDS[:2], env_policy=PrivilegedExpertPolicy, num_envs=2))
+
+
+def test_the_gpu_waves_loop_run_with_one_cpu_env_gives_the_single_env_episodes(tmp_path):
+    """The physx_cuda path's loop (waves of seeds in one batched env), exercised on the CPU with one env: the
+    same episodes, recordings and all, as the single-env path."""
+    from bvcf.batched_rollout import RecordingSpec, _run_waves
+
+    spec = EnvSpec("UR5eGrasp-v1", 32, level_disturbance("strong"), scene_camera=True)
+    meta = dict(method="expert", task="UR5eGrasp-v1")
+    one = list(run_episodes(spec, SEEDS[:2], env_policy=PrivilegedExpertPolicy,
+                            recording=RecordingSpec(tmp_path / "one", meta, "strong", 20)))
+    waves = list(_run_waves(spec, SEEDS[:2], None, PrivilegedExpertPolicy, 1,
+                            RecordingSpec(tmp_path / "waves", meta, "strong", 20), "cpu"))
+    assert outcomes(waves) == outcomes(one)
+    assert [r.recording.name for r in waves] == [r.recording.name for r in one]
+    assert all(r.recording.is_file() for r in waves)
