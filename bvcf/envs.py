@@ -84,17 +84,22 @@ class ManiSkillTorchRLEnv(EnvBase):
     """One of our tasks as a torchrl env: observations per :func:`flatten_observation`
     (``obs_mode="rgbd"``) or :func:`flatten_state` (``"state"``: no cameras, no rendering), plus
     ``object_estimate`` (the task's target pose with its position perturbed by ``ESTIMATE_NOISE_M``, the
-    input of state-based policies) and, where the task has one, ``goal_position``; ``action`` in [-1, 1]^7
+    input of state-based policies), ``target_pose`` (the true one: privileged, for a policy disclosed as reading
+    the state) and, where the task has one, ``goal_position``; ``action`` in [-1, 1]^7
     (``pd_ee_delta_pose``), ``reward`` (the task's normalised dense reward), ``done``/``terminated``
     (success)/``truncated`` (time limit) and ``success``. ``scene_camera=False`` renders the wrist camera alone
-    (no ``scene_rgb``/``scene_depth``): what a run needs that neither records nor reads the scene camera."""
+    (no ``scene_rgb``/``scene_depth``): what a run needs that neither records nor reads the scene camera.
+    Each reset takes the next seed, ``seed_stride`` on from the last (several envs of one training then draw
+    disjoint, interleaved seeds)."""
 
     def __init__(self, task: str = "UR5eGrasp-v1", num_envs: int = 1, camera_size: int = POLICY_CAMERA_SIZE,
                  disturbance: Optional[str] = None, sim_backend: str = "physx_cpu", seed: int = 0,
-                 obs_mode: str = "rgbd", scene_camera: bool = True, **kwargs):
+                 obs_mode: str = "rgbd", scene_camera: bool = True, seed_stride: int = 1, **kwargs):
         if obs_mode not in ("rgbd", "state"):
             raise ValueError(f"obs_mode must be 'rgbd' or 'state', got {obs_mode!r}")
-        self.obs_mode = obs_mode
+        if seed_stride < 1:
+            raise ValueError(f"seed_stride must be >= 1, got {seed_stride}")
+        self.obs_mode, self.seed_stride = obs_mode, seed_stride
         kwargs = dict(kwargs, obs_mode="rgbd" if obs_mode == "rgbd" else "state_dict",
                       control_mode="pd_ee_delta_pose", num_envs=num_envs,
                       camera_width=camera_size, camera_height=camera_size, sim_backend=sim_backend,
@@ -132,10 +137,12 @@ class ManiSkillTorchRLEnv(EnvBase):
         flat = flatten_observation(obs) if self.obs_mode == "rgbd" else flatten_state(obs)
         base = self._env.unwrapped
         if hasattr(base, "target_pose"):
-            pose = base.target_pose().clone()
+            true_pose = base.target_pose()
+            pose = true_pose.clone()
             noise = torch.randn(pose[:, :3].shape, generator=self._estimate_noise) * ESTIMATE_NOISE_M
             pose[:, :3] += noise.to(pose.device)
             flat["object_estimate"] = pose
+            flat["target_pose"] = true_pose.clone()
         return flat
 
     def _observation_td(self, obs: dict, success: torch.Tensor) -> TensorDict:
@@ -145,7 +152,7 @@ class ManiSkillTorchRLEnv(EnvBase):
 
     def _reset(self, tensordict: Optional[TensorDictBase] = None, **kwargs) -> TensorDict:
         td = self._reset_from(self._next_seed)
-        self._next_seed += 1
+        self._next_seed += self.seed_stride
         return td
 
     def reset_with_seeds(self, seeds: list[int]) -> TensorDict:

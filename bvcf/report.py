@@ -151,11 +151,16 @@ OLD_PROTOCOL_MARK = "(old protocol)"
 """beside a cell whose trials predate the fair protocol (docs/protocol.md): not comparable with the others"""
 
 
+ROW_NAMES = {EXPERT_LABEL: "privileged expert (reference: sees the true state)",
+             "rl_ppo": "rl_ppo (reads the state, no images)"}
+"""how a table names a row that reads more than the vision-based methods do"""
+
+
 def _table(rows: list[dict]) -> tuple[list[str], list[list[str]]]:
     body = []
     for row in rows:
-        method = ("privileged expert (reference: sees the true state)" if row["method"] == EXPERT_LABEL
-                  else row["method"]) + (f" {OLD_PROTOCOL_MARK}" if row.get("old_protocol") else "")
+        method = ROW_NAMES.get(row["method"], row["method"]) + (f" {OLD_PROTOCOL_MARK}" if row.get("old_protocol")
+                                                                 else "")
         low, high = row["interval"]
         error_low, error_high = row["trajectory_error_ci"]
         ratio, ratio_low, ratio_high = row["robustness"]

@@ -124,10 +124,12 @@ class TrainConfig:
     """go on with the run in --run-dir"""
     overwrite: bool = False
     """replace the run in --run-dir (without it, a folder holding a run is refused)"""
-    rl_frames: int = 100_000
+    rl_frames: int = 1_000_000
     """rl_ppo: the sample budget, simulator steps"""
     rl_frames_per_batch: int = 2_000
     """rl_ppo: steps collected per PPO update"""
+    rl_num_envs: int = 2
+    """rl_ppo: envs collecting side by side, one process each"""
     dagger_rounds: int = 0
     """DAgger: after training, this many rounds of rolling the policy out, labelling the states it visits with
     the privileged expert's commands (bvcf.data.dagger), and training on everything so far"""
@@ -162,7 +164,8 @@ def policy_fields(config: TrainConfig) -> dict:
                   instruction=task.instruction, state_token=config.state_token, image_size=config.camera_size,
                   task=config.task, goal=task_scaffold(config.task).goal,
                   total_frames=config.rl_frames,
-                  frames_per_batch=config.rl_frames_per_batch, minibatch=min(250, config.rl_frames_per_batch))
+                  frames_per_batch=config.rl_frames_per_batch, minibatch=min(250, config.rl_frames_per_batch),
+                  num_envs=config.rl_num_envs)
     for switch, changes in ABLATIONS.items():
         if getattr(config, switch):
             fields.update(changes)
@@ -170,7 +173,7 @@ def policy_fields(config: TrainConfig) -> dict:
 
 
 METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta", "rl_frames": "total_frames",
-                  "rl_frames_per_batch": "frames_per_batch", "state_token": "state_token"}
+                  "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "state_token": "state_token"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_action_noise", "demo_hold_steps", "epochs",
@@ -341,7 +344,7 @@ def check_config(config: TrainConfig) -> None:
     check_options_apply(config)
     config = with_task_budget(config)
     for name, low in (("camera_size", 8), ("demos", 1), ("epochs", 1), ("batch_size", 1), ("window", 1),
-                      ("checkpoint_every", 1), ("rl_frames", 1), ("rl_frames_per_batch", 1)):
+                      ("checkpoint_every", 1), ("rl_frames", 1), ("rl_frames_per_batch", 1), ("rl_num_envs", 1)):
         if getattr(config, name) < low:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(config, name)}")
     if config.dagger_rounds:

@@ -1,12 +1,15 @@
 """The RL-only baseline's trainer: torchrl PPO in the simulator (``python -m bvcf.train --method rl_ppo``).
 
 The policy (:class:`bvcf.baselines.rl_ppo.RLPPOPolicy`) learns from the task's normalised dense reward with
-torchrl's ``Collector``, ``GAE`` and ``ClipPPOLoss``, within a budget of simulator frames; checkpoints are in
-the format of :mod:`bvcf.train`, and ``--resume`` continues from the frames done.
+torchrl's ``Collector`` (over a ``ParallelEnv`` of ``num_envs`` processes), ``GAE`` and ``ClipPPOLoss``,
+within a budget of simulator frames; checkpoints are in the format of :mod:`bvcf.train`, and ``--resume``
+continues from the frames done. Env ``i`` of a run draws the seeds ``start + i``, ``start + i + num_envs``,
+... (:func:`bvcf.baselines.rl_ppo.rl_training_seed`), so no two envs meet one episode.
 """
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import torch
@@ -18,6 +21,55 @@ from bvcf.checkpoint import CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_
 from bvcf.envs import ManiSkillTorchRLEnv
 from bvcf.files import atomic_write_json
 from bvcf.rollout import evaluate_policy
+
+
+def rl_env(task: str, seed: int, seed_stride: int) -> ManiSkillTorchRLEnv:
+    """One training env: the state, no rendering."""
+    return ManiSkillTorchRLEnv(task, obs_mode="state", seed=seed, seed_stride=seed_stride)
+
+
+def training_envs(task: str, num_envs: int, first_seed: int):
+    """``num_envs`` training envs, one process each (torchrl ``ParallelEnv``), or one here."""
+    if num_envs == 1:
+        return rl_env(task, first_seed, 1)
+    from torchrl.envs import EnvCreator, ParallelEnv
+
+    return ParallelEnv(num_envs, [EnvCreator(partial(rl_env, task, first_seed + i, num_envs)) for i in range(num_envs)],
+                       mp_start_method="spawn")
+
+
+class ReturnScale:
+    """Rewards divided by the running standard deviation of the discounted return (gymnasium's
+    ``NormalizeReward``), per env, the return reset at each episode's end."""
+
+    def __init__(self, gamma: float, state: dict | None = None):
+        self.gamma = gamma
+        self.returns = None
+        self.count, self.mean, self.var = (state or {}).get("count", 0.0), (state or {}).get("mean", 0.0), \
+            (state or {}).get("var", 1.0)
+
+    def __call__(self, reward: torch.Tensor, done: torch.Tensor) -> torch.Tensor:
+        """``reward``, ``done``: (*envs, time, 1), as a collector's batch holds them; returns the scaled
+        rewards."""
+        steps, finished = reward.movedim(-2, 0), done.movedim(-2, 0)
+        if self.returns is None or self.returns.shape != steps.shape[1:]:
+            self.returns = torch.zeros(steps.shape[1:])
+        seen = []
+        for t in range(steps.shape[0]):
+            self.returns = self.gamma * self.returns + steps[t]
+            seen.append(self.returns.clone())
+            self.returns = self.returns * (~finished[t]).float()
+        values = torch.stack(seen).double()
+        n, mean, var = values.numel(), float(values.mean()), float(values.var(unbiased=False))
+        total = self.count + n
+        delta = mean - self.mean
+        self.var = (self.var * self.count + var * n + delta**2 * self.count * n / total) / total
+        self.mean += delta * n / total
+        self.count = total
+        return reward / (self.var**0.5 + 1e-8)
+
+    def state(self) -> dict:
+        return dict(count=self.count, mean=self.mean, var=self.var)
 
 
 def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig) -> dict:
@@ -37,16 +89,18 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
                               critic_coeff=1.0, loss_critic_type="smooth_l1", normalize_advantage=True)
     advantage = GAE(gamma=c.gamma, lmbda=c.gae_lambda, value_network=policy.value, average_gae=False)
     optimizer = torch.optim.Adam(loss_module.parameters(), lr=c.lr)
-    frames, resumed = 0, None
+    frames, resumed, scale_state = 0, None, None
     if config.resume and checkpoint_path.exists():
         checkpoint = resume_checkpoint(checkpoint_path, identity)
         policy.load_state_dict(checkpoint["model"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         torch.set_rng_state(checkpoint["rng"][0])
         frames = checkpoint["step"]
+        scale_state = checkpoint.get("return_scale")
         resumed = checkpoint
     clock = TrainingClock(resumed)
-    env = ManiSkillTorchRLEnv(config.task, obs_mode="state", seed=rl_training_seed(config.seed, frames))
+    return_scale = ReturnScale(c.gamma, scale_state) if c.normalize_rewards else None
+    env = training_envs(config.task, c.num_envs, rl_training_seed(config.seed, frames))
     remaining = c.total_frames - frames
     if config.stop_after_steps is not None:
         remaining = min(remaining, config.stop_after_steps - frames)
@@ -58,6 +112,9 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
         buffer = ReplayBuffer(storage=LazyTensorStorage(c.frames_per_batch), sampler=SamplerWithoutReplacement(),
                               batch_size=c.minibatch)
         for data in collector:
+            raw_reward = data["next", "reward"].clone()
+            if return_scale is not None:
+                data["next", "reward"] = return_scale(raw_reward, data["next", "done"])
             for _ in range(c.epochs):
                 with torch.no_grad():
                     advantage(data)
@@ -69,11 +126,12 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
                     loss.backward()
                     nn.utils.clip_grad_norm_(loss_module.parameters(), 1.0)
                     optimizer.step()
+            policy.update_normalization(data)  # after the update: a batch is learnt with the statistics it met
             frames += data.numel()
             done = data["next", "done"]
             episodes = int(done.sum())
             successes = int((data["next", "success"] & done).sum())
-            reward = float(data["next", "reward"].mean())
+            reward = float(raw_reward.mean())
             for name, value in dict(reward=reward, loss_objective=float(terms["loss_objective"].detach()),
                                     loss_critic=float(terms["loss_critic"].detach()),
                                     loss_entropy=float(terms["loss_entropy"].detach())).items():
@@ -84,13 +142,14 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
             progress.set_postfix(reward=f"{reward:.3f}", episodes=episodes, successes=successes)
             atomic_save(dict(identity=identity, model=policy.state_dict(), optimizer=optimizer.state_dict(),
                              step=frames, rng=[torch.get_rng_state()],
+                             return_scale=return_scale.state() if return_scale is not None else None,
                              train_wall_s=clock.seconds(),
                              train_config=plain_config(config)), checkpoint_path)
             if frames >= c.total_frames or (config.stop_after_steps is not None and frames >= config.stop_after_steps):
                 break
         collector.shutdown()
     progress.close()
-    env.close()
+    env.close(raise_if_closed=False)  # the collector may have closed it
     result: dict = dict(finished=frames >= c.total_frames, steps=frames, sample_budget=c.total_frames,
                         train_wall_s=round(clock.seconds(), 1), collect_wall_s=0.0)
     if config.eval_episodes > 0 and frames >= c.total_frames:

@@ -142,7 +142,8 @@ def test_rl_ppo_trains_in_the_simulator_checkpoints_resumes_and_acts_without_ima
     from bvcf.envs import ManiSkillTorchRLEnv
     from bvcf.checkpoint import load_policy
 
-    config = TrainConfig(method="rl_ppo", rl_frames=400, rl_frames_per_batch=200, run_dir=tmp_path, eval_episodes=0)
+    config = TrainConfig(method="rl_ppo", rl_frames=400, rl_frames_per_batch=200, rl_num_envs=2, run_dir=tmp_path,
+                         eval_episodes=0)
     first = train(dataclasses.replace(config, stop_after_steps=200))
     assert first["steps"] == 200
     resumed = train(dataclasses.replace(config, resume=True))
@@ -152,6 +153,10 @@ def test_rl_ppo_trains_in_the_simulator_checkpoints_resumes_and_acts_without_ima
     assert list((tmp_path / "tb").iterdir())  # the training curve
     policy, identity = load_policy(tmp_path / "checkpoint.pt")
     assert identity["method"] == "rl_ppo" and "rgb" not in policy.required_keys
+    assert "target_pose" in policy.required_keys  # the state, as ManiSkill's PPO reads it
+    norm = policy.state_vector.norm
+    assert float(norm.count) == 400 and bool((norm.var > 0).all())  # the running statistics are in the checkpoint
+    assert torch.load(tmp_path / "checkpoint.pt", weights_only=True)["return_scale"]["count"] > 0
     env = ManiSkillTorchRLEnv("UR5eGrasp-v1", camera_size=32)
     obs = env.reset()
     action = policy.act(obs)["action"]
@@ -269,3 +274,38 @@ def test_no_method_on_any_task_evaluates_on_a_test_seed_while_training(demos, tm
     train(TrainConfig(method="rl_ppo", rl_frames=40, rl_frames_per_batch=20, eval_episodes=2,
                       run_dir=tmp_path / "ppo"))
     assert used and not set(used) & set(TEST_SEEDS)
+
+
+def test_ppo_normalisers_match_their_closed_forms_and_the_training_envs_draw_disjoint_seeds():
+    from bvcf.baselines.rl_ppo import RunningNorm
+    from bvcf.train_ppo import ReturnScale
+
+    g = torch.Generator().manual_seed(0)
+    data = torch.randn(300, 5, generator=g) * torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0]) + 7.0
+    norm = RunningNorm(5)
+    for chunk in data.split(70):
+        norm.update(chunk)
+    torch.testing.assert_close(norm.mean.float(), data.mean(0))
+    torch.testing.assert_close(norm.var.float(), data.var(0, unbiased=False))
+    assert float(norm(data).std(0).mean()) == pytest.approx(1.0, abs=0.01)
+    assert torch.equal(RunningNorm(5, enabled=False)(data), data)
+
+    reward = torch.ones(2, 6, 1)
+    done = torch.zeros(2, 6, 1, dtype=torch.bool)
+    done[:, 2] = True
+    scale = ReturnScale(gamma=0.5)
+    scaled = scale(reward, done)
+    returns = torch.tensor([1.0, 1.5, 1.75, 1.0, 1.5, 1.75]).repeat(2).double()  # reset after each episode
+    assert scale.var == pytest.approx(float(returns.var(unbiased=False)))
+    torch.testing.assert_close(scaled, reward / (scale.var ** 0.5 + 1e-8))
+
+    from bvcf.envs import ManiSkillTorchRLEnv
+
+    envs = [ManiSkillTorchRLEnv("UR5eGrasp-v1", obs_mode="state", seed=100 + i, seed_stride=2) for i in range(2)]
+    seeds = [[] for _ in envs]
+    for env, drawn in zip(envs, seeds):
+        for _ in range(3):
+            drawn.append(env._next_seed)
+            env.reset()
+        env.close()
+    assert seeds == [[100, 102, 104], [101, 103, 105]]

@@ -1,21 +1,29 @@
-"""RL-only control: PPO on proprioception, wrist F/T and a noisy object-pose estimate (no images).
+"""RL-only control: PPO on the state (no images), the recipe of ManiSkill's PPO baseline adapted to the CPU.
 
 PPO (Schulman et al., 2017) from torchrl, as in its ``sota-implementations/ppo``:
 a ``Collector`` gathers ``frames_per_batch`` steps of the task in the
 simulator (``bvcf.envs.ManiSkillTorchRLEnv(obs_mode="state")``: no
-rendering) with the task's normalised dense reward, ``GAE`` computes the
-advantages, and ``ClipPPOLoss`` (clipped surrogate, value loss, entropy
-bonus) is minimised over ``epochs`` passes of minibatches. The actor is a
-tanh-Gaussian over the normalised ``pd_ee_delta_pose`` action; it acts with
-the distribution's mode. The observation is the arm's joint positions and
-velocities, the TCP pose, the wrist wrench (scaled by 1/10) and
-``object_estimate`` (the target's pose with 5 mm of noise on its position),
-plus the goal position where the task has one. It learns from the simulator,
-not from demonstrations; ``total_frames`` is its sample budget.
+rendering), ``num_envs`` envs side by side (torchrl ``ParallelEnv``, one
+process each: ManiSkill's CPU simulation holds one scene per process), with the
+task's normalised dense reward, ``GAE`` computes the advantages, and
+``ClipPPOLoss`` (clipped surrogate, value loss, entropy bonus) is minimised
+over ``epochs`` passes of minibatches. As ManiSkill's PPO does, it reads the
+state: the arm's joint positions and velocities, the TCP pose, the wrist
+wrench and, with ``privileged`` (the default), the task's true target pose
+(``target_pose``: privileged information no vision-based method gets, stated
+beside its row), else ``object_estimate`` (5 mm of noise on the position),
+plus the goal position where the task has one. Observations are normalised by
+running statistics kept in the policy (updated after each batch's update, so a
+batch is learnt from with the statistics it was collected with, and frozen
+when acting), and rewards by the running standard deviation of the discounted
+return (as gymnasium's ``NormalizeReward``). The actor is a tanh-Gaussian over
+the normalised ``pd_ee_delta_pose`` action; it acts with the distribution's
+mode. It learns from the simulator, not from demonstrations; ``total_frames``
+is its sample budget.
 
 Its trainer is :mod:`bvcf.train_ppo`: checkpoints have the format of
 :mod:`bvcf.train` (and are loaded the same way); ``--resume`` goes on from
-the frames done, in a freshly reset env.
+the frames done, in freshly reset envs.
 """
 
 from __future__ import annotations
@@ -41,8 +49,8 @@ def rl_training_seed(run_seed: int, frames: int) -> int:
     return RL_SEED_BASE * (run_seed + 1) + frames
 
 
-STATE_KEYS = ("qpos", "qvel", "tcp_pose", "ft_wrench", "object_estimate")
-FORCE_SCALE = 0.1  # N -> the order of the other inputs
+PROPRIO_KEYS = ("qpos", "qvel", "tcp_pose", "ft_wrench")
+FORCE_SCALE = 0.1  # N -> the order of the other inputs (before the running normalisation)
 
 
 @dataclass
@@ -50,8 +58,14 @@ class RLPPOConfig:
     goal: bool = False
     """the task has a goal_position (UR5eDynamicOps-v1); set by bvcf.train"""
     hidden: int = 256
-    total_frames: int = 100_000
+    total_frames: int = 1_000_000
     frames_per_batch: int = 2_000
+    num_envs: int = 2
+    """envs collecting side by side, one process each (1: in the training process)"""
+    privileged: bool = True
+    """read the true target pose (the state, as ManiSkill's PPO baseline); False: the 5 mm-noise estimate"""
+    normalize_observations: bool = True
+    normalize_rewards: bool = True
     epochs: int = 8
     minibatch: int = 250
     lr: float = 3e-4
@@ -66,12 +80,48 @@ def _mlp(inputs: int, hidden: int, outputs: int) -> nn.Sequential:
                          nn.Linear(hidden, outputs))
 
 
+class RunningNorm(nn.Module):
+    """(x - mean) / std per feature from every sample :meth:`update` has seen (parallel Welford), clipped to
+    +-``clip``; the statistics are buffers, so a checkpoint carries them. ``enabled=False``: the identity."""
+
+    def __init__(self, dim: int, enabled: bool = True, clip: float = 10.0):
+        super().__init__()
+        self.enabled, self.clip = enabled, clip
+        self.register_buffer("count", torch.zeros((), dtype=torch.float64))
+        self.register_buffer("mean", torch.zeros(dim, dtype=torch.float64))
+        self.register_buffer("var", torch.ones(dim, dtype=torch.float64))
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        x = x.reshape(-1, x.shape[-1]).double()
+        n, mean, var = x.shape[0], x.mean(0), x.var(0, unbiased=False)
+        total = self.count + n
+        delta = mean - self.mean
+        self.var.copy_((self.var * self.count + var * n + delta**2 * self.count * n / total) / total)
+        self.mean.add_(delta * n / total)
+        self.count.copy_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if not self.enabled or self.count == 0:
+            return x
+        return ((x - self.mean.to(x.dtype)) / (self.var.to(x.dtype) + 1e-8).sqrt()).clamp(-self.clip, self.clip)
+
+
 class StateVector(nn.Module):
-    def forward(self, qpos, qvel, tcp_pose, ft_wrench, object_estimate, goal_position=None):
-        parts = [qpos, qvel, tcp_pose, FORCE_SCALE * ft_wrench, object_estimate]
+    """The state keys (``target`` is the true target pose or its estimate) concatenated, then normalised."""
+
+    def __init__(self, norm: RunningNorm):
+        super().__init__()
+        self.norm = norm
+
+    def raw(self, qpos, qvel, tcp_pose, ft_wrench, target, goal_position=None) -> torch.Tensor:
+        parts = [qpos, qvel, tcp_pose, FORCE_SCALE * ft_wrench, target]
         if goal_position is not None:
             parts.append(goal_position)
         return torch.cat([p.float() for p in parts], -1)
+
+    def forward(self, *keys) -> torch.Tensor:
+        return self.norm(self.raw(*keys))
 
 
 @register_policy("rl_ppo", RLPPOConfig)
@@ -85,7 +135,8 @@ class RLPPOPolicy(Policy):
         self.config = c = config or RLPPOConfig()
         keys = list(self.required_keys)
         dim = state_size(PROPRIO_SIZES) + ESTIMATE_SIZE + (GOAL_SIZE if c.goal else 0)
-        self.state = TensorDictModule(StateVector(), in_keys=keys, out_keys=["observation"])
+        self.state_vector = StateVector(RunningNorm(dim, enabled=c.normalize_observations))
+        self.state = TensorDictModule(self.state_vector, in_keys=keys, out_keys=["observation"])
         self.actor_net = nn.Sequential(_mlp(dim, c.hidden, 2 * ACTION_DIM), NormalParamExtractor())
         self.critic_net = _mlp(dim, c.hidden, 1)
         self.actor = ProbabilisticActor(
@@ -97,7 +148,14 @@ class RLPPOPolicy(Policy):
 
     @property
     def required_keys(self) -> tuple[str, ...]:
-        return STATE_KEYS + (("goal_position",) if self.config.goal else ())
+        target = "target_pose" if self.config.privileged else "object_estimate"
+        return PROPRIO_KEYS + (target,) + (("goal_position",) if self.config.goal else ())
+
+    @torch.no_grad()
+    def update_normalization(self, data: TensorDict) -> None:
+        """Fold the observations of a collected batch into the running statistics."""
+        keys = [data[key] for key in self.required_keys]
+        self.state_vector.norm.update(self.state_vector.raw(*keys))
 
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
         """Nothing to forget: the policy is a function of the current state."""
