@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import multiprocessing
 import time
-import traceback
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Optional
@@ -35,6 +34,7 @@ from bvcf.data.recording import EpisodeRecorder, recording_name
 from bvcf.data.video import VideoSpec, observation_frame
 from bvcf.envs import ManiSkillTorchRLEnv
 from bvcf.rollout import EpisodeStepper, closed_loop_threads
+from bvcf.worker_process import WorkerError, WorkerProcess  # noqa: F401  WorkerError: what its workers raise
 
 EPISODE_METRICS = ("completion_time", "path_deviation", "peak_contact_force")
 """the task's end-of-episode metrics an :class:`EpisodeResult` carries (``info`` keys, env 0)"""
@@ -67,6 +67,11 @@ class RecordingSpec:
     level: str
     """the disturbance level the recording is named by"""
     image_stride: int = 10
+
+    def path(self, seed: int) -> Path:
+        """Where the episode of ``seed`` is saved (``recording_name``'s name under ``folder``)."""
+        return Path(self.folder) / recording_name(self.meta.get("method", "policy"), self.meta["task"], self.level,
+                                                  seed)
 
 
 @dataclass
@@ -157,9 +162,7 @@ class _Episodes:
         info = self.env.maniskill_env.unwrapped.get_info()
         path = None
         if self.recorder is not None:
-            path = Path(self.recording.folder) / recording_name(self.recording.meta.get("method", "policy"),
-                                                                self.recording.meta["task"], self.recording.level,
-                                                                self.seed)
+            path = self.recording.path(self.seed)
             self.recorder.finish(info).save(path)
         video = None
         if self.film is not None:
@@ -172,72 +175,23 @@ class _Episodes:
                              time.perf_counter() - self.started, self.policy_s, s.record_s + self.film_s, path,
                              video)
 
+    def begin_remote(self, seed: int) -> dict:
+        """:meth:`begin` across a process boundary: the observation as numpy arrays."""
+        return _to_numpy(self.begin(seed).exclude(*DONE_KEYS))
+
+    def step_remote(self, args: tuple):
+        """:meth:`step` across a process boundary, ``args`` = (the policy's output as numpy arrays or None,
+        its share of the act time): the episode's result when it ended, else the next observation."""
+        out, policy_s = args
+        done = self.step(None if out is None else _from_numpy(out), policy_s)
+        return self.result() if done else _to_numpy(self.stepper.obs)
+
     def close(self) -> None:
         if self.film is not None:
             self.film.discard()  # an episode that did not end: no video
         self.env.close()
 
 
-def _worker(conn, spec: EnvSpec, recording: Optional[RecordingSpec], env_policy: Optional[Callable],
-            first_seed: int, video: Optional[VideoSpec] = None) -> None:
-    """A worker process: one :class:`_Episodes`, driven over ``conn``; replies ("ok", value) or
-    ("error", traceback)."""
-    torch.set_num_threads(1)
-    try:
-        episodes = _Episodes(spec, recording, env_policy, first_seed, video)
-        conn.send(("ok", None))
-        while True:
-            command, args = conn.recv()
-            if command == "close":
-                episodes.close()
-                conn.send(("ok", None))
-                return
-            if command == "begin":
-                conn.send(("ok", _to_numpy(episodes.begin(args).exclude(*DONE_KEYS))))
-            elif command == "step":
-                out, policy_s = args
-                done = episodes.step(None if out is None else _from_numpy(out), policy_s)
-                conn.send(("ok", episodes.result() if done else _to_numpy(episodes.stepper.obs)))
-    except Exception:  # noqa: BLE001  the driver re-raises it with the worker's traceback
-        conn.send(("error", traceback.format_exc()))
-
-
-class WorkerError(RuntimeError):
-    """An episode worker process failed; the message holds its traceback."""
-
-
-class _Worker:
-    def __init__(self, context, index: int, *args):
-        self.index = index
-        self.conn, child = context.Pipe()
-        self.process = context.Process(target=_worker, args=(child, *args), daemon=True,
-                                       name=f"bvcf-episodes-{index}")
-        self.process.start()
-        child.close()
-
-    def send(self, command: str, args=None) -> None:
-        self.conn.send((command, args))
-
-    def receive(self):
-        try:
-            status, value = self.conn.recv()
-        except EOFError:
-            raise WorkerError(f"episode worker {self.index} died (exit code {self.process.exitcode})") from None
-        if status == "error":
-            raise WorkerError(f"episode worker {self.index} failed:\n{value}")
-        return value
-
-    def close(self) -> None:
-        if self.process.is_alive():
-            try:
-                self.send("close")
-                self.conn.poll(30) and self.conn.recv()
-            except (OSError, EOFError):
-                pass
-        self.process.join(5)
-        if self.process.is_alive():
-            self.process.terminate()
-        self.conn.close()
 
 
 def run_episodes(spec: EnvSpec, seeds: Iterable[int], policy=None, env_policy: Optional[Callable] = None,
@@ -288,7 +242,8 @@ def _run_in_process(spec, seeds, policy, env_policy, recording, device, video=No
 
 def _run_workers(spec, seeds, policy, env_policy, n, recording, device, video=None) -> Iterator[EpisodeResult]:
     context = multiprocessing.get_context("spawn")
-    workers = [_Worker(context, k, spec, recording, env_policy, seeds[k], video) for k in range(n)]
+    workers = [WorkerProcess(context, f"episode worker {k}", _Episodes, spec, recording, env_policy, seeds[k], video)
+               for k in range(n)]
     try:
         for worker in workers:
             worker.receive()
@@ -299,7 +254,7 @@ def _run_workers(spec, seeds, policy, env_policy, n, recording, device, video=No
             seed = next(pending, None)
             if seed is None:
                 return False
-            workers[row].send("begin", seed)
+            workers[row].send("begin_remote", seed)
             obs[row] = _from_numpy(workers[row].receive())
             return True
 
@@ -311,10 +266,10 @@ def _run_workers(spec, seeds, policy, env_policy, n, recording, device, video=No
                 if policy is not None:
                     out, policy_s = _act(policy, torch.cat([obs[row] for row in range(n)]), device)
                     for row in active:
-                        workers[row].send("step", (_to_numpy(out[row:row + 1]), policy_s / len(active)))
+                        workers[row].send("step_remote", (_to_numpy(out[row:row + 1]), policy_s / len(active)))
                 else:
                     for row in active:
-                        workers[row].send("step", (None, 0.0))
+                        workers[row].send("step_remote", (None, 0.0))
                 for row in list(active):
                     reply = workers[row].receive()
                     if isinstance(reply, EpisodeResult):
@@ -390,9 +345,7 @@ def _run_waves(spec, seeds, policy, env_policy, n, recording, device, video=None
                         for i in finished:
                             path = None
                             if recorders[i] is not None:
-                                path = Path(recording.folder) / recording_name(
-                                    recording.meta.get("method", "policy"), recording.meta["task"], recording.level,
-                                    wave[i])
+                                path = recording.path(wave[i])
                                 recorders[i].finish(info).save(path)
                             filmed = films[i].close() if films[i] is not None else None
                             ended[i] = EpisodeResult(wave[i], first_success[i] is not None, first_success[i],

@@ -38,6 +38,7 @@ from bvcf.files import atomic_write_json
 from bvcf.tasks import TASK_IDS, make_task, setting_options
 from bvcf.tasks.disturbances import PRESETS
 from bvcf.tasks.experts import EXPERTS, run_expert_episode
+from bvcf.worker_process import WorkerProcess
 
 CONTROL_MODE = "pd_ee_delta_pose"
 MANIFEST = "collect_manifest.json"
@@ -285,24 +286,6 @@ class _Recorder:
         self.env.close()
 
 
-def _recorder_worker(conn, config: CollectConfig, folder: Path, part: Path) -> None:
-    """A worker process of a parallel collection: ("run", seed) -> success, ("finish", keep) -> None."""
-    import traceback
-
-    torch.set_num_threads(1)
-    try:
-        recorder = _Recorder(config, folder, part)
-        while True:
-            command, arg = conn.recv()
-            if command == "close":
-                recorder.close()
-                conn.send(("ok", None))
-                return
-            conn.send(("ok", recorder.run(arg) if command == "run" else recorder.finish(arg)))
-    except Exception:  # noqa: BLE001  the driver raises it with the worker's traceback
-        conn.send(("error", traceback.format_exc()))
-
-
 def collect(config: CollectConfig) -> CollectResult:
     check_config(config)
     collection = Collection(config)
@@ -356,24 +339,9 @@ def _collect_in_workers(config, collection, done, kept, attempts_left, progress)
     context = multiprocessing.get_context("spawn")
     base = collection.next_part()
     number = int(base.name.rsplit(".part", 1)[1])
-    workers = []
-    for k in range(config.num_envs):
-        conn, child = context.Pipe()
-        part = base.with_name(f"{collection.stem}.part{number + k:03d}")
-        process = context.Process(target=_recorder_worker, args=(child, config, collection.folder, part),
-                                  daemon=True)
-        process.start()
-        child.close()
-        workers.append((conn, process))
-
-    def receive(k: int):
-        try:
-            status, value = workers[k][0].recv()
-        except EOFError:
-            raise RuntimeError(f"collection worker {k} died (exit code {workers[k][1].exitcode})") from None
-        if status == "error":
-            raise RuntimeError(f"collection worker {k} failed:\n{value}")
-        return value
+    workers = [WorkerProcess(context, f"collection worker {k}", _Recorder, config, collection.folder,
+                             base.with_name(f"{collection.stem}.part{number + k:03d}"))
+               for k in range(config.num_envs)]
 
     def seeds():
         seed = config.seed_start
@@ -388,38 +356,33 @@ def _collect_in_workers(config, collection, done, kept, attempts_left, progress)
     outcomes: dict[int, tuple[int, bool]] = {}  # seed -> (worker, success), waiting to be settled in order
     handed = 0
     try:
+        for worker in workers:
+            worker.receive()  # built
         while True:
             waiting = {worker for worker, _ in outcomes.values()}  # holds an episode not yet kept or dropped
             for k in range(config.num_envs):
                 if k not in running and k not in waiting and handed < attempts_left and kept < config.episodes:
                     running[k] = next(upcoming)
                     handed += 1
-                    workers[k][0].send(("run", running[k]))
+                    workers[k].send("run", running[k])
             if not running and not outcomes:
                 return kept
             for k in list(running):
-                outcomes[running.pop(k)] = (k, receive(k))
+                outcomes[running.pop(k)] = (k, workers[k].receive())
                 # settle every outcome whose lower seeds are all settled
                 while outcomes and min(outcomes) == min(set(outcomes) | set(running.values())):
                     seed = min(outcomes)
                     worker, success = outcomes.pop(seed)
                     wanted = kept < config.episodes
                     keep = wanted and (success or config.keep_failures)
-                    workers[worker][0].send(("finish", keep))
-                    receive(worker)
+                    workers[worker].send("finish", keep)
+                    workers[worker].receive()
                     if wanted:
                         _note(config, collection, done, seed, keep, progress)
                         kept += keep
     finally:
-        for conn, process in workers:
-            try:
-                conn.send(("close", None))
-                conn.poll(30) and conn.recv()
-            except (OSError, EOFError):
-                pass
-            process.join(5)
-            if process.is_alive():
-                process.terminate()
+        for worker in workers:
+            worker.close()
 
 
 def main(config: CollectConfig) -> None:
