@@ -24,7 +24,7 @@ import multiprocessing
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Iterator, Optional
+from typing import Callable, Iterable, Iterator, Optional, Union
 
 import numpy as np
 import torch
@@ -34,6 +34,7 @@ from bvcf.data.recording import EpisodeRecorder, recording_name
 from bvcf.data.video import VideoSpec, observation_frame
 from bvcf.envs import ManiSkillTorchRLEnv
 from bvcf.rollout import EpisodeStepper, closed_loop_threads
+from bvcf.tasks.disturbances import DisturbanceConfig
 from bvcf.worker_process import WorkerError, WorkerProcess  # noqa: F401  WorkerError: what its workers raise
 
 EPISODE_METRICS = ("completion_time", "path_deviation", "peak_contact_force")
@@ -46,8 +47,8 @@ class EnvSpec:
 
     task: str
     camera_size: int
-    disturbance: Optional[str] = None
-    """a preset name, or None for the task's own level"""
+    disturbance: Union[str, DisturbanceConfig, None] = None
+    """a preset name or a config (bvcf.tasks.disturbances), or None for the task's own level"""
     scene_camera: bool = False
     sim_backend: str = "physx_cpu"
 

@@ -18,6 +18,7 @@ from torchrl.envs import EnvBase
 
 import bvcf  # noqa: F401  registers the tasks
 from bvcf.tasks import make_task
+from bvcf.tasks.disturbances import DisturbanceConfig
 
 WRIST, SCENE = "wrist_camera", "scene_camera"
 PROPRIO_SIZES = dict(qpos=8, qvel=8, tcp_pose=7, ft_wrench=6)
@@ -93,7 +94,7 @@ class ManiSkillTorchRLEnv(EnvBase):
     disjoint, interleaved seeds)."""
 
     def __init__(self, task: str = "UR5eGrasp-v1", num_envs: int = 1, camera_size: int = POLICY_CAMERA_SIZE,
-                 disturbance: Optional[str] = None, sim_backend: str = "physx_cpu", seed: int = 0,
+                 disturbance: Optional[str | DisturbanceConfig] = None, sim_backend: str = "physx_cpu", seed: int = 0,
                  obs_mode: str = "rgbd", scene_camera: bool = True, seed_stride: int = 1, **kwargs):
         if obs_mode not in ("rgbd", "state"):
             raise ValueError(f"obs_mode must be 'rgbd' or 'state', got {obs_mode!r}")

@@ -1,0 +1,34 @@
+"""``python -m bvcf.sweep``: each disturbance knob alone, its csv and figure."""
+
+import csv
+
+import pytest
+
+from bvcf.sweep import SweepConfig, knob_disturbance, sweep
+from bvcf.tasks.disturbances import PRESETS
+
+
+def test_a_knob_at_scale_one_is_strongs_setting_of_it_and_leaves_every_other_knob_off():
+    occlusion = knob_disturbance("occlusion", 1.0)
+    assert occlusion.occlusion_prob == PRESETS["strong"].occlusion_prob
+    assert occlusion.rgb_noise_std == 0 and occlusion.action_delay_steps == 0
+    assert knob_disturbance("occlusion", 2.0).occlusion_prob == 1.0  # a probability stays one
+    assert knob_disturbance("delay", 1.5).action_delay_steps == 3
+    assert knob_disturbance("push", 0.5).push_rate_hz == PRESETS["strong"].push_rate_hz
+    assert knob_disturbance("push", 0.0) == PRESETS["none"]
+    with pytest.raises(ValueError, match="valid: sensor_noise"):
+        knob_disturbance("wind", 1.0)
+
+
+def test_the_sweep_on_two_seeds_and_two_points_writes_its_csv_and_figure(tmp_path):
+    config = SweepConfig(methods=("expert",), knobs=("delay",), scales=(0.0, 2.0), trials=2, seed_start=90000,
+                         out=tmp_path)
+    rows = sweep(config)
+    assert [(r["knob"], r["scale"], r["trials"]) for r in rows] == [("delay", 0.0, 2), ("delay", 2.0, 2)]
+    with open(tmp_path / "UR5eGrasp-v1.csv") as f:
+        table = list(csv.DictReader(f))
+    assert [float(r["scale"]) for r in table] == [0.0, 2.0]
+    assert '"action_delay_steps": 4' in table[1]["values"]
+    assert (tmp_path / "UR5eGrasp-v1.png").stat().st_size > 10_000
+    assert "| expert | delay | 2 |" in (tmp_path / "README.md").read_text()
+    assert sweep(config) == rows  # finished cells are not run again
