@@ -174,6 +174,15 @@ def resume_checkpoint(path: Path, identity: dict) -> dict:
     return checkpoint
 
 
+def saved_policy_fields(identity: dict) -> dict:
+    """The policy config a checkpoint was trained with: its saved fields, and for a field added to the config
+    since it was written, the value it then had (the config class's ``added_fields``), never today's default."""
+    saved = identity.get("policy", {})
+    config_class = METHODS[identity["method"]][0] if identity.get("method") in METHODS else None
+    added = getattr(config_class, "added_fields", {}) if saved else {}
+    return {**added, **saved}
+
+
 def load_policy(path: Path, device: str = "cpu") -> tuple[Any, dict]:
     """(policy in eval mode, the checkpoint's identity: method, task, camera_size, policy config)."""
 
@@ -183,7 +192,7 @@ def load_policy(path: Path, device: str = "cpu") -> tuple[Any, dict]:
     identity = checkpoint["identity"]
     check_current(path, identity)
     try:
-        policy = build_policy(identity["method"], method_config(identity["method"], **identity.get("policy", {})))
+        policy = build_policy(identity["method"], method_config(identity["method"], **saved_policy_fields(identity)))
         policy.load_state_dict(checkpoint["model"])
     except (KeyError, TypeError, RuntimeError, ValueError) as error:
         raise CheckpointError(f"{path}: does not fit {identity['method']} ({_first_line(error)})") from None

@@ -62,9 +62,10 @@ def point_mass_run(control, start_error, delay: int, steps: int = 80):
     return torch.cat(errors), torch.tensor(values)
 
 
-@pytest.mark.parametrize("delay", [0, 1])
+@pytest.mark.parametrize("delay", [0, 1, 2])
 @pytest.mark.parametrize("start", [(0.002, 0.0, 0.0), (0.08, -0.05, 0.12), (-0.3, 0.01, 0.0)])
 def test_the_control_branch_at_its_default_gains_converges_monotonically_under_delay(delay, start):
+    """The default branch is designed for two steps of delay, the tasks' ``strong`` level."""
     control = SlidingModeImpedance()
     errors, values = point_mass_run(control, start, delay)
     start_error = errors[0]
@@ -74,6 +75,17 @@ def test_the_control_branch_at_its_default_gains_converges_monotonically_under_d
     assert bool((progress[1:] <= progress[:-1] + 1e-7).all()), "the error grew"
     assert float(errors[-1].norm()) < 0.01 * float(start_error.norm())
     assert bool((values[1:] <= values[:-1] * (1 + 1e-5) + 1e-12).all()), "V grew (eq. 4 in discrete form)"
+
+
+def test_the_gain_designed_for_one_step_of_delay_overshoots_under_two():
+    """What designing the gain for the task's delay buys: 0.22, within one step's bound, rings at two steps."""
+    control = SlidingModeImpedance(servo_gain=0.22, delay_steps=1)
+    errors, _ = point_mass_run(control, (0.05, 0, 0), delay=2, steps=60)
+    assert float(errors[:, 0].min()) < -0.001
+    from bvcf.model.control import max_servo_gain
+    assert max_servo_gain(1) == 0.25 and abs(max_servo_gain(2) - 4 / 27) < 1e-12
+    with pytest.raises(ValueError, match="for 2 steps of delay"):
+        SlidingModeImpedance(servo_gain=0.22, delay_steps=2)
 
 
 def test_the_deadbeat_gain_the_branch_used_to_have_oscillates_under_one_step_of_delay():
@@ -352,3 +364,65 @@ def test_the_window_recurrence_of_act_is_the_lstm_from_a_zero_state():
         for env, count in enumerate(counts.tolist()):
             torch.testing.assert_close(mixed[env], temporal.recur(updated[env:env + 1, -count:])[0][0, -1],
                                        atol=1e-6, rtol=1e-5)
+
+
+def test_the_calibrated_uncertainty_ranks_the_estimates_miss_and_a_blank_picture_moves_the_weight_to_control():
+    """Sigma_v fitted by its likelihood (only its head learns here): on pictures where the label sits 5 mm from
+    the estimate and blank ones where it sits 10 cm away, the variance ranks the miss; a blank wrist picture
+    lowers w_v, and the fused target then stays by its prediction."""
+    from scipy.stats import spearmanr
+
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig())
+    clear = fake_batch(b=8, t=2, size=32)
+    blank = clear.clone()  # the same arm states, the pictures blanked
+    blank["observation"]["rgb"].zero_()
+    blank["observation"]["depth"].zero_()
+    batch = torch.cat([clear, blank])
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        estimate = policy._perceive(batch["observation"].reshape(-1))["estimate"].reshape(16, 2, 3)
+    spread = torch.cat([torch.full((8, 1, 1), 0.005), torch.full((8, 1, 1), 0.1)])
+    batch["target_position"] = estimate + spread * torch.randn(16, 2, 3, generator=g)
+    optimizer = torch.optim.Adam(policy.estimate_log_var.parameters(), lr=1e-2)
+    for _ in range(150):
+        optimizer.zero_grad()
+        policy.loss(batch)["loss"].backward()
+        optimizer.step()
+    with torch.no_grad():
+        variance = policy._perceive(batch["observation"].reshape(-1))["estimate_log_var"].exp().sum(-1)
+        miss = ((estimate - batch["target_position"]) ** 2).sum(-1).reshape(-1)
+        assert spearmanr(variance.numpy(), miss.numpy()).statistic > 0.6
+        policy.eval()
+        seen_clear, seen_blank = clear["observation"][:, 0], blank["observation"][:, 0]
+        w_clear = policy.act(seen_clear)["w_v"]
+        policy.reset()
+        w_blank = policy.act(seen_blank)["w_v"]
+        assert bool((w_blank < w_clear).all())
+        prior = torch.zeros(8, 3)
+        for seen in (seen_clear, seen_blank):
+            step = policy._step_features(seen, prior)
+            moved = torch.linalg.norm(step["fused_estimate"] - prior, dim=-1)
+            torch.testing.assert_close(moved, step["w_v"] * torch.linalg.norm(step["estimate"] - prior, dim=-1))
+
+
+def test_the_fused_target_is_the_weighted_mean_of_estimate_and_prediction_and_old_checkpoints_keep_theirs():
+    from bvcf.checkpoint import saved_policy_fields
+    from bvcf.registry import method_config
+
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig(fusion="equal")).eval()
+    obs = fake_batch(b=2, t=1)["observation"][:, 0]
+    prior = torch.tensor([[0.1, 0.0, 0.05], [-0.1, 0.2, 0.0]])
+    with torch.no_grad():
+        step = policy._step_features(obs, prior)
+    torch.testing.assert_close(step["fused_estimate"], 0.5 * step["estimate"] + 0.5 * prior)
+    unfiltered = BVCFPolicy(BVCFConfig(fusion="equal", target_filter=False)).eval()
+    unfiltered.load_state_dict(policy.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(unfiltered._step_features(obs, prior)["fused_estimate"], step["estimate"])
+    # a checkpoint saved before these fields existed is rebuilt as it was trained
+    old = dict(method="bvcf", policy=dict(fusion="uncertainty", memory=8))
+    config = method_config("bvcf", **saved_policy_fields(old))
+    assert (config.target_filter, config.calibrated_uncertainty, config.delay_steps) == (False, False, 1)
+    assert method_config("bvcf").target_filter and method_config("bvcf").delay_steps == 2

@@ -3,9 +3,10 @@
 Convention. The task controller takes a position step per control step, so
 the arm is velocity-commanded: the branch hands over a TCP velocity ``v_cmd``
 for the next control step of ``dt`` seconds, and the nominal model is the
-discrete integrator x[k+1] = x[k] + dt v[k - d], with d = 0 (or one step of
-action delay, d = 1). With e = x_d - x for a target that does not move and
-the measured velocity xdot, the sliding surface (eq. 9) is
+discrete integrator x[k+1] = x[k] + dt v[k - d], with d steps of action delay (the
+task's FIFO: 0 at ``none``, 1 at ``moderate``, 2 at ``strong``). With e = x_d - x for
+a target that does not move and the measured velocity xdot, the sliding
+surface (eq. 9) is
 
     s = edot + lambda e_f = lambda e_f - xdot.
 
@@ -23,8 +24,13 @@ the switching term (K_s is small, a robustness margin):
 - d = 0: e[k+1] = (1 - g_s) e[k], monotone without overshoot for 0 < g_s <= 1;
 - d = 1: e[k+1] = e[k] - g_s e[k-1], characteristic z^2 - z + g_s = 0, real
   positive poles p = (1 +- sqrt(1 - 4 g_s)) / 2 iff g_s <= 1/4, so the error
-  decays monotonically without overshoot; lambda_s is parametrised to keep
-  g_s <= 1/4 (it starts at 0.22);
+  decays monotonically without overshoot;
+- d steps: z^(d+1) - z^d + g_s = 0, whose dominant poles stay real up to
+  g_s = d^d / (d + 1)^(d + 1) (:func:`max_servo_gain`: 1/4 at d = 1, 4/27 at
+  d = 2), where they meet at z = d / (d + 1); past it they turn complex
+  (0.70 +- 0.26j at g_s = 0.22, d = 2) and the error overshoots. lambda_s is
+  parametrised to keep g_s below the bound of the delay the branch is
+  designed for (``delay_steps``), starting at 0.88 of it;
 - V = 1/2 s^T s (eq. 3) must not grow (eq. 4 in discrete form). From rest,
   s = lambda e >= 0; it stays >= 0 and shrinks while the arm is slower than
   the surface's rate, lambda e >= xdot, and the velocity falls by no more
@@ -32,7 +38,8 @@ the switching term (K_s is small, a robustness margin):
   The servo's velocity falls by its slowest pole p per step (1 - g_s, or
   the larger root above), so the condition is g >= 1 / p - 1; lambda is
   parametrised as lambda = (1 + softplus(.)) / dt >= 1 / dt, which meets it
-  for every g_s <= 1/4 (1 / p - 1 <= 1). The state then reaches the surface
+  for every gain within the bound (p >= 1/2 at d = 1 and p >= 2/3 at d = 2, so
+  1 / p - 1 <= 1). The state then reaches the surface
   from one side, never crossing it: a reaching law chosen for the discrete
   loop in place of the continuous equivalent control. lambda = 1 / dt is
   also the surface the demonstrations' own servo (half the remaining error
@@ -150,8 +157,13 @@ def softplus_inverse(value: float) -> torch.Tensor:
     return (v + torch.log(-torch.expm1(-v))).float()
 
 
-MAX_SERVO_GAIN = 0.25
-"""the largest per-step servo gain lambda_s dt with real, positive poles under one step of delay"""
+def max_servo_gain(delay_steps: int) -> float:
+    """The largest per-step servo gain lambda_s dt whose dominant poles stay real under ``delay_steps`` steps of
+    action delay: d^d / (d + 1)^(d + 1) (1 without delay)."""
+    if delay_steps < 0:
+        raise ValueError(f"delay_steps must be >= 0, got {delay_steps}")
+    d = delay_steps
+    return 1.0 if d == 0 else d**d / (d + 1) ** (d + 1)
 
 
 @dataclass
@@ -168,18 +180,23 @@ class ControlOutput:
 
 
 class SlidingModeImpedance(nn.Module):
-    """Eq. 8-12 with learnable gains: the servo rate lambda_s (lambda_s dt <= 1/4), the surface slope
-    lambda >= 1 / dt, K_s, K_d (positive, diagonal), the boundary layer phi and the speed limit v_max."""
+    """Eq. 8-12 with learnable gains: the servo rate lambda_s (lambda_s dt below :func:`max_servo_gain` of
+    ``delay_steps``), the surface slope lambda >= 1 / dt, K_s, K_d (positive, diagonal), the boundary layer phi
+    and the speed limit v_max. ``servo_gain`` (lambda_s dt at the start) defaults to 0.88 of the bound."""
 
-    def __init__(self, servo_gain: float = 0.22, surface_margin: float = 0.01, switching_gain: float = 0.002,
+    def __init__(self, servo_gain: float | None = None, surface_margin: float = 0.01, switching_gain: float = 0.002,
                  stiffness: float = 1000.0, boundary: float = 0.05, dt: float = 0.05, feature_dim: int = 64,
-                 max_speed: float = 0.5, force_deadband: float = 5.0, max_yield: float = 0.005):
+                 max_speed: float = 0.5, force_deadband: float = 5.0, max_yield: float = 0.005,
+                 delay_steps: int = 2):
         super().__init__()
-        if not 0 < servo_gain < MAX_SERVO_GAIN:
-            raise ValueError(f"servo_gain (lambda_s dt) must be in (0, {MAX_SERVO_GAIN}), got {servo_gain}")
+        self.max_gain = max_servo_gain(delay_steps)
+        servo_gain = 0.88 * self.max_gain if servo_gain is None else servo_gain
+        if not 0 < servo_gain < self.max_gain:
+            raise ValueError(f"servo_gain (lambda_s dt) must be in (0, {self.max_gain:.4g}) for {delay_steps} "
+                             f"steps of delay, got {servo_gain}")
         inv = softplus_inverse
         logit = lambda p: torch.log(torch.tensor(p / (1 - p)))
-        self.raw_servo = nn.Parameter(logit(servo_gain / MAX_SERVO_GAIN).repeat(3))
+        self.raw_servo = nn.Parameter(logit(servo_gain / self.max_gain).repeat(3))
         self.raw_lam = nn.Parameter(inv(surface_margin).repeat(3))
         self.raw_switching = nn.Parameter(inv(switching_gain).repeat(3))
         self.raw_stiffness = nn.Parameter(inv(stiffness).repeat(3))
@@ -197,8 +214,8 @@ class SlidingModeImpedance(nn.Module):
 
     @property
     def servo_rate(self) -> torch.Tensor:
-        """lambda_s (1/s), with lambda_s dt < 1/4."""
-        return MAX_SERVO_GAIN * torch.sigmoid(self.raw_servo) / self.dt
+        """lambda_s (1/s), with lambda_s dt below the delay's bound."""
+        return self.max_gain * torch.sigmoid(self.raw_servo) / self.dt
 
     @property
     def boundary(self) -> torch.Tensor:

@@ -33,13 +33,20 @@ class UAAF(nn.Module):
         self.mode = mode
         self.static_logit = nn.Parameter(torch.zeros(())) if mode == "learned" else None
 
-    def forward(self, f_v: torch.Tensor, control_state: torch.Tensor, sigma_v: torch.Tensor, sigma_c: torch.Tensor):
-        x_v, x_c = self.visual(f_v), self.control(control_state)
+    def weights(self, sigma_v: torch.Tensor, sigma_c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(w_v, w_c), each (B,): eq. 13 in ``uncertainty`` mode, the mode's fixed or learned weight otherwise."""
         if self.mode == "uncertainty":
-            w_v, w_c = uaaf_weights(sigma_v, sigma_c, self.beta)
-        else:
-            logit = self.static_logit if self.mode == "learned" else torch.zeros((), device=sigma_v.device)
-            w_v = torch.sigmoid(logit).expand_as(sigma_v)
-            w_c = 1.0 - w_v
-        x_f = w_v[:, None] * x_v + w_c[:, None] * x_c
+            return uaaf_weights(sigma_v, sigma_c, self.beta)
+        logit = self.static_logit if self.mode == "learned" else torch.zeros((), device=sigma_v.device)
+        w_v = torch.sigmoid(logit).expand_as(sigma_v)
+        return w_v, 1.0 - w_v
+
+    def fuse(self, f_v: torch.Tensor, control_state: torch.Tensor, w_v: torch.Tensor):
+        """Eq. 14 with given weights: (x_f, x_v, x_c)."""
+        x_v, x_c = self.visual(f_v), self.control(control_state)
+        return w_v[:, None] * x_v + (1.0 - w_v)[:, None] * x_c, x_v, x_c
+
+    def forward(self, f_v: torch.Tensor, control_state: torch.Tensor, sigma_v: torch.Tensor, sigma_c: torch.Tensor):
+        w_v, w_c = self.weights(sigma_v, sigma_c)
+        x_f, x_v, x_c = self.fuse(f_v, control_state, w_v)
         return x_f, x_v, x_c, w_v, w_c

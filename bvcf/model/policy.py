@@ -39,7 +39,7 @@ exists).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import ClassVar, Optional
 
 import torch
 import torch.nn.functional as F
@@ -75,6 +75,13 @@ class BVCFConfig:
         graph_attention: multi-head graph attention over the nodes (eq. 15-16); off, the nodes concatenated.
         temporal_memory: the LSTM over time (eq. 17); off, an MLP of the current step alone.
         e2e: control losses reach the visual parameters (eq. 22); off, perception learns from its own losses.
+        target_filter: the servo's target is UAAF's fusion of the visual estimate z_k with its prediction, the last
+            fused estimate (eq. 13-14 applied to the target: x_k = w_v z_k + w_c x_{k-1}, the target of a static
+            body held in the world frame, so a picture UAAF distrusts leaves the target where it was); off, the
+            servo aims at z_k alone.
+        calibrated_uncertainty: Sigma_v of eq. 7 is a learned diagonal covariance of the target estimate z (dm^2),
+            fitted by its Gaussian negative log-likelihood against the scaffold's ``target_position`` label; off,
+            the keypoints' spatial spread, which nothing ties to the estimate's error.
         goal: the task gives ``goal_position`` (m, world), an input of the joint node relative to the TCP.
     Loss:
         lambda_1: weight of L_stab (eq. 18).
@@ -88,6 +95,8 @@ class BVCFConfig:
         pos_scale: m per unit of the normalised translation action.
         impedance_yield: m, the most a contact force (beyond 5 N) may move the impedance target (eq. 8); 0 off.
         lateral_offset: m, the most the learned target offset moves x_d across (x, y) from the visual target.
+        delay_steps: the action delay (control steps) the servo gain is designed for: its dominant poles stay real
+            up to this delay (:func:`.control.max_servo_gain`); 2 is the tasks' ``strong`` level.
     """
 
     # model
@@ -102,6 +111,8 @@ class BVCFConfig:
     graph_attention: bool = True
     temporal_memory: bool = True
     e2e: bool = True
+    target_filter: bool = True
+    calibrated_uncertainty: bool = True
     goal: bool = False
     # loss
     lambda_1: float = 0.1
@@ -114,6 +125,10 @@ class BVCFConfig:
     pos_scale: float = 0.1
     impedance_yield: float = 0.0
     lateral_offset: float = 0.2
+    delay_steps: int = 2
+
+    added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1)
+    """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
     def __post_init__(self):
         if self.fusion not in FUSION_MODES:
@@ -125,6 +140,8 @@ class BVCFConfig:
                      "lateral_offset"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"BVCFConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if not (isinstance(self.delay_steps, int) and 0 <= self.delay_steps <= 10):
+            raise ValueError(f"BVCFConfig.delay_steps must be an integer in [0, 10], got {self.delay_steps!r}")
         for name in ("control_dt", "pos_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"BVCFConfig.{name} must be > 0, got {getattr(self, name)!r}")
@@ -149,11 +166,15 @@ class BVCFPolicy(Policy):
         self.required_keys = policy_inputs(c.goal)
         self.perception = VisualPerception(c.num_keypoints, c.channels, c.feature_dim)
         self.target_weights = nn.Linear(c.feature_dim, c.num_keypoints)
+        if c.calibrated_uncertainty:  # log diag(Sigma_v) of the target estimate, dm^2, from what perception saw
+            self.estimate_log_var = nn.Sequential(nn.Linear(c.feature_dim + 2, c.feature_dim), nn.ReLU(),
+                                                  nn.Linear(c.feature_dim, 3))
         # where to go relative to the target depends on the phase, which the arm and gripper state tell
         self.target_offset = nn.Sequential(nn.Linear(c.feature_dim + state_size(("qpos", "tcp_pose")), c.feature_dim), nn.ReLU(),
                                            nn.Linear(c.feature_dim, 3))
         self.desired_features = nn.Parameter(torch.zeros(c.num_keypoints, 2))  # s_v* of eq. 11
-        self.control = SlidingModeImpedance(dt=c.control_dt, feature_dim=c.feature_dim, max_yield=c.impedance_yield)
+        self.control = SlidingModeImpedance(dt=c.control_dt, feature_dim=c.feature_dim, max_yield=c.impedance_yield,
+                                            delay_steps=c.delay_steps)
         control_dim = 3 + 3 + 3 + 1  # u, s, e_f, V
         self.uaaf = UAAF(c.feature_dim, control_dim, c.feature_dim, c.beta, mode=c.fusion)
         joint_inputs = state_size(("qpos", "qvel", "tcp_pose")) + (GOAL_SIZE if c.goal else 0)
@@ -166,60 +187,120 @@ class BVCFPolicy(Policy):
         self.normalizer = ObservationNormalizer()
         self._history: Optional[torch.Tensor] = None  # (B, memory, .): the last steps' inputs of the LSTM
         self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset
+        self._prior: Optional[torch.Tensor] = None  # (B, 3) m, world: the last fused target estimate
         self._compiled_graph = None  # act's per-step graph, once compile_inference has compiled it
 
     # one time step, flattened over (B*T) ---------------------------------------
-    def _step_features(self, obs: TensorDict) -> dict:
-        c = self.config
-        per = self.perception(obs["rgb"], obs["depth"], obs["intrinsic"], obs["extrinsic"])
+    def _to_control(self, t: torch.Tensor) -> torch.Tensor:
         # without e2e a visual output is detached where it meets control, fusion or head; perception's own
         # losses (reconstruction, the target estimate's error) still reach it
-        to_control = (lambda t: t) if c.e2e else (lambda t: t.detach())
+        return t if self.config.e2e else t.detach()
+
+    def _perceive(self, obs: TensorDict) -> dict:
+        """What one step's observation gives before fusion, for a flat (N,) batch: perception, the visual target
+        estimate z (m, world) and its uncertainty sigma_v (eq. 7), the servo target's learned offset from it,
+        and the arm's state the control branch reads."""
+        c = self.config
+        per = self.perception(obs["rgb"], obs["depth"], obs["intrinsic"], obs["extrinsic"])
         weights = torch.softmax(self.target_weights(per.features), -1)
-        estimate = (weights[..., None] * per.keypoints_world).sum(1)  # x_v: where vision puts the target
-        features = to_control(per.features)
+        estimate = (weights[..., None] * per.keypoints_world).sum(1)  # z: where vision puts the target
+        estimate_log_var, sigma_v = None, per.sigma_v
+        if c.calibrated_uncertainty:
+            # read from what perception saw, fitted by the likelihood alone (the inputs and the covariance term
+            # of sigma_v are detached): calibration must not reshape perception, nor the fusion re-fit it
+            seen = torch.cat([per.features, per.entropy[:, None], per.covariance_trace[:, None]], -1).detach()
+            estimate_log_var = self.estimate_log_var(seen).clamp(-12, 6)
+            sigma_v = per.entropy + estimate_log_var.exp().sum(-1).detach()
+        features = self._to_control(per.features)
         tcp = obs["tcp_pose"].float()
         qpos, qvel = obs["qpos"].float(), obs["qvel"].float()
         arm = self.normalizer.cat(obs, ("qpos", "tcp_pose"))
-        offset = torch.tanh(self.target_offset(torch.cat([features, arm], -1)))
-        reach = offset.new_tensor([c.lateral_offset, c.lateral_offset, 0.2])
-        target = to_control(estimate) + reach * offset  # x_d the control branch servoes to: up to 20 cm above
+        reach = tcp.new_tensor([c.lateral_offset, c.lateral_offset, 0.2])
+        offset = reach * torch.tanh(self.target_offset(torch.cat([features, arm], -1)))  # up to 20 cm above
         x_dot = (position_jacobian(qpos[:, :6]).float() @ qvel[:, :6, None])[..., 0]
-        force = obs["ft_wrench"].float()
-        force_world = wrench_to_world(force[:, :3], tcp[:, 3:7])
+        force_world = wrench_to_world(obs["ft_wrench"].float()[:, :3], tcp[:, 3:7])
         rotation_wc = obs["extrinsic"][:, :, :3].float().transpose(1, 2)
-        normalized = normalize_pixels(to_control(per.keypoints_pixel), obs["intrinsic"].float())
+        normalized = normalize_pixels(self._to_control(per.keypoints_pixel), obs["intrinsic"].float())
         correction = visual_error_correction(normalized, torch.tanh(self.desired_features).expand_as(normalized),
-                                             to_control(per.keypoint_depth), rotation_wc)
+                                             self._to_control(per.keypoint_depth), rotation_wc)
         # the correction is a small servo term: bound it to the scale of the workspace
         correction = 0.05 * torch.tanh(correction / 0.05)
-        ctrl = self.control(tcp[:, :3], x_dot, target, force_world, correction)
-        control_state = torch.cat([ctrl.u, ctrl.s, ctrl.e_f, ctrl.V[:, None]], -1)
-        x_f, x_v, x_c, w_v, w_c = self.uaaf(features, control_state, to_control(per.sigma_v), ctrl.sigma_c)
-        proprio = self.normalizer.cat(obs, ("qpos", "qvel", "tcp_pose"))
-        if c.goal:  # in dm from the TCP
-            proprio = torch.cat([proprio, (obs["goal_position"].float() - tcp[:, :3]) * 10.0], -1)
-        joint = self.joint_encoder(proprio)
-        wrench = self.force_encoder(self.normalizer("ft_wrench", force))
-        nodes = torch.stack([2 * w_v[:, None] * x_v, joint, wrench, 2 * w_c[:, None] * x_c], 1)
-        return dict(per=per, ctrl=ctrl, x_f=x_f, w_v=w_v, w_c=w_c, nodes=nodes, x_dot=x_dot, target=target,
-                    estimate=estimate, force_world=force_world, correction=correction, x=tcp[:, :3])
+        return dict(per=per, estimate=estimate, estimate_log_var=estimate_log_var,
+                    sigma_v=self._to_control(sigma_v), features=features, offset=offset, x=tcp[:, :3],
+                    x_dot=x_dot, force_world=force_world, correction=correction)
 
-    def _act_graph(self, obs: TensorDict, history: torch.Tensor, counts: torch.Tensor) -> dict:
+    def _weigh(self, seen: dict, prior: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, object]:
+        """(w_v, the fused target estimate, the control branch at the prior) of one step, given the prior (N, 3),
+        the prediction of the target without this picture: sigma_c (eq. 12) is the control branch's where it
+        would servo on the prediction alone."""
+        z = self._to_control(seen["estimate"])
+        prior = prior if self.config.target_filter else z  # without the filter, vision's estimate alone
+        at_prior = self.control(seen["x"], seen["x_dot"], prior + seen["offset"], seen["force_world"],
+                                seen["correction"])
+        w_v, w_c = self.uaaf.weights(seen["sigma_v"], at_prior.sigma_c)
+        fused = w_v[:, None] * z + w_c[:, None] * prior if self.config.target_filter else z
+        return w_v, fused, at_prior
+
+    def _priors(self, seen: dict, b: int, t: int) -> torch.Tensor:
+        """(B*T, 3) each step's prior over a (B, T) window: the window's first estimate at its first step (no
+        prediction yet), then the last fused estimate (``target_filter``; the estimate itself without it)."""
+        z = self._to_control(seen["estimate"])
+        if not self.config.target_filter:
+            return z
+        window = {key: value.reshape(b, t, *value.shape[1:]) for key, value in seen.items()
+                  if isinstance(value, torch.Tensor)}
+        priors, fused = [], None
+        for k in range(t):
+            prior = self._to_control(window["estimate"][:, k]) if fused is None else fused
+            _, fused, _ = self._weigh({key: value[:, k] for key, value in window.items()}, prior)
+            priors.append(prior)
+        return torch.stack(priors, 1).reshape(b * t, 3)
+
+    def _step_features(self, obs: TensorDict, prior: Optional[torch.Tensor] = None, seen: Optional[dict] = None
+                       ) -> dict:
+        """One step for a flat (N,) batch, given each row's prior (N, 3) (None: the step has none, it is the
+        first; the visual estimate stands in)."""
+        seen = self._perceive(obs) if seen is None else seen
+        prior = self._to_control(seen["estimate"]) if prior is None else prior
+        w_v, fused, at_prior = self._weigh(seen, prior)
+        target = fused + seen["offset"]  # x_d the control branch servoes to
+        ctrl = self.control(seen["x"], seen["x_dot"], target, seen["force_world"], seen["correction"]) \
+            if self.config.target_filter else at_prior
+        control_state = torch.cat([ctrl.u, ctrl.s, ctrl.e_f, ctrl.V[:, None]], -1)
+        x_f, x_v, x_c = self.uaaf.fuse(seen["features"], control_state, w_v)
+        w_c = 1.0 - w_v
+        obs_tcp = obs["tcp_pose"].float()
+        proprio = self.normalizer.cat(obs, ("qpos", "qvel", "tcp_pose"))
+        if self.config.goal:  # in dm from the TCP
+            proprio = torch.cat([proprio, (obs["goal_position"].float() - obs_tcp[:, :3]) * 10.0], -1)
+        joint = self.joint_encoder(proprio)
+        wrench = self.force_encoder(self.normalizer("ft_wrench", obs["ft_wrench"].float()))
+        nodes = torch.stack([2 * w_v[:, None] * x_v, joint, wrench, 2 * w_c[:, None] * x_c], 1)
+        return dict(per=seen["per"], ctrl=ctrl, x_f=x_f, w_v=w_v, w_c=w_c, nodes=nodes, x_dot=seen["x_dot"],
+                    target=target, estimate=seen["estimate"], estimate_log_var=seen["estimate_log_var"],
+                    fused_estimate=fused, force_world=seen["force_world"], correction=seen["correction"],
+                    x=seen["x"])
+
+    def _act_graph(self, obs: TensorDict, history: torch.Tensor, counts: torch.Tensor, prior: torch.Tensor,
+                   first: torch.Tensor) -> dict:
         """What ``act`` computes of one step, given the LSTM window's cached inputs of the earlier steps
-        (``history`` (B, memory, .)) and each env's steps since its reset (``counts`` (B,), this one included):
-        the step's features, its graph attention (a step's update depends on that step alone, so it is computed
-        once), the window with this step's LSTM input gates appended (``history``), the window's output, and
-        the action. Only what ``act`` returns leaves it, so a compiled graph hands back few tensors."""
-        step = self._step_features(obs)
+        (``history`` (B, memory, .)), each env's steps since its reset (``counts`` (B,), this one included), the
+        last fused target estimate (``prior`` (B, 3)) and whether this is an env's first step since its reset
+        (``first`` (B,), where the prior is not used): the step's features, its graph attention (a step's update
+        depends on that step alone, so it is computed once), the window with this step's LSTM input gates
+        appended (``history``), the window's output, and the action. Only what ``act`` returns leaves it, so a
+        compiled graph hands back few tensors."""
+        seen = self._perceive(obs)
+        prior = torch.where(first[:, None], seen["estimate"], prior)
+        step = self._step_features(obs, prior, seen)
         updated, attention = self.temporal.attend(step["nodes"])
         history = torch.cat([history[:, 1:], self.temporal.step_input(updated)[:, None]], 1)
         out = self.temporal.window_output(history, counts)
         action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd)
         per, ctrl = step["per"], step["ctrl"]
-        return dict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=per.sigma_v, sigma_c=ctrl.sigma_c,
-                    V=ctrl.V, keypoints=per.keypoints_pixel, visual_target=step["estimate"], attention=attention,
-                    history=history)
+        return dict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=seen["sigma_v"], sigma_c=ctrl.sigma_c,
+                    V=ctrl.V, keypoints=per.keypoints_pixel, visual_target=step["estimate"],
+                    fused_target=step["fused_estimate"], attention=attention, history=history)
 
     def compile_inference(self) -> bool:
         """``act``'s per-step graph (:meth:`_act_graph`: perception, control branch, UAAF, node encoders, graph
@@ -240,7 +321,8 @@ class BVCFPolicy(Policy):
         attention, LSTM state)."""
         b, t = obs.batch_size[:2]
         flat = obs.reshape(b * t)
-        step = self._step_features(flat)
+        seen = self._perceive(flat)
+        step = self._step_features(flat, self._priors(seen, b, t), seen)
         out, attention, state = self.temporal(step["nodes"].view(b, t, *step["nodes"].shape[1:]), state)
         raw = self.head(torch.cat([out, step["x_f"].view(b, t, -1)], -1))
         return self._action(raw, step["ctrl"].v_cmd.view(b, t, 3)), step, attention, state
@@ -268,9 +350,12 @@ class BVCFPolicy(Policy):
         if self._history is None or self._history.shape[0] != b:
             self._history = torch.zeros(b, self.config.memory, self.temporal.step_input_size, device=obs.device)
             self._count = torch.zeros(b, dtype=torch.long, device=obs.device)
+            self._prior = torch.zeros(b, 3, device=obs.device)
+        first = self._count == 0
         self._count = (self._count + 1).clamp(max=self.config.memory)
-        step = (self._compiled_graph or self._act_graph)(obs, self._history, self._count)
+        step = (self._compiled_graph or self._act_graph)(obs, self._history, self._count, self._prior, first)
         self._history = step.pop("history")
+        self._prior = step["fused_target"]
         attention = step.pop("attention")
         result = TensorDict(step, batch_size=obs.batch_size)
         if attention is not None:
@@ -291,8 +376,15 @@ class BVCFPolicy(Policy):
         if "target_position" in batch.keys():
             # eq. 19 on the visual state estimate: x_v against the target the scaffold's label records
             # (in dm, so that a 10 cm miss costs 1)
-            miss = (step["estimate"] - batch["target_position"].reshape(b * t, 3).float()) * 10.0
+            label = batch["target_position"].reshape(b * t, 3).float()
+            miss = (step["estimate"] - label) * 10.0
             loss_task = loss_task + (miss**2).sum(-1).mean()
+            if c.target_filter:  # the fused estimate too: how much of the picture to take is learned here
+                fused_miss = (step["fused_estimate"] - label) * 10.0
+                loss_task = loss_task + (fused_miss**2).sum(-1).mean()
+            if c.calibrated_uncertainty:  # Sigma_v: the Gaussian likelihood of the estimate's actual miss
+                loss_task = loss_task + F.gaussian_nll_loss(step["estimate"].detach() * 10.0, label * 10.0,
+                                                            step["estimate_log_var"].exp())
         loss_stab = self.stability_hinge(step, action.reshape(b * t, -1)).mean()
         image = self.perception.image_tensor(obs["rgb"].reshape(b * t, *obs["rgb"].shape[2:]),
                                              obs["depth"].reshape(b * t, *obs["depth"].shape[2:]))
