@@ -63,8 +63,12 @@ class Policy(nn.Module):
     def fit_to_data(self, steps: TensorDict) -> None:
         """Statistics of the demonstrations the method keeps (normalisation, action ranges); default none."""
 
+    averages_own_weights: bool = False
+    """the method keeps an average of its weights itself (Diffusion Policy's EMA), so the training loop's
+    ``--weight-average`` leaves it alone"""
+
     def after_optimizer_step(self) -> None:
-        """Called after every optimizer step (an EMA of the weights); default nothing."""
+        """Called after every optimizer step (a method's own EMA of its weights); default nothing."""
 
 
 METHODS: dict[str, tuple[type, type]] = {}

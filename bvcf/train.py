@@ -21,6 +21,7 @@ averaged, rank 0 writes and evaluates.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -100,6 +101,14 @@ class TrainConfig:
     window: int = 8
     """consecutive steps per window (the LSTM's horizon in training)"""
     lr: float = 3e-4
+    lr_schedule: str = "cosine"
+    """constant, or cosine: the rate rises linearly over the first 2% of a phase's steps, then decays to zero
+    along a cosine (each DAgger phase again); a constant rate leaves the last weights wherever the noise of the
+    last batches put them"""
+    weight_average: float = 0.999
+    """decay of the exponential moving average of the weights that the run evaluates, saves and hands on, reached
+    after a warm-up (step n's rate is min(decay, (1 + n) / (10 + n))); 0: the last weights. A method that
+    averages its own weights (Diffusion Policy) keeps its own"""
     lambda_1: float = 0.1
     lambda_2: float = 0.1
     beta: float = 1.0
@@ -178,7 +187,7 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_action_noise", "demo_hold_steps", "epochs",
                          "batch_size", "window", "augment_shift", "dagger_rounds", "dagger_episodes", "dagger_epochs",
-                         "no_scaffold", "scaffold_parts")
+                         "no_scaffold", "scaffold_parts", "lr_schedule", "weight_average")
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
 
 
@@ -329,6 +338,65 @@ def run_scaffold(config: TrainConfig):
     return scaffold if config.scaffold_parts is None else scaffold.restricted(config.scaffold_parts)
 
 
+LR_SCHEDULES = ("constant", "cosine")
+WARMUP_SHARE = 0.02
+"""the share of a phase's steps over which the cosine schedule's rate rises to --lr"""
+
+
+def lr_factor(schedule: str, step: int, steps: int) -> float:
+    """The multiple of --lr at ``step`` (0-based) of a phase of ``steps`` steps."""
+    if schedule == "constant":
+        return 1.0
+    warmup = max(1, int(WARMUP_SHARE * steps))
+    if step < warmup:
+        return (step + 1) / warmup
+    return 0.5 * (1.0 + math.cos(math.pi * (step - warmup) / max(1, steps - warmup)))
+
+
+class WeightAverage:
+    """An exponential moving average of a policy's parameters and buffers (torch.optim.swa_utils), which is what
+    a run evaluates and saves; ``swapped_in`` lends the average to the live policy for a rollout (DAgger,
+    evaluation) and gives the live weights back after."""
+
+    def __init__(self, policy: nn.Module, decay: float):
+        from torch.optim.swa_utils import AveragedModel
+
+        def blend(averaged, current, n_averaged):
+            # the warm-up of diffusers' EMAModel: early on the average follows the weights, as a short run needs
+            rate = torch.clamp((1 + n_averaged) / (10 + n_averaged), max=decay).to(averaged.dtype)
+            return averaged * rate + current * (1 - rate)
+
+        self.policy = policy
+        self.average = AveragedModel(policy, avg_fn=blend, use_buffers=True)
+
+    def update(self) -> None:
+        self.average.update_parameters(self.policy)
+
+    def state_dict(self) -> dict:
+        return self.average.module.state_dict()
+
+    def load(self, averaged: dict, n_averaged: int) -> None:
+        self.average.module.load_state_dict(averaged)
+        self.average.n_averaged.fill_(n_averaged)
+
+    @property
+    def n_averaged(self) -> int:
+        return int(self.average.n_averaged)
+
+    def swapped_in(self):
+        import contextlib
+
+        @contextlib.contextmanager
+        def swap():
+            live = {k: v.clone() for k, v in self.policy.state_dict().items()}
+            self.policy.load_state_dict(self.state_dict())
+            try:
+                yield
+            finally:
+                self.policy.load_state_dict(live)
+        return swap()
+
+
 def build_actor(config: TrainConfig, policy_config, scaffold):
     """(the policy that learns, the policy that acts in the simulator: it inside the scaffold)."""
     policy = build_policy(config.method, policy_config).to(config.device)
@@ -347,6 +415,10 @@ def check_config(config: TrainConfig) -> None:
                       ("checkpoint_every", 1), ("rl_frames", 1), ("rl_frames_per_batch", 1), ("rl_num_envs", 1)):
         if getattr(config, name) < low:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(config, name)}")
+    if config.lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {config.lr_schedule!r}")
+    if not 0 <= config.weight_average < 1:
+        raise ValueError(f"--weight-average must be in [0, 1) (0: the last weights), got {config.weight_average}")
     if config.dagger_rounds:
         if learns_online(config.method):
             raise ValueError(f"--dagger-rounds: {config.method} learns in the simulator from rewards, not from "
@@ -428,12 +500,16 @@ def train(config: TrainConfig) -> dict:
         loss_module = nn.parallel.DistributedDataParallel(loss_module, static_graph=True)
     policy.fit_to_data(steps)  # dataset statistics the method keeps (normalisation, action ranges, bins)
     optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=config.lr)
+    average = WeightAverage(policy, config.weight_average) \
+        if config.weight_average > 0 and not policy.averages_own_weights else None
     augment_generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
     window = policy.window or config.window  # a method may need longer windows (action chunks)
     step, resumed = 0, None
     if config.resume and checkpoint_path.exists():
         checkpoint = resume_checkpoint(checkpoint_path, identity)
-        policy.load_state_dict(checkpoint["model"])
+        policy.load_state_dict(checkpoint.get("live_model", checkpoint["model"]))
+        if average is not None:
+            average.load(checkpoint["model"], checkpoint["n_averaged"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         torch.set_rng_state(checkpoint["rng"][rank] if rank < len(checkpoint["rng"]) else checkpoint["rng"][0])
         augment_generator.set_state(checkpoint["augment_rng"])
@@ -452,8 +528,9 @@ def train(config: TrainConfig) -> dict:
     for phase in range(config.dagger_rounds + 1):
         if phase > 0:  # reached only once the previous phase's training is done
             if main_rank:
-                collect_round(actor, config.task, run_dir, phase, config.dagger_episodes, config.camera_size,
-                              config.device, task_options=setting)
+                with average.swapped_in() if average is not None else contextlib.nullcontext():
+                    collect_round(actor, config.task, run_dir, phase, config.dagger_episodes, config.camera_size,
+                                  config.device, task_options=setting)
                 print(f"DAgger round {phase}: {config.dagger_episodes} episodes labelled in "
                       f"{round_file(run_dir, phase)}")
             if world > 1:
@@ -481,10 +558,14 @@ def train(config: TrainConfig) -> dict:
                 if not torch.isfinite(value):
                     raise FloatingPointError(f"{name} is {float(value.detach())} at step {step}; stopped. The last "
                                              f"good checkpoint is {checkpoint_path} (step {last_good})")
+            for group in optimizer.param_groups:
+                group["lr"] = config.lr * lr_factor(config.lr_schedule, step - phase_start, phase_steps)
             optimizer.zero_grad()
             terms["loss"].backward()
             optimizer.step()
-            policy.after_optimizer_step()  # e.g. an EMA of the weights
+            policy.after_optimizer_step()  # e.g. a method's own EMA of its weights
+            if average is not None:
+                average.update()
             step += 1
             if main_rank:
                 scalars = {k: float(v.detach()) for k, v in terms.items()}
@@ -499,7 +580,10 @@ def train(config: TrainConfig) -> dict:
                     dist.all_gather_object(gathered, torch.get_rng_state())
                     rng = gathered
                 if main_rank:
-                    atomic_save(dict(identity=identity, model=policy.state_dict(), optimizer=optimizer.state_dict(),
+                    # "model" is what load_policy reads: the average where there is one, the live weights beside
+                    weights = dict(model=policy.state_dict()) if average is None else \
+                        dict(model=average.state_dict(), live_model=policy.state_dict(), n_averaged=average.n_averaged)
+                    atomic_save(dict(identity=identity, **weights, optimizer=optimizer.state_dict(),
                                      step=step, phase=phase, rng=rng, augment_rng=augment_generator.get_state(),
                                      train_wall_s=clock.seconds(),
                                      train_config=plain_config(config) | dict(demo_paths=list(map(str, paths)))),
@@ -507,9 +591,10 @@ def train(config: TrainConfig) -> dict:
                     last_good = step
             if main_rank and config.eval_every and step % (config.eval_every * steps_per_epoch) == 0 \
                     and step < phase_end:
-                result = evaluate_policy(actor, config.task, max(1, config.eval_episodes // 4),
-                                         config.eval_seed_start, config.camera_size, config.device,
-                                         task_options=setting)
+                with average.swapped_in() if average is not None else contextlib.nullcontext():
+                    result = evaluate_policy(actor, config.task, max(1, config.eval_episodes // 4),
+                                             config.eval_seed_start, config.camera_size, config.device,
+                                             task_options=setting)
                 writer.add_scalar("eval/success_rate", result["success_rate"], step)
         progress.close()
         if step < phase_end:
@@ -522,6 +607,8 @@ def train(config: TrainConfig) -> dict:
                         dagger_rounds=len(datasets) - 1, training_steps=sum(len(d) for d in datasets),
                         train_wall_s=round(clock.seconds(), 1),
                         collect_wall_s=round(collect_wall, 1))
+    if average is not None:  # what the run hands on is the average
+        policy.load_state_dict(average.state_dict())
     if main_rank and config.eval_episodes > 0 and finished:
         evaluation = evaluate_policy(actor, config.task, config.eval_episodes, config.eval_seed_start,
                                      config.camera_size, config.device, record_dir=run_dir / "recordings",

@@ -309,3 +309,26 @@ def test_ppo_normalisers_match_their_closed_forms_and_the_training_envs_draw_dis
             env.reset()
         env.close()
     assert seeds == [[100, 102, 104], [101, 103, 105]]
+
+
+def test_the_run_hands_on_the_average_of_its_weights_under_a_cosine_rate(demos, tmp_path):
+    from bvcf.checkpoint import load_policy
+    from bvcf.train import lr_factor
+
+    factors = [lr_factor("cosine", k, 1000) for k in range(1000)]
+    assert factors[0] < 0.1 and max(factors) == pytest.approx(1.0) and factors[-1] < 1e-4
+    assert all(b <= a for a, b in zip(factors[20:], factors[21:]))  # decays after the warm-up
+    assert lr_factor("constant", 999, 1000) == 1.0
+    result = train(tiny(demos, tmp_path / "average", epochs=6))
+    saved = torch.load(tmp_path / "average" / "checkpoint.pt", weights_only=True)
+    assert saved["n_averaged"] == result["steps"]
+    differ = [k for k in saved["model"] if saved["model"][k].is_floating_point()
+              and not torch.equal(saved["model"][k], saved["live_model"][k])]
+    assert differ  # the average is not the last weights
+    loaded, _ = load_policy(tmp_path / "average" / "checkpoint.pt")
+    for name, value in loaded.policy.state_dict().items():
+        torch.testing.assert_close(value, saved["model"][name], rtol=0, atol=0)
+    train(tiny(demos, tmp_path / "last", weight_average=0.0))
+    assert "live_model" not in torch.load(tmp_path / "last" / "checkpoint.pt", weights_only=True)
+    with pytest.raises(ValueError, match="--lr-schedule"):
+        check_config(tiny(demos, tmp_path, lr_schedule="step"))

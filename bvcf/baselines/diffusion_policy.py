@@ -157,6 +157,7 @@ class ObservationEncoder(nn.Module):
 
 @register_policy("diffusion_policy", DiffusionPolicyConfig)
 class DiffusionPolicy(Policy):
+    averages_own_weights = True  # its EMA, with the denoiser's own schedule
 
     def __init__(self, config: Optional[DiffusionPolicyConfig] = None):
         super().__init__()
