@@ -262,3 +262,34 @@ def test_live_mode_runs_a_checkpoint_and_saves_what_it_showed(tmp_path):
     finally:
         app.close()
         server.stop()
+
+
+def test_the_sweep_view_lists_the_sweeps_and_plots_each_knob_with_every_method(tmp_path):
+    import viser
+
+    from bvcf.sweep import SweepConfig, write_outputs
+    from bvcf.web.app import WebApp
+
+    rows = [dict(method=method, task="UR5eGrasp-v1", knob=knob, scale=scale, successes=s, trials=10, rate=s / 10,
+                 ci_low=max(0.0, s / 10 - 0.2), ci_high=min(1.0, s / 10 + 0.2), values="{}")
+            for method, base in (("expert", 10), ("<b>bvcf</b>", 8)) for knob in ("delay", "occlusion")
+            for scale, s in ((0.0, base), (1.0, base - 4), (2.0, base - 8))]
+    out = tmp_path / "results" / "sweep"
+    (out / "trials").mkdir(parents=True)
+    (out / "UR5eGrasp-v1.json").write_text("{}")
+    write_outputs(SweepConfig(methods=("expert", "<b>bvcf</b>"), knobs=("delay", "occlusion"), out=out), rows)
+    (tmp_path / "runs").mkdir()
+    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    app = WebApp(server, tmp_path / "runs", tmp_path / "results")
+    try:
+        assert app._sweeps() == [str(out / "UR5eGrasp-v1.csv")]
+        app.sweep_pick.value = str(out / "UR5eGrasp-v1.csv")
+        app._show_sweep()
+        traces = app.sweep_plot.figure.data
+        assert len(traces) == 4 and {t.name for t in traces} == {"expert", "&lt;b&gt;bvcf&lt;/b&gt;"}
+        expert_delay = next(t for t in traces if t.name == "expert")
+        assert list(expert_delay.y) == [100.0, 60.0, 20.0]
+        assert "12 cells" in app.sweep_note.content
+    finally:
+        app.close()
+        server.stop()

@@ -19,6 +19,8 @@ _SERVE_PATCH = threading.Lock()
 class WebConfig:
     runs: Path = Path("runs")
     """folder searched (at any depth) for <run>/recordings/*.h5 and checkpoints"""
+    results: Path = Path("results")
+    """folder searched (with --runs) for the disturbance sweeps of python -m bvcf.sweep"""
     host: str = "127.0.0.1"
     """interface to serve on; 0.0.0.0 exposes the app to the network (then name the address browsers use
     with --allow-origin)"""
@@ -79,7 +81,7 @@ def serve(config: WebConfig):
         raise FileNotFoundError(f"{config.runs}: no such folder (python -m bvcf.train writes runs/train/recordings)")
     with websocket_origins(allowed_origins(config)):
         server = viser.ViserServer(host=config.host, port=config.port, label="BVCF", verbose=False)
-    return server, WebApp(server, config.runs)
+    return server, WebApp(server, config.runs, config.results)
 
 
 def main(config: WebConfig) -> None:

@@ -8,8 +8,9 @@ same seed can be shown beside it. The side panel has the episode picker, the
 timeline (slider, play/pause, speed), the cameras' RGB and depth, the GAT-TF
 attention of each head, plots over time of w_v/w_c, sigma_v/sigma_c,
 trajectory error and the wrist force with disturbance events marked and a
-cursor at the current step, the live mode, and a download of the selected
-episode as an mp4.
+cursor at the current step, the live mode, a download of the selected
+episode as an mp4, and the disturbance sweeps of ``python -m bvcf.sweep``
+(success against each knob alone, a panel per knob).
 
 Modules: :mod:`.scene` (one episode in the 3-D scene), :mod:`.plots` (the
 plots over time), :mod:`.live` (the live rollout), :mod:`.download` (the
@@ -37,13 +38,14 @@ from .colors import depth_image, upscale
 from .download import send_video
 from .live import run_live
 from .markup import plain
-from .plots import attention_figure, series, timeline_figure
+from .plots import attention_figure, read_sweep, series, sweep_figure, timeline_figure
 from .scene import SLOT_OFFSET, EpisodeView
 
 IMAGE_PIXELS = 192  # camera images are shown at least this wide, pixels kept sharp
 PLAY_TICK_S = 0.05
 PLOT_REFRESH_S = 0.3  # the plots' cursor follows playback at most this often
 NO_COMPARISON = "(none)"
+NO_SWEEP = "(no sweep found)"
 LIVE_LEVELS = (DEFAULT_LEVEL, *PRESETS)
 """the live run's disturbance choices: the task's own preset first"""
 
@@ -53,10 +55,11 @@ def _number(value) -> float:
 
 
 class WebApp:
-    def __init__(self, server: viser.ViserServer, runs: Path):
+    def __init__(self, server: viser.ViserServer, runs: Path, results: Optional[Path] = None):
         self.server = server
         self.catalog = Catalog(runs)
         self.runs = Path(runs)
+        self.results = Path(results) if results is not None else None
         self.lock = threading.RLock()
         self.views = [EpisodeView(server, 0, np.zeros(3)), EpisodeView(server, 1, SLOT_OFFSET)]
         self.primary: Optional[Recording] = None
@@ -108,6 +111,10 @@ class WebApp:
             self.attention = gui.add_plotly(go.Figure(), aspect=1.0)
         with gui.add_folder("Plots"):
             self.plot = gui.add_plotly(go.Figure(), aspect=0.7)
+        with gui.add_folder("Disturbance sweeps", expand_by_default=False):
+            self.sweep_pick = gui.add_dropdown("Sweep", self._sweeps() or [NO_SWEEP])
+            self.sweep_note = gui.add_markdown("")
+            self.sweep_plot = gui.add_plotly(go.Figure(), aspect=0.8)
         with gui.add_folder("Live", expand_by_default=False):
             self.checkpoint = gui.add_dropdown("Checkpoint", self._checkpoints() or ["(none found)"])
             self.live_level = gui.add_dropdown("Disturbance", LIVE_LEVELS)
@@ -123,7 +130,28 @@ class WebApp:
         self.step.on_update(lambda _: self._show_step(self.step.value))
         self.play.on_click(lambda _: self._toggle_play())
         self.live_run.on_click(lambda _: self._start_live())
+        self.sweep_pick.on_update(lambda _: self._show_sweep())
         self.live_stop_button.on_click(lambda _: self.live_stop.set())
+
+    def _sweeps(self) -> list[str]:
+        """The sweep tables (``python -m bvcf.sweep``) under the runs and results folders."""
+        roots = [self.runs] + ([self.results] if self.results is not None else [])
+        found = [path for root in roots if root.is_dir() for path in root.glob("**/*.csv")
+                 if (path.parent / "trials").is_dir() and path.with_suffix(".json").is_file()]
+        return [str(path) for path in sorted(set(found))]
+
+    def _show_sweep(self) -> None:
+        if self.sweep_pick.value == NO_SWEEP:
+            return
+        try:
+            rows = read_sweep(self.sweep_pick.value)
+        except (OSError, ValueError) as error:
+            self.sweep_note.content = f"**unreadable**: {plain(error)}"
+            return
+        trials = sorted({r["trials"] for r in rows})
+        self.sweep_note.content = (f"{plain(len(rows))} cells, {plain('/'.join(map(str, trials)))} trials each; "
+                                   f"scale 1 is `strong`'s setting of the knob, every other knob off")
+        self.sweep_plot.figure = sweep_figure(rows)
 
     def _checkpoints(self) -> list[str]:
         """The checkpoints under ``--runs``; the live mode runs only one of these (a client can send any

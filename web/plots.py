@@ -91,3 +91,56 @@ def attention_figure(attention: np.ndarray) -> go.Figure:
                                      colorbar=dict(title=dict(text="attention", side="right"), thickness=10)),
                       height=240 * rows + 40, margin=dict(l=10, r=10, t=30, b=10))
     return fig
+
+
+SWEEP_COLUMNS = ("method", "knob", "scale", "successes", "trials", "rate", "ci_low", "ci_high")
+"""the columns of a ``python -m bvcf.sweep`` csv that the sweep view reads"""
+
+
+def read_sweep(path) -> list[dict]:
+    """The rows of a sweep csv (``python -m bvcf.sweep``); ValueError for a csv that is not one."""
+    import csv
+
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        missing = [c for c in SWEEP_COLUMNS if c not in (reader.fieldnames or ())]
+        if missing:
+            raise ValueError(f"{path}: not a sweep table (no {', '.join(missing)} column)")
+        rows = []
+        for row in reader:
+            try:
+                rows.append(dict(row, scale=float(row["scale"]), rate=float(row["rate"]),
+                                 ci_low=float(row["ci_low"]), ci_high=float(row["ci_high"]),
+                                 successes=int(row["successes"]), trials=int(row["trials"])))
+            except ValueError as error:
+                raise ValueError(f"{path}: a row that is not numbers where numbers go ({error})") from None
+    return rows
+
+
+def sweep_figure(rows: list[dict]) -> go.Figure:
+    """Success (%) against each knob's scale (1 = strong), a panel per knob, a line per method with its Wilson
+    95% interval as error bars."""
+    knobs = list(dict.fromkeys(r["knob"] for r in rows))
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    cols = min(3, max(1, len(knobs)))
+    nrows = max(1, -(-len(knobs) // cols))
+    fig = make_subplots(rows=nrows, cols=cols, subplot_titles=[html_text(k.replace("_", " ")) for k in knobs],
+                        horizontal_spacing=0.08, vertical_spacing=0.18)
+    palette = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#ff7f0e", "#8c564b", "#17becf")
+    for k, knob in enumerate(knobs):
+        for m, method in enumerate(methods):
+            cell = sorted((r for r in rows if r["knob"] == knob and r["method"] == method), key=lambda r: r["scale"])
+            if not cell:
+                continue
+            rate = [100 * r["rate"] for r in cell]
+            fig.add_trace(go.Scatter(
+                x=[r["scale"] for r in cell], y=rate, mode="lines+markers", name=html_text(method),
+                legendgroup=html_text(method), showlegend=k == 0, line=dict(color=palette[m % len(palette)]),
+                error_y=dict(type="data", symmetric=False, array=[100 * r["ci_high"] - y for r, y in zip(cell, rate)],
+                             arrayminus=[y - 100 * r["ci_low"] for r, y in zip(cell, rate)], thickness=1),
+                hovertemplate="scale %{x}: %{y:.0f}%<extra></extra>"), row=k // cols + 1, col=k % cols + 1)
+    fig.update_yaxes(range=[-3, 103], title_text="success %", col=1)
+    fig.update_xaxes(title_text="scale (1 = strong)", row=nrows)
+    fig.update_layout(height=260 * nrows + 60, margin=dict(l=40, r=10, t=30, b=40),
+                      legend=dict(orientation="h", y=-0.12, font=dict(size=10)))
+    return fig
