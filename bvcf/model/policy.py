@@ -229,43 +229,41 @@ class BVCFPolicy(Policy):
                     sigma_v=self._to_control(sigma_v), features=features, offset=offset, x=tcp[:, :3],
                     x_dot=x_dot, force_world=force_world, correction=correction)
 
-    def _weigh(self, seen: dict, prior: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, object]:
-        """(w_v, the fused target estimate, the control branch at the prior) of one step, given the prior (N, 3),
-        the prediction of the target without this picture: sigma_c (eq. 12) is the control branch's where it
-        would servo on the prediction alone."""
+    def _weigh(self, seen: dict) -> tuple[torch.Tensor, object]:
+        """(w_v (N,), the control branch servoing on the visual estimate) of one step: eq. 13 with sigma_c
+        (eq. 12) of that branch. The weight does not depend on the prior, so a window's fused estimates are a
+        linear recursion (:meth:`_fused`)."""
         z = self._to_control(seen["estimate"])
-        prior = prior if self.config.target_filter else z  # without the filter, vision's estimate alone
-        at_prior = self.control(seen["x"], seen["x_dot"], prior + seen["offset"], seen["force_world"],
-                                seen["correction"])
-        w_v, w_c = self.uaaf.weights(seen["sigma_v"], at_prior.sigma_c)
-        fused = w_v[:, None] * z + w_c[:, None] * prior if self.config.target_filter else z
-        return w_v, fused, at_prior
+        at_estimate = self.control(seen["x"], seen["x_dot"], z + seen["offset"], seen["force_world"],
+                                   seen["correction"])
+        w_v, _ = self.uaaf.weights(seen["sigma_v"], at_estimate.sigma_c)
+        return w_v, at_estimate
 
-    def _priors(self, seen: dict, b: int, t: int) -> torch.Tensor:
-        """(B*T, 3) each step's prior over a (B, T) window: the window's first estimate at its first step (no
-        prediction yet), then the last fused estimate (``target_filter``; the estimate itself without it)."""
-        z = self._to_control(seen["estimate"])
+    def _fused(self, z: torch.Tensor, w_v: torch.Tensor, prior: Optional[torch.Tensor]) -> torch.Tensor:
+        """The fused target estimates (B, T, 3) of a window of estimates z (B, T, 3) and weights w_v (B, T):
+        x_k = w_v z_k + w_c x_{k-1} from ``prior`` (B, 3) before the first step (None: the window starts an
+        episode, x_0 = z_0); z itself without ``target_filter``."""
         if not self.config.target_filter:
             return z
-        window = {key: value.reshape(b, t, *value.shape[1:]) for key, value in seen.items()
-                  if isinstance(value, torch.Tensor)}
-        priors, fused = [], None
-        for k in range(t):
-            prior = self._to_control(window["estimate"][:, k]) if fused is None else fused
-            _, fused, _ = self._weigh({key: value[:, k] for key, value in window.items()}, prior)
-            priors.append(prior)
-        return torch.stack(priors, 1).reshape(b * t, 3)
+        fused, last = [], z[:, 0] if prior is None else prior
+        for k in range(z.shape[1]):
+            last = w_v[:, k, None] * z[:, k] + (1.0 - w_v[:, k, None]) * last
+            fused.append(last)
+        return torch.stack(fused, 1)
 
-    def _step_features(self, obs: TensorDict, prior: Optional[torch.Tensor] = None, seen: Optional[dict] = None
-                       ) -> dict:
-        """One step for a flat (N,) batch, given each row's prior (N, 3) (None: the step has none, it is the
-        first; the visual estimate stands in)."""
+    def _step_features(self, obs: TensorDict, prior: Optional[torch.Tensor] = None, seen: Optional[dict] = None,
+                       window: Optional[tuple[int, int]] = None) -> dict:
+        """The step features of a flat (N,) batch: one step of N envs given each row's prior (N, 3) (None: the
+        step is the first, the visual estimate stands in), or, with ``window`` = (B, T), N = B*T steps of B
+        windows, each from its first step."""
         seen = self._perceive(obs) if seen is None else seen
-        prior = self._to_control(seen["estimate"]) if prior is None else prior
-        w_v, fused, at_prior = self._weigh(seen, prior)
+        w_v, at_estimate = self._weigh(seen)
+        b, t = window or (len(w_v), 1)
+        fused = self._fused(self._to_control(seen["estimate"]).reshape(b, t, 3), w_v.reshape(b, t),
+                            None if window else prior).reshape(b * t, 3)
         target = fused + seen["offset"]  # x_d the control branch servoes to
         ctrl = self.control(seen["x"], seen["x_dot"], target, seen["force_world"], seen["correction"]) \
-            if self.config.target_filter else at_prior
+            if self.config.target_filter else at_estimate
         control_state = torch.cat([ctrl.u, ctrl.s, ctrl.e_f, ctrl.V[:, None]], -1)
         x_f, x_v, x_c = self.uaaf.fuse(seen["features"], control_state, w_v)
         w_c = 1.0 - w_v
@@ -291,7 +289,7 @@ class BVCFPolicy(Policy):
         appended (``history``), the window's output, and the action. Only what ``act`` returns leaves it, so a
         compiled graph hands back few tensors."""
         seen = self._perceive(obs)
-        prior = torch.where(first[:, None], seen["estimate"], prior)
+        prior = torch.where(first[:, None], self._to_control(seen["estimate"]), prior)
         step = self._step_features(obs, prior, seen)
         updated, attention = self.temporal.attend(step["nodes"])
         history = torch.cat([history[:, 1:], self.temporal.step_input(updated)[:, None]], 1)
@@ -321,8 +319,7 @@ class BVCFPolicy(Policy):
         attention, LSTM state)."""
         b, t = obs.batch_size[:2]
         flat = obs.reshape(b * t)
-        seen = self._perceive(flat)
-        step = self._step_features(flat, self._priors(seen, b, t), seen)
+        step = self._step_features(flat, window=(b, t))
         out, attention, state = self.temporal(step["nodes"].view(b, t, *step["nodes"].shape[1:]), state)
         raw = self.head(torch.cat([out, step["x_f"].view(b, t, -1)], -1))
         return self._action(raw, step["ctrl"].v_cmd.view(b, t, 3)), step, attention, state
