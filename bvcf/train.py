@@ -50,6 +50,7 @@ from bvcf.scaffold import scaffold_batch, task_scaffold, with_scaffold
 from bvcf.seeds import DEMO_LEVEL_SEED_START, VALIDATION_SEEDS, check_not_test_seeds
 from bvcf.files import atomic_write_json
 from bvcf.tasks import setting_suffix, task_class
+from bvcf.tasks.disturbances import PRESETS
 from bvcf.train_ppo import train_ppo
 from bvcf.checkpoint import identity_label
 from bvcf.registry import ABLATIONS, METHODS, NO_SCAFFOLD, build_policy, is_trainable, learns_online, method_config
@@ -146,6 +147,9 @@ class TrainConfig:
     """episodes rolled out per DAgger round"""
     dagger_epochs: int = 20
     """passes over the aggregated data after each DAgger round"""
+    dagger_level: Optional[str] = None
+    """disturbance level the DAgger rounds roll out at (none, moderate, strong); default: the task's own. At
+    strong the rounds label the states that pushes, delay and a bad picture lead the policy into"""
     stop_after_steps: Optional[int] = None
     """end this invocation (checkpointed) once this many steps are done; --resume goes on"""
 
@@ -187,6 +191,7 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_action_noise", "demo_hold_steps", "epochs",
                          "batch_size", "window", "augment_shift", "dagger_rounds", "dagger_episodes", "dagger_epochs",
+                         "dagger_level",
                          "no_scaffold", "scaffold_parts", "lr_schedule", "weight_average")
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
 
@@ -424,6 +429,8 @@ def check_config(config: TrainConfig) -> None:
             raise ValueError(f"--dagger-rounds: {config.method} learns in the simulator from rewards, not from "
                              f"labelled demonstrations")
         check_labellable(config.task)
+    if config.dagger_level is not None and config.dagger_level not in PRESETS:
+        raise ValueError(f"--dagger-level must be one of {', '.join(PRESETS)}, got {config.dagger_level!r}")
     for name in ("dagger_episodes", "dagger_epochs"):
         if getattr(config, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(config, name)}")
@@ -468,6 +475,8 @@ def train(config: TrainConfig) -> dict:
     if config.dagger_rounds:
         identity["dagger"] = dict(rounds=config.dagger_rounds, episodes=config.dagger_episodes,
                                   epochs=config.dagger_epochs)
+        if config.dagger_level is not None:
+            identity["dagger"]["level"] = config.dagger_level
     if learns_online(config.method):  # from the simulator, not from demonstrations
         return train_ppo(config, run_dir, identity, policy_config)
     scaffold = run_scaffold(config)
@@ -530,7 +539,7 @@ def train(config: TrainConfig) -> dict:
             if main_rank:
                 with average.swapped_in() if average is not None else contextlib.nullcontext():
                     collect_round(actor, config.task, run_dir, phase, config.dagger_episodes, config.camera_size,
-                                  config.device, task_options=setting)
+                                  config.device, disturbance=config.dagger_level, task_options=setting)
                 print(f"DAgger round {phase}: {config.dagger_episodes} episodes labelled in "
                       f"{round_file(run_dir, phase)}")
             if world > 1:

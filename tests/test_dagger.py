@@ -89,3 +89,13 @@ def test_dagger_labels_the_policys_states_and_a_killed_round_resumes_without_dou
     labelled = load_demonstrations(round_file(tmp_path, 2), "UR5eGrasp-v1")
     # the policy's commands were executed; the labels are the expert's, which differ from them
     assert not torch.allclose(labelled["action"], labelled["executed_action"])
+
+
+def test_dagger_rounds_roll_out_at_the_level_asked_for(noisy_demos, tmp_path):
+    config = TrainConfig(demo_path=noisy_demos, camera_size=32, epochs=1, batch_size=2, window=4, run_dir=tmp_path,
+                         eval_episodes=0, dagger_rounds=1, dagger_episodes=1, dagger_epochs=1, dagger_level="strong")
+    train(config)
+    meta = json.loads(round_file(tmp_path, 1).with_suffix(".json").read_text())
+    assert meta["env_info"]["env_kwargs"]["disturbance"] == "strong"
+    with pytest.raises(ValueError, match="--dagger-level must be one of none"):
+        check_config(dataclasses.replace(config, dagger_level="stormy"))
