@@ -111,3 +111,20 @@ def cliffs_magnitude(delta: float) -> str:
         if abs(delta) < threshold:
             return label
     return "large"
+
+
+def runs_bootstrap_ci(runs: Sequence[Sequence[bool]], level: float = 0.95, samples: int = BOOTSTRAP_SAMPLES,
+                      seed: int = 0) -> tuple[float, float]:
+    """Two-stage (hierarchical) percentile bootstrap interval of the mean success rate over training runs:
+    runs are drawn with replacement, then each drawn run's trials, so that the interval holds the spread
+    between training runs as well as the binomial noise of each run's trials (NaNs for no runs)."""
+    runs = [np.asarray(r, dtype=np.float64) for r in runs if len(r)]
+    if not runs:
+        return (float("nan"), float("nan"))
+    rng = np.random.default_rng(seed)
+    draws = np.empty(samples)
+    for k in range(samples):
+        picked = rng.integers(0, len(runs), size=len(runs))
+        draws[k] = np.mean([rng.binomial(len(runs[i]), runs[i].mean()) / len(runs[i]) for i in picked])
+    tail = (1 - level) / 2 * 100
+    return float(np.percentile(draws, tail)), float(np.percentile(draws, 100 - tail))

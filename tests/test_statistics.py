@@ -177,3 +177,27 @@ def test_figure_6s_substitute_counts_success_at_each_disturbance_level_a_trial_m
     assert rates == {("A", "bvcf"): {"none": (9, 10), "strong": (3, 10)}, ("B", "dvs"): {"moderate": (5, 10)}}
     figure_transfer(trials, ("bvcf", "dvs"), ["A", "B"], tmp_path / "figure6.png")
     assert (tmp_path / "figure6.png").stat().st_size > 0
+
+
+def test_the_interval_over_training_runs_holds_their_spread_and_the_replicates_table_reports_it(tmp_path):
+    from bvcf.files import append_jsonl
+    from bvcf.replicates import ReplicatesConfig, main as replicates
+    from bvcf.stats import runs_bootstrap_ci, wilson_interval
+
+    def run(successes):
+        return [True] * successes + [False] * (100 - successes)
+
+    alike = runs_bootstrap_ci([run(70), run(70), run(70)])
+    apart = runs_bootstrap_ci([run(55), run(70), run(85)])
+    assert apart[0] < alike[0] < 0.7 < alike[1] < apart[1]
+    pooled = wilson_interval(210, 300)
+    assert apart[1] - apart[0] > 1.5 * (pooled[1] - pooled[0])  # pooling the trials would hide the spread
+    for name, successes in (("a", 55), ("b", 85)):
+        for k, outcome in enumerate(run(successes)):
+            append_jsonl(tmp_path / name / "trials" / "bvcf__UR5eGrasp-v1__none.jsonl",
+                         dict(method="bvcf", task="UR5eGrasp-v1", level="none", trial=k, seed=100000 + k,
+                              success=outcome))
+    (row,) = replicates(ReplicatesConfig(folders=(tmp_path / "a", tmp_path / "b"), out=tmp_path / "table"))
+    assert (row["runs"], row["per_run"], row["mean"]) == (2, "55/100 85/100", 0.7)
+    assert abs(row["between_run_sd"] - 0.2121) < 1e-3
+    assert "| bvcf | UR5eGrasp-v1 | none | 2 | 55/100 85/100 | 70.0 |" in (tmp_path / "table.md").read_text()
