@@ -28,8 +28,11 @@ PLACE_RADIUS = 0.01
 """m: within this horizontal distance of the goal the carry lowers to the place height"""
 HOLD_SERVO_GAIN = 0.3
 """fraction of the remaining error the hold servo commands per control step: with d steps of actuation delay a
-servo x_{k+1} = x_k + g e_{k-d} is stable for g < 2 sin(pi / (2 (2 d + 1))), 0.62 at d = 2; 0.3 keeps its
-poles real up to d = 1 and well damped at d = 2"""
+servo x_{k+1} = x_k + g e_{k-d} is stable for g < 2 sin(pi / (2 (2 d + 1))), 0.62 at d = 2, and its poles are
+real only for g <= d^d / (d + 1)^(d + 1) (1/4 at d = 1, 4/27 at d = 2). At 0.3 they are real without delay
+and complex under it (0.50 +- 0.22j at d = 1, 0.73 +- 0.36j at d = 2): stable, with a small overshoot of the
+lift at ``moderate`` and ``strong``. Every cell was trained with this value; changing it changes the task for
+every method at once"""
 ACTION_POSITION_SCALE = 0.1
 """m per unit of the normalised translation action (the UR5e's ``pd_ee_delta_pose`` controller bound)"""
 LABELS = ("target_position", "target_yaw_error")
