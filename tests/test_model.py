@@ -292,10 +292,13 @@ def test_each_half_of_gat_tf_learns_without_the_other(switch, kept):
     assert not any(name.startswith(removed) for name in grads)
 
 
-@pytest.mark.parametrize("graph, memory", [(True, True), (False, True), (True, False), (False, False)])
-def test_act_step_by_step_equals_the_training_forward_over_the_same_window(graph, memory):
+@pytest.mark.parametrize("graph, memory, target_filter", [(True, True, False), (False, True, False),
+                                                           (True, False, False), (False, False, False),
+                                                           (True, True, True)])
+def test_act_step_by_step_equals_the_training_forward_over_the_same_window(graph, memory, target_filter):
     torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig(graph_attention=graph, temporal_memory=memory)).eval()
+    policy = BVCFPolicy(BVCFConfig(graph_attention=graph, temporal_memory=memory,
+                                   target_filter=target_filter)).eval()
     window = fake_batch(b=2, t=5)["observation"]
     with torch.no_grad():
         expected, *_ = policy.forward(window)
@@ -373,7 +376,7 @@ def test_the_calibrated_uncertainty_ranks_the_estimates_miss_and_a_blank_picture
     from scipy.stats import spearmanr
 
     torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig())
+    policy = BVCFPolicy(BVCFConfig(target_filter=True))
     clear = fake_batch(b=8, t=2, size=32)
     blank = clear.clone()  # the same arm states, the pictures blanked
     blank["observation"]["rgb"].zero_()
@@ -411,7 +414,7 @@ def test_the_fused_target_is_the_weighted_mean_of_estimate_and_prediction_and_ol
     from bvcf.registry import method_config
 
     torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig(fusion="equal")).eval()
+    policy = BVCFPolicy(BVCFConfig(fusion="equal", target_filter=True)).eval()
     obs = fake_batch(b=2, t=1)["observation"][:, 0]
     prior = torch.tensor([[0.1, 0.0, 0.05], [-0.1, 0.2, 0.0]])
     with torch.no_grad():
@@ -425,4 +428,4 @@ def test_the_fused_target_is_the_weighted_mean_of_estimate_and_prediction_and_ol
     old = dict(method="bvcf", policy=dict(fusion="uncertainty", memory=8))
     config = method_config("bvcf", **saved_policy_fields(old))
     assert (config.target_filter, config.calibrated_uncertainty, config.delay_steps) == (False, False, 1)
-    assert method_config("bvcf").target_filter and method_config("bvcf").delay_steps == 2
+    assert method_config("bvcf").calibrated_uncertainty and method_config("bvcf").delay_steps == 2

@@ -77,8 +77,9 @@ class BVCFConfig:
         e2e: control losses reach the visual parameters (eq. 22); off, perception learns from its own losses.
         target_filter: the servo's target is UAAF's fusion of the visual estimate z_k with its prediction, the last
             fused estimate (eq. 13-14 applied to the target: x_k = w_v z_k + w_c x_{k-1}, the target of a static
-            body held in the world frame, so a picture UAAF distrusts leaves the target where it was); off, the
-            servo aims at z_k alone.
+            body held in the world frame, so a picture UAAF distrusts leaves the target where it was); off (the
+            default: on, the policy stalled above the object on grasp, docs/experiments.md), the servo aims at z_k
+            alone.
         calibrated_uncertainty: Sigma_v of eq. 7 is a learned diagonal covariance of the target estimate z (dm^2),
             fitted by its Gaussian negative log-likelihood against the scaffold's ``target_position`` label; off,
             the keypoints' spatial spread, which nothing ties to the estimate's error.
@@ -111,7 +112,7 @@ class BVCFConfig:
     graph_attention: bool = True
     temporal_memory: bool = True
     e2e: bool = True
-    target_filter: bool = True
+    target_filter: bool = False
     calibrated_uncertainty: bool = True
     goal: bool = False
     # loss
