@@ -113,6 +113,8 @@ class TrainConfig:
     lambda_1: float = 0.1
     lambda_2: float = 0.1
     beta: float = 1.0
+    joint_dropout: float = 0.0
+    """BVCF and static attention: the probability that a training step's joint node is zeroed (BVCFConfig)"""
     state_token: bool = True
     """VLA fusion: a robot-state token beside the image and instruction tokens, the inputs every learned method
     gets (off: OpenVLA's own, image and instruction)"""
@@ -174,6 +176,7 @@ def policy_fields(config: TrainConfig) -> dict:
     task = task_class(config.task)
     # each method keeps the fields it has: the task's sentence (VLA), its goal input, image size, ...
     fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta, memory=config.window,
+                  joint_dropout=config.joint_dropout,
                   instruction=task.instruction, state_token=config.state_token, image_size=config.camera_size,
                   task=config.task, goal=task_scaffold(config.task).goal,
                   total_frames=config.rl_frames,
@@ -186,7 +189,8 @@ def policy_fields(config: TrainConfig) -> dict:
 
 
 METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta", "rl_frames": "total_frames",
-                  "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "state_token": "state_token"}
+                  "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "state_token": "state_token",
+                  "joint_dropout": "joint_dropout"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_action_noise", "demo_hold_steps", "epochs",

@@ -429,3 +429,16 @@ def test_the_fused_target_is_the_weighted_mean_of_estimate_and_prediction_and_ol
     config = method_config("bvcf", **saved_policy_fields(old))
     assert (config.target_filter, config.calibrated_uncertainty, config.delay_steps) == (False, False, 1)
     assert method_config("bvcf").calibrated_uncertainty and method_config("bvcf").delay_steps == 2
+
+
+def test_joint_dropout_zeroes_the_arm_node_in_training_only():
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig(joint_dropout=0.5))
+    obs = fake_batch(b=4, t=8)["observation"].reshape(-1)
+    joint = policy._step_features(obs)["nodes"][:, 1]
+    dropped = (joint.abs().sum(-1) == 0).float().mean()
+    assert 0.2 < float(dropped) < 0.8
+    policy.eval()
+    assert bool((policy._step_features(obs)["nodes"][:, 1].abs().sum(-1) > 0).all())
+    with pytest.raises(ValueError, match="joint_dropout"):
+        BVCFConfig(joint_dropout=1.0)

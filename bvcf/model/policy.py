@@ -96,6 +96,9 @@ class BVCFConfig:
         pos_scale: m per unit of the normalised translation action.
         impedance_yield: m, the most a contact force (beyond 5 N) may move the impedance target (eq. 8); 0 off.
         lateral_offset: m, the most the learned target offset moves x_d across (x, y) from the visual target.
+        joint_dropout: the probability that a training step's joint node (arm state: joint positions and
+            velocities, TCP pose) is zeroed, so that when to close is learned from the picture and the control
+            branch's relative error rather than from the TCP's absolute height alone (0 off; never at inference).
         delay_steps: the action delay (control steps) the servo gain is designed for: its dominant poles stay real
             up to this delay (:func:`.control.max_servo_gain`); 2 is the tasks' ``strong`` level.
     """
@@ -127,6 +130,7 @@ class BVCFConfig:
     impedance_yield: float = 0.0
     lateral_offset: float = 0.2
     delay_steps: int = 2
+    joint_dropout: float = 0.0
 
     added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
@@ -137,6 +141,8 @@ class BVCFConfig:
         for name in ("num_keypoints", "channels", "feature_dim", "heads", "head_dim", "hidden", "memory"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"BVCFConfig.{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if not 0 <= self.joint_dropout < 1:
+            raise ValueError(f"BVCFConfig.joint_dropout must be in [0, 1), got {self.joint_dropout!r}")
         for name in ("lambda_1", "lambda_2", "eta", "translation_weight", "beta", "impedance_yield",
                      "lateral_offset"):
             if not getattr(self, name) >= 0:
@@ -273,6 +279,9 @@ class BVCFPolicy(Policy):
         if self.config.goal:  # in dm from the TCP
             proprio = torch.cat([proprio, (obs["goal_position"].float() - obs_tcp[:, :3]) * 10.0], -1)
         joint = self.joint_encoder(proprio)
+        if self.training and self.config.joint_dropout > 0:
+            keep = torch.rand(joint.shape[0], 1, device=joint.device) >= self.config.joint_dropout
+            joint = joint * keep / (1.0 - self.config.joint_dropout)
         wrench = self.force_encoder(self.normalizer("ft_wrench", obs["ft_wrench"].float()))
         nodes = torch.stack([2 * w_v[:, None] * x_v, joint, wrench, 2 * w_c[:, None] * x_c], 1)
         return dict(per=seen["per"], ctrl=ctrl, x_f=x_f, w_v=w_v, w_c=w_c, nodes=nodes, x_dot=seen["x_dot"],
