@@ -442,3 +442,18 @@ def test_joint_dropout_zeroes_the_arm_node_in_training_only():
     assert bool((policy._step_features(obs)["nodes"][:, 1].abs().sum(-1) > 0).all())
     with pytest.raises(ValueError, match="joint_dropout"):
         BVCFConfig(joint_dropout=1.0)
+
+
+def test_the_relative_arm_state_reads_no_absolute_joint_or_height():
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig(relative_arm=True)).eval()
+    obs = fake_batch(b=2, t=1)["observation"][:, 0]
+    with torch.no_grad():
+        step = policy._step_features(obs)
+        moved = obs.clone()
+        moved["qpos"][:, :6] += 0.3  # the arm's joints, which tell the absolute height
+        torch.testing.assert_close(policy._step_features(moved)["nodes"][:, 1], step["nodes"][:, 1])
+        seen = policy._perceive(obs)
+        torch.testing.assert_close(seen["arm"][:, :3], (obs["tcp_pose"][:, :3] - seen["estimate"]) * 10.0)
+    policy.train()
+    assert torch.isfinite(policy.loss(fake_batch())["loss"])

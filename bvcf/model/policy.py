@@ -59,6 +59,10 @@ from .gat_tf import GATTemporalFusion
 from .perception import VisualPerception, normalize_pixels
 
 
+RELATIVE_ARM_SIZE = 3 + 4 + 2
+"""the relative arm state: TCP position from the target estimate, TCP orientation, the gripper's joints"""
+
+
 @dataclass
 class BVCFConfig:
     """BVCF's configuration (paper section 3).
@@ -99,6 +103,10 @@ class BVCFConfig:
         joint_dropout: the probability that a training step's joint node (arm state: joint positions and
             velocities, TCP pose) is zeroed, so that when to close is learned from the picture and the control
             branch's relative error rather than from the TCP's absolute height alone (0 off; never at inference).
+        relative_arm: the joint node and the servo target's offset read the TCP's position relative to the visual
+            target estimate (dm) with its orientation and the gripper's joints, in place of the absolute arm
+            state (every joint position, the TCP's world position), so that no absolute height tells the
+            policy when to close (docs/experiments.md: the runs closed at a height, not at the object).
         delay_steps: the action delay (control steps) the servo gain is designed for: its dominant poles stay real
             up to this delay (:func:`.control.max_servo_gain`); 2 is the tasks' ``strong`` level.
     """
@@ -131,6 +139,7 @@ class BVCFConfig:
     lateral_offset: float = 0.2
     delay_steps: int = 2
     joint_dropout: float = 0.0
+    relative_arm: bool = False
 
     added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
@@ -177,14 +186,15 @@ class BVCFPolicy(Policy):
             self.estimate_log_var = nn.Sequential(nn.Linear(c.feature_dim + 2, c.feature_dim), nn.ReLU(),
                                                   nn.Linear(c.feature_dim, 3))
         # where to go relative to the target depends on the phase, which the arm and gripper state tell
-        self.target_offset = nn.Sequential(nn.Linear(c.feature_dim + state_size(("qpos", "tcp_pose")), c.feature_dim), nn.ReLU(),
+        arm_size = RELATIVE_ARM_SIZE if c.relative_arm else state_size(("qpos", "tcp_pose"))
+        self.target_offset = nn.Sequential(nn.Linear(c.feature_dim + arm_size, c.feature_dim), nn.ReLU(),
                                            nn.Linear(c.feature_dim, 3))
         self.desired_features = nn.Parameter(torch.zeros(c.num_keypoints, 2))  # s_v* of eq. 11
         self.control = SlidingModeImpedance(dt=c.control_dt, feature_dim=c.feature_dim, max_yield=c.impedance_yield,
                                             delay_steps=c.delay_steps)
         control_dim = 3 + 3 + 3 + 1  # u, s, e_f, V
         self.uaaf = UAAF(c.feature_dim, control_dim, c.feature_dim, c.beta, mode=c.fusion)
-        joint_inputs = state_size(("qpos", "qvel", "tcp_pose")) + (GOAL_SIZE if c.goal else 0)
+        joint_inputs = arm_size + state_size(("qvel",)) + (GOAL_SIZE if c.goal else 0)
         self.joint_encoder = nn.Sequential(nn.Linear(joint_inputs, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
         self.force_encoder = nn.Sequential(nn.Linear(state_size(("ft_wrench",)), c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
         self.temporal = GATTemporalFusion(c.feature_dim, 4, c.heads, c.head_dim, c.hidden, graph=c.graph_attention,
@@ -221,7 +231,7 @@ class BVCFPolicy(Policy):
         features = self._to_control(per.features)
         tcp = obs["tcp_pose"].float()
         qpos, qvel = obs["qpos"].float(), obs["qvel"].float()
-        arm = self.normalizer.cat(obs, ("qpos", "tcp_pose"))
+        arm = self._arm_state(obs, estimate)
         reach = tcp.new_tensor([c.lateral_offset, c.lateral_offset, 0.2])
         offset = reach * torch.tanh(self.target_offset(torch.cat([features, arm], -1)))  # up to 20 cm above
         x_dot = (position_jacobian(qpos[:, :6]).float() @ qvel[:, :6, None])[..., 0]
@@ -232,9 +242,19 @@ class BVCFPolicy(Policy):
                                              self._to_control(per.keypoint_depth), rotation_wc)
         # the correction is a small servo term: bound it to the scale of the workspace
         correction = 0.05 * torch.tanh(correction / 0.05)
-        return dict(per=per, estimate=estimate, estimate_log_var=estimate_log_var,
+        return dict(per=per, estimate=estimate, estimate_log_var=estimate_log_var, arm=arm,
                     sigma_v=self._to_control(sigma_v), features=features, offset=offset, x=tcp[:, :3],
                     x_dot=x_dot, force_world=force_world, correction=correction)
+
+    def _arm_state(self, obs: TensorDict, estimate: torch.Tensor) -> torch.Tensor:
+        """The arm's state the joint node and the target offset read: normalised joint positions and TCP pose,
+        or with ``relative_arm`` the TCP's position from the visual estimate (dm), its orientation and the
+        gripper's two joints."""
+        if not self.config.relative_arm:
+            return self.normalizer.cat(obs, ("qpos", "tcp_pose"))
+        tcp = obs["tcp_pose"].float()
+        relative = (tcp[:, :3] - self._to_control(estimate)) * 10.0
+        return torch.cat([relative, tcp[:, 3:7], self.normalizer("qpos", obs["qpos"])[:, 6:8]], -1)
 
     def _weigh(self, seen: dict) -> tuple[torch.Tensor, object]:
         """(w_v (N,), the control branch servoing on the visual estimate) of one step: eq. 13 with sigma_c
@@ -275,7 +295,8 @@ class BVCFPolicy(Policy):
         x_f, x_v, x_c = self.uaaf.fuse(seen["features"], control_state, w_v)
         w_c = 1.0 - w_v
         obs_tcp = obs["tcp_pose"].float()
-        proprio = self.normalizer.cat(obs, ("qpos", "qvel", "tcp_pose"))
+        proprio = torch.cat([seen["arm"], self.normalizer("qvel", obs["qvel"])], -1) if self.config.relative_arm \
+            else self.normalizer.cat(obs, ("qpos", "qvel", "tcp_pose"))
         if self.config.goal:  # in dm from the TCP
             proprio = torch.cat([proprio, (obs["goal_position"].float() - obs_tcp[:, :3]) * 10.0], -1)
         joint = self.joint_encoder(proprio)
