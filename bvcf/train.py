@@ -113,7 +113,7 @@ class TrainConfig:
     lambda_1: float = 0.1
     lambda_2: float = 0.1
     beta: float = 1.0
-    joint_dropout: float = 0.0
+    joint_dropout: float = 0.5
     """BVCF and static attention: the probability that a training step's joint node is zeroed (BVCFConfig)"""
     relative_arm: bool = False
     """BVCF and static attention: the arm's state relative to the visual target estimate, not absolute

@@ -102,7 +102,8 @@ class BVCFConfig:
         lateral_offset: m, the most the learned target offset moves x_d across (x, y) from the visual target.
         joint_dropout: the probability that a training step's joint node (arm state: joint positions and
             velocities, TCP pose) is zeroed, so that when to close is learned from the picture and the control
-            branch's relative error rather than from the TCP's absolute height alone (0 off; never at inference).
+            branch's relative error rather than from the TCP's absolute height alone (0 off; never at inference;
+            0.5 by default, docs/experiments.md).
         relative_arm: the joint node and the servo target's offset read the TCP's position relative to the visual
             target estimate (dm) with its orientation and the gripper's joints, in place of the absolute arm
             state (every joint position, the TCP's world position), so that no absolute height tells the
@@ -138,10 +139,11 @@ class BVCFConfig:
     impedance_yield: float = 0.0
     lateral_offset: float = 0.2
     delay_steps: int = 2
-    joint_dropout: float = 0.0
+    joint_dropout: float = 0.5
     relative_arm: bool = False
 
-    added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1)
+    added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1,
+                                        joint_dropout=0.0, relative_arm=False)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
     def __post_init__(self):
