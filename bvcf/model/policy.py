@@ -302,7 +302,7 @@ class BVCFPolicy(Policy):
         if self.config.goal:  # in dm from the TCP
             proprio = torch.cat([proprio, (obs["goal_position"].float() - obs_tcp[:, :3]) * 10.0], -1)
         joint = self.joint_encoder(proprio)
-        if self.training and self.config.joint_dropout > 0:
+        if self.training and self.config.joint_dropout > 0 and torch.is_grad_enabled():  # never in act
             keep = torch.rand(joint.shape[0], 1, device=joint.device) >= self.config.joint_dropout
             joint = joint * keep / (1.0 - self.config.joint_dropout)
         wrench = self.force_encoder(self.normalizer("ft_wrench", obs["ft_wrench"].float()))
