@@ -121,10 +121,11 @@ def runs_bootstrap_ci(runs: Sequence[Sequence[bool]], level: float = 0.95, sampl
     runs = [np.asarray(r, dtype=np.float64) for r in runs if len(r)]
     if not runs:
         return (float("nan"), float("nan"))
+    trials = np.array([len(r) for r in runs])
+    rates = np.array([r.mean() for r in runs])
     rng = np.random.default_rng(seed)
-    draws = np.empty(samples)
-    for k in range(samples):
-        picked = rng.integers(0, len(runs), size=len(runs))
-        draws[k] = np.mean([rng.binomial(len(runs[i]), runs[i].mean()) / len(runs[i]) for i in picked])
+    picked = rng.integers(0, len(runs), size=(samples, len(runs)))
+    # redrawing a run's trials with replacement is a binomial draw at its own rate
+    draws = (rng.binomial(trials[picked], rates[picked]) / trials[picked]).mean(1)
     tail = (1 - level) / 2 * 100
     return float(np.percentile(draws, tail)), float(np.percentile(draws, 100 - tail))

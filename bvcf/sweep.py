@@ -53,12 +53,16 @@ HELD_WHILE_ON = {"light": ("light_change_period_s",), "push": ("push_rate_hz",)}
 """knob -> fields set to ``strong``'s value whenever the knob is on (a period or a rate, not a strength)"""
 
 
+def check_scale(scale: float) -> None:
+    if not 0 <= scale <= 10:
+        raise ValueError(f"a sweep scale must be in [0, 10] (1 is strong), got {scale}")
+
+
 def knob_disturbance(knob: str, scale: float) -> DisturbanceConfig:
     """The disturbance of ``knob`` alone at ``scale`` times its ``strong`` values, every other knob off."""
     if knob not in KNOBS:
         raise ValueError(f"unknown knob {knob!r}; valid: {', '.join(KNOBS)}")
-    if not 0 <= scale <= 10:
-        raise ValueError(f"a sweep scale must be in [0, 10] (1 is strong), got {scale}")
+    check_scale(scale)
     strong = PRESETS["strong"]
     values = {}
     for name in KNOBS[knob]:
@@ -97,7 +101,7 @@ def check_config(config: SweepConfig) -> None:
     for knob in config.knobs:
         knob_disturbance(knob, 0.0)  # the error naming the valid knobs
     for scale in config.scales:
-        knob_disturbance(config.knobs[0] if config.knobs else "delay", scale)
+        check_scale(scale)
     for label in config.methods:
         if label != EXPERT_LABEL:
             parse_label(label)  # the error naming the valid labels

@@ -395,18 +395,19 @@ class WeightAverage:
     def n_averaged(self) -> int:
         return int(self.average.n_averaged)
 
+    @contextlib.contextmanager
     def swapped_in(self):
-        import contextlib
+        live = {k: v.clone() for k, v in self.policy.state_dict().items()}
+        self.policy.load_state_dict(self.state_dict())
+        try:
+            yield
+        finally:
+            self.policy.load_state_dict(live)
 
-        @contextlib.contextmanager
-        def swap():
-            live = {k: v.clone() for k, v in self.policy.state_dict().items()}
-            self.policy.load_state_dict(self.state_dict())
-            try:
-                yield
-            finally:
-                self.policy.load_state_dict(live)
-        return swap()
+
+def acting_with(average: Optional[WeightAverage]):
+    """The context a rollout during training runs in: the weight average lent to the policy, if there is one."""
+    return average.swapped_in() if average is not None else contextlib.nullcontext()
 
 
 def build_actor(config: TrainConfig, policy_config, scaffold):
@@ -544,7 +545,7 @@ def train(config: TrainConfig) -> dict:
     for phase in range(config.dagger_rounds + 1):
         if phase > 0:  # reached only once the previous phase's training is done
             if main_rank:
-                with average.swapped_in() if average is not None else contextlib.nullcontext():
+                with acting_with(average):
                     collect_round(actor, config.task, run_dir, phase, config.dagger_episodes, config.camera_size,
                                   config.device, disturbance=config.dagger_level, task_options=setting)
                 print(f"DAgger round {phase}: {config.dagger_episodes} episodes labelled in "
@@ -607,7 +608,7 @@ def train(config: TrainConfig) -> dict:
                     last_good = step
             if main_rank and config.eval_every and step % (config.eval_every * steps_per_epoch) == 0 \
                     and step < phase_end:
-                with average.swapped_in() if average is not None else contextlib.nullcontext():
+                with acting_with(average):
                     result = evaluate_policy(actor, config.task, max(1, config.eval_episodes // 4),
                                              config.eval_seed_start, config.camera_size, config.device,
                                              task_options=setting)

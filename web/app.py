@@ -143,6 +143,9 @@ class WebApp:
     def _show_sweep(self) -> None:
         if self.sweep_pick.value == NO_SWEEP:
             return
+        if self.sweep_pick.value not in self._sweeps():  # a client can send any value for the dropdown
+            self.sweep_note.content = "refused: that is not one of the sweeps listed here"
+            return
         try:
             rows = read_sweep(self.sweep_pick.value)
         except (OSError, ValueError) as error:

@@ -296,11 +296,10 @@ class BVCFPolicy(Policy):
         control_state = torch.cat([ctrl.u, ctrl.s, ctrl.e_f, ctrl.V[:, None]], -1)
         x_f, x_v, x_c = self.uaaf.fuse(seen["features"], control_state, w_v)
         w_c = 1.0 - w_v
-        obs_tcp = obs["tcp_pose"].float()
         proprio = torch.cat([seen["arm"], self.normalizer("qvel", obs["qvel"])], -1) if self.config.relative_arm \
             else self.normalizer.cat(obs, ("qpos", "qvel", "tcp_pose"))
         if self.config.goal:  # in dm from the TCP
-            proprio = torch.cat([proprio, (obs["goal_position"].float() - obs_tcp[:, :3]) * 10.0], -1)
+            proprio = torch.cat([proprio, (obs["goal_position"].float() - seen["x"]) * 10.0], -1)
         joint = self.joint_encoder(proprio)
         if self.training and self.config.joint_dropout > 0 and torch.is_grad_enabled():  # never in act
             keep = torch.rand(joint.shape[0], 1, device=joint.device) >= self.config.joint_dropout
