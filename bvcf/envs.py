@@ -44,6 +44,10 @@ POLICY_CAMERA_SIZE = 64
 default to 128 x 128 otherwise)"""
 ACTION_DIM = 7
 """``pd_ee_delta_pose``: 3 translation, 3 rotation, gripper, each in [-1, 1]"""
+COMMAND_HISTORY = 2
+"""steps of executed commands a policy may read as ``previous_actions`` ((COMMAND_HISTORY * ACTION_DIM,), the
+last step's first, zeros before an episode's start): the tasks' largest actuation delay (``strong``: 2 steps),
+so that every command still in flight is among them"""
 
 
 def state_size(keys) -> int:

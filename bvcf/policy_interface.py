@@ -50,6 +50,10 @@ class Policy(nn.Module):
         """One step for a (B,) batch of observations -> ``action`` (B, 7) and the diagnostics the method has."""
         raise NotImplementedError
 
+    def executed(self, action: torch.Tensor) -> None:
+        """The (B, 7) action the envs received for the last ``act``, where a wrapper changed it (the task
+        scaffold's hold); a method that reads its commands in flight keeps this one. Default: nothing."""
+
     def compile_inference(self) -> bool:
         """Compile what ``act`` runs at every step (``torch.compile``; on the CPU it needs a C++ compiler) where
         the method supports it; True if it did. The first steps then take the compilation's seconds, and a

@@ -94,8 +94,12 @@ class ScaffoldedPolicy(Policy):
         target = self.scaffold.hold_target(self._latch_point, self._latch_steps, tcp, goal)
         out["action"] = hold_action(out["action"], tcp, target, self._latched)
         out["hold_latched"] = self._latched.clone()
+        self.policy.executed(out["action"])
         self._last_gripper = out["action"][:, 6].clone()
         return out
+
+    def executed(self, action: torch.Tensor) -> None:
+        self.policy.executed(action)
 
     def loss(self, batch: TensorDict) -> TensorDict:
         return self.policy.loss(batch)

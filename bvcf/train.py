@@ -118,6 +118,9 @@ class TrainConfig:
     relative_arm: bool = False
     """BVCF and static attention: the arm's state relative to the visual target estimate, not absolute
     (BVCFConfig.relative_arm)"""
+    inflight_commands: bool = True
+    """BVCF and static attention: the control node reads the commands of the last steps, still in flight under
+    actuation delay (BVCFConfig.inflight_commands)"""
     state_token: bool = True
     """VLA fusion: a robot-state token beside the image and instruction tokens, the inputs every learned method
     gets (off: OpenVLA's own, image and instruction)"""
@@ -180,7 +183,7 @@ def policy_fields(config: TrainConfig) -> dict:
     # each method keeps the fields it has: the task's sentence (VLA), its goal input, image size, ...
     fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta, memory=config.window,
                   joint_dropout=config.joint_dropout, relative_arm=config.relative_arm,
-                  instruction=task.instruction, state_token=config.state_token, image_size=config.camera_size,
+                  inflight_commands=config.inflight_commands, instruction=task.instruction, state_token=config.state_token, image_size=config.camera_size,
                   task=config.task, goal=task_scaffold(config.task).goal,
                   total_frames=config.rl_frames,
                   frames_per_batch=config.rl_frames_per_batch, minibatch=min(250, config.rl_frames_per_batch),
@@ -193,7 +196,8 @@ def policy_fields(config: TrainConfig) -> dict:
 
 METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta", "rl_frames": "total_frames",
                   "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "state_token": "state_token",
-                  "joint_dropout": "joint_dropout", "relative_arm": "relative_arm"}
+                  "joint_dropout": "joint_dropout", "relative_arm": "relative_arm",
+                  "inflight_commands": "inflight_commands"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_action_noise", "demo_hold_steps", "epochs",

@@ -6,6 +6,8 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from bvcf.data.dataset import previous_actions
+from bvcf.envs import COMMAND_HISTORY
 from bvcf.model.control import SlidingModeImpedance, lyapunov_hinge, point_interaction_matrix
 from bvcf.model.fusion import uaaf_weights
 from bvcf.model.gat_tf import GraphAttention
@@ -196,7 +198,8 @@ def fake_batch(b=2, t=3, size=32, seed=0):
         intrinsic=intrinsic.expand(b, t, 3, 3).clone(), extrinsic=extrinsic.expand(b, t, 3, 4).clone(),
         qpos=torch.randn(b, t, 8, generator=g) * 0.3, qvel=torch.randn(b, t, 8, generator=g) * 0.1,
         tcp_pose=torch.cat([torch.randn(b, t, 3, generator=g) * 0.1, torch.tensor([0.0, 1, 0, 0]).expand(b, t, 4)], -1),
-        ft_wrench=torch.randn(b, t, 6, generator=g), batch_size=[b, t])
+        ft_wrench=torch.randn(b, t, 6, generator=g),
+        previous_actions=torch.rand(b, t, COMMAND_HISTORY * 7, generator=g) * 2 - 1, batch_size=[b, t])
     action = torch.rand(b, t, 7, generator=g) * 2 - 1
     return TensorDict(observation=obs, action=action, batch_size=[b, t])
 
@@ -301,10 +304,11 @@ def test_act_step_by_step_equals_the_training_forward_over_the_same_window(graph
                                    target_filter=target_filter)).eval()
     window = fake_batch(b=2, t=5)["observation"]
     with torch.no_grad():
+        stepped = torch.stack([policy.act(window[:, k])["action"] for k in range(5)], 1)
+        # the commands in flight the training windows read are those act executed, as the dataset builds them
+        window["previous_actions"] = torch.stack([previous_actions(row) for row in stepped])
         expected, *_ = policy.forward(window)
-        policy.reset()
-        stepped = [policy.act(window[:, k])["action"] for k in range(5)]
-    torch.testing.assert_close(torch.stack(stepped, 1), expected, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(stepped, expected, atol=1e-5, rtol=1e-5)
 
 
 def test_checkpoints_written_with_the_old_fusion_switches_keep_their_fusion():
@@ -457,3 +461,25 @@ def test_the_relative_arm_state_reads_no_absolute_joint_or_height():
         torch.testing.assert_close(seen["arm"][:, :3], (obs["tcp_pose"][:, :3] - seen["estimate"]) * 10.0)
     policy.train()
     assert torch.isfinite(policy.loss(fake_batch())["loss"])
+
+
+def test_act_reads_the_commands_it_executed_as_the_dataset_records_them():
+    """``inflight_commands``: the second step's control node reads the first step's command as the envs received
+    it (a wrapper's change included), and a reset forgets them."""
+    torch.manual_seed(0)
+    policy = BVCFPolicy().eval()
+    obs = fake_batch(b=2, t=1)["observation"][:, 0]
+    first = policy.act(obs)["action"]
+    policy.executed(torch.zeros(2, 7))
+    after_zero = policy.act(obs)["action"]
+    policy.reset()
+    policy.act(obs)
+    after_own = policy.act(obs)["action"]
+    assert not torch.allclose(after_zero, after_own)  # the executed command, not its own, is read
+    policy.reset()
+    torch.testing.assert_close(policy.act(obs)["action"], first)
+    executed = torch.tensor([[0.1, 0.2, 0.3, 0.0, 0.0, 0.0, 1.0], [0.4, 0.5, 0.6, 0.0, 0.0, 0.0, -1.0],
+                             [0.7, 0.8, 0.9, 0.0, 0.0, 0.0, -1.0]])
+    history = previous_actions(executed)
+    torch.testing.assert_close(history[0], torch.zeros(14))
+    torch.testing.assert_close(history[2], torch.cat([executed[1], executed[0]]))

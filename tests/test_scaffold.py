@@ -46,10 +46,13 @@ class Closing(Policy):
 
     def __init__(self):
         super().__init__()
-        self.seen = []
+        self.seen, self.received = [], []
 
     def reset(self, env_ids=None):
         pass
+
+    def executed(self, action):
+        self.received.append(action.clone())
 
     def act(self, obs):
         self.seen.append(obs.clone())
@@ -81,6 +84,9 @@ def test_a_latched_policy_waits_while_the_jaws_close_then_rises_to_the_hold_poin
     torch.testing.assert_close(inner.seen[-1]["hold_position"][0], torch.tensor([0.1, 0.0, 0.05]))
     at_hold = policy.act(_obs([0.1, 0.0, 0.05 + scaffold.hold_lift]))["action"][0]
     torch.testing.assert_close(at_hold[:6], torch.zeros(6), atol=1e-6, rtol=0)  # there, it holds still
+    # the policy learns which commands the envs received: the hold's, not its own +x
+    torch.testing.assert_close(inner.received[-1][0], at_hold)
+    torch.testing.assert_close(torch.stack(inner.received[1:-1])[:, 0], torch.stack(actions))
 
 
 def test_with_a_goal_the_hold_carries_to_the_goal_and_lowers_over_it():

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from bvcf.envs import ESTIMATE_SIZE, PROPRIO_SIZES
+from bvcf.envs import ACTION_DIM, COMMAND_HISTORY, ESTIMATE_SIZE, PROPRIO_SIZES
 
 
 def median_seconds(fn: Callable[[], object], repeats: int, warmup: int = 3) -> float:
@@ -34,7 +34,8 @@ def observation_batch(batch: int, size: int):
         depth=torch.randint(200, 600, (batch, size, size, 1), generator=g).to(torch.int16),
         intrinsic=intrinsic.expand(batch, 3, 3).clone(), extrinsic=extrinsic.expand(batch, 3, 4).clone(),
         **{key: torch.randn(batch, size, generator=g) for key, size in PROPRIO_SIZES.items()},
-        object_estimate=torch.randn(batch, ESTIMATE_SIZE, generator=g), batch_size=[batch])
+        object_estimate=torch.randn(batch, ESTIMATE_SIZE, generator=g),
+        previous_actions=torch.rand(batch, COMMAND_HISTORY * ACTION_DIM, generator=g) * 2 - 1, batch_size=[batch])
 
 
 def compiled_copy(policy):

@@ -24,7 +24,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 
-from bvcf.envs import flatten_observation
+from bvcf.envs import COMMAND_HISTORY, flatten_observation
 from bvcf.files import hdf5_external_reference
 from bvcf.tasks.experts.pick_place import object_yaw, wrap_angle
 from bvcf.tasks.scaffold import hold_latch
@@ -59,7 +59,8 @@ def visual_target_actor(env_id: str):
 
 def load_demonstrations(path: Path, task: str = "<task>", first: Optional[int] = None) -> TensorDict:
     """All steps of all episodes in ``path`` (of the ``first`` ones where given): observation keys, ``action``,
-    ``episode``, ``step``, and the scaffold's labels (:data:`bvcf.tasks.scaffold.LABELS`, from the recorded env
+    ``episode``, ``step``, ``previous_actions`` among the observations (:func:`previous_actions`), and the
+    scaffold's labels (:data:`bvcf.tasks.scaffold.LABELS`, from the recorded env
     states): ``target_position`` where the task names a ``visual_target_actor`` (m, world: the actor's position,
     or, where the task names a ``visual_held_actor``, the TCP position that puts the held body's working point
     on it), and ``target_yaw_error`` (rad the held body must turn about the vertical) where it names
@@ -94,6 +95,7 @@ def load_demonstrations(path: Path, task: str = "<task>", first: Optional[int] =
                 td = TensorDict({k: v[:steps] for k, v in obs.items()}, batch_size=[steps])
                 td["hold_latched"], td["hold_position"], td["hold_steps"] = hold_latch(executed[:, -1],
                                                                                      td["tcp_pose"][:, :3].float())
+                td["previous_actions"] = previous_actions(executed)
                 episode_td = TensorDict(observation=td, action=label, executed_action=executed,
                                         episode=torch.full((steps,), index, dtype=torch.long),
                                         step=torch.arange(steps), batch_size=[steps])
@@ -117,6 +119,15 @@ def load_demonstrations(path: Path, task: str = "<task>", first: Optional[int] =
     if not episodes:
         raise DemonstrationError(f"{path} holds no episodes; make them with: {collect_command(task)}")
     return torch.cat(episodes)
+
+
+def previous_actions(executed: torch.Tensor) -> torch.Tensor:
+    """An episode's executed commands (T, A) -> (T, COMMAND_HISTORY * A): at step t the commands of steps t-1,
+    t-2, ..., zeros before the episode's start (:data:`bvcf.envs.COMMAND_HISTORY`)."""
+    steps = len(executed)
+    padded = torch.cat([executed.new_zeros(COMMAND_HISTORY, executed.shape[-1]), executed])
+    return torch.cat([padded[COMMAND_HISTORY - k: COMMAND_HISTORY - k + steps] for k in range(1, COMMAND_HISTORY + 1)],
+                     -1)
 
 
 def pad_episodes(steps: TensorDict, before: int, after: int) -> TensorDict:

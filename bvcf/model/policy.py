@@ -49,7 +49,7 @@ from torch import nn
 from bvcf.agents.ur5e.kinematics import position_jacobian
 
 from bvcf.data.normalization import ObservationNormalizer
-from bvcf.envs import ACTION_DIM, GOAL_SIZE, policy_inputs, state_size
+from bvcf.envs import ACTION_DIM, COMMAND_HISTORY, GOAL_SIZE, policy_inputs, state_size
 from bvcf.layers import weighted_action_error
 from bvcf.policy_interface import Policy, register_policy
 
@@ -110,6 +110,10 @@ class BVCFConfig:
             policy when to close (docs/experiments.md: the runs closed at a height, not at the object).
         delay_steps: the action delay (control steps) the servo gain is designed for: its dominant poles stay real
             up to this delay (:func:`.control.max_servo_gain`); 2 is the tasks' ``strong`` level.
+        inflight_commands: the control node reads the commands executed at the last
+            :data:`bvcf.envs.COMMAND_HISTORY` steps (``previous_actions``), as the expert's Smith predictor does:
+            with them and the arm's velocity the policy can tell how much of its motion is still in flight, so
+            that demonstrations at several actuation delays do not average into one slow descent.
     """
 
     # model
@@ -141,9 +145,10 @@ class BVCFConfig:
     delay_steps: int = 2
     joint_dropout: float = 0.5
     relative_arm: bool = False
+    inflight_commands: bool = True
 
     added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1,
-                                        joint_dropout=0.0, relative_arm=False)
+                                        joint_dropout=0.0, relative_arm=False, inflight_commands=False)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
     def __post_init__(self):
@@ -194,7 +199,7 @@ class BVCFPolicy(Policy):
         self.desired_features = nn.Parameter(torch.zeros(c.num_keypoints, 2))  # s_v* of eq. 11
         self.control = SlidingModeImpedance(dt=c.control_dt, feature_dim=c.feature_dim, max_yield=c.impedance_yield,
                                             delay_steps=c.delay_steps)
-        control_dim = 3 + 3 + 3 + 1  # u, s, e_f, V
+        control_dim = 3 + 3 + 3 + 1 + (COMMAND_HISTORY * ACTION_DIM if c.inflight_commands else 0)  # u, s, e_f, V
         self.uaaf = UAAF(c.feature_dim, control_dim, c.feature_dim, c.beta, mode=c.fusion)
         joint_inputs = arm_size + state_size(("qvel",)) + (GOAL_SIZE if c.goal else 0)
         self.joint_encoder = nn.Sequential(nn.Linear(joint_inputs, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
@@ -207,6 +212,7 @@ class BVCFPolicy(Policy):
         self._history: Optional[torch.Tensor] = None  # (B, memory, .): the last steps' inputs of the LSTM
         self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset
         self._prior: Optional[torch.Tensor] = None  # (B, 3) m, world: the last fused target estimate
+        self._commands: Optional[torch.Tensor] = None  # (B, COMMAND_HISTORY * 7): the last steps' executed commands
         self._compiled_graph = None  # act's per-step graph, once compile_inference has compiled it
 
     # one time step, flattened over (B*T) ---------------------------------------
@@ -293,7 +299,13 @@ class BVCFPolicy(Policy):
         target = fused + seen["offset"]  # x_d the control branch servoes to
         ctrl = self.control(seen["x"], seen["x_dot"], target, seen["force_world"], seen["correction"]) \
             if self.config.target_filter else at_estimate
-        control_state = torch.cat([ctrl.u, ctrl.s, ctrl.e_f, ctrl.V[:, None]], -1)
+        control_state = [ctrl.u, ctrl.s, ctrl.e_f, ctrl.V[:, None]]
+        if self.config.inflight_commands:
+            if "previous_actions" not in obs.keys():
+                raise KeyError("BVCFConfig.inflight_commands reads the observation key previous_actions "
+                               "(bvcf.data.dataset.previous_actions fills it into demonstrations)")
+            control_state.append(obs["previous_actions"].float())
+        control_state = torch.cat(control_state, -1)
         x_f, x_v, x_c = self.uaaf.fuse(seen["features"], control_state, w_v)
         w_c = 1.0 - w_v
         proprio = torch.cat([seen["arm"], self.normalizer("qvel", obs["qvel"])], -1) if self.config.relative_arm \
@@ -380,16 +392,27 @@ class BVCFPolicy(Policy):
             self._history = torch.zeros(b, self.config.memory, self.temporal.step_input_size, device=obs.device)
             self._count = torch.zeros(b, dtype=torch.long, device=obs.device)
             self._prior = torch.zeros(b, 3, device=obs.device)
+            self._commands = torch.zeros(b, COMMAND_HISTORY * ACTION_DIM, device=obs.device)
         first = self._count == 0
+        self._commands = torch.where(first[:, None], torch.zeros_like(self._commands), self._commands)
+        if self.config.inflight_commands:
+            obs = obs.clone(False)
+            obs["previous_actions"] = self._commands
         self._count = (self._count + 1).clamp(max=self.config.memory)
         step = (self._compiled_graph or self._act_graph)(obs, self._history, self._count, self._prior, first)
         self._history = step.pop("history")
         self._prior = step["fused_target"]
+        self._commands = torch.cat([step["action"], self._commands[:, :-ACTION_DIM]], -1)
         attention = step.pop("attention")
         result = TensorDict(step, batch_size=obs.batch_size)
         if attention is not None:
             result["attention"] = attention
         return result
+
+    def executed(self, action: torch.Tensor) -> None:
+        """The last command as the envs received it (the scaffold's hold replaces the translation)."""
+        if self._commands is not None:
+            self._commands[:, :ACTION_DIM] = action.to(self._commands.dtype)
 
     def loss(self, batch: TensorDict) -> TensorDict:
         """Named loss terms for a (B, T) window batch with ``observation`` and ``action`` entries."""
