@@ -161,30 +161,68 @@ def record_episode(env, policy, seed: int, folder: Path, meta: dict, disturbance
     return success, first, steps, path, info
 
 
+_WORKER: dict = {}
+"""what an evaluation worker process holds: its copy of the policy and its env"""
+
+
+def _start_worker(policy, task: str, camera_size: int, disturbance: Optional[str], scene_camera: bool,
+                  task_options: Optional[dict]) -> None:
+    torch.set_num_threads(1)
+    policy.eval()
+    _WORKER.update(policy=policy, env=ManiSkillTorchRLEnv(task, camera_size=camera_size, disturbance=disturbance,
+                                                          scene_camera=scene_camera, **(task_options or {})))
+
+
+def _evaluate_seed(job: tuple) -> tuple[bool, Optional[int]]:
+    return _episode_outcome(_WORKER["env"], _WORKER["policy"], *job)
+
+
+def _episode_outcome(env, policy, seed: int, task: str, device: str, record_dir: Optional[Path], meta: Optional[dict],
+                     disturbance: Optional[str], image_stride: int,
+                     task_options: Optional[dict]) -> tuple[bool, Optional[int]]:
+    """(success, steps to the first success or None) of one seed's episode, recorded where ``record_dir`` is
+    given."""
+    if record_dir is None:
+        success, first, _ = run_episode(env, policy, seed, device)
+        return success, first
+    setting = dict(setting=task_options) if task_options else {}  # bvcf.replay makes the episode again
+    success, first, *_ = record_episode(env, policy, seed, record_dir, dict(meta or {}, task=task, **setting),
+                                        disturbance, image_stride, device)
+    return success, first
+
+
 def evaluate_policy(policy, task: str, episodes: int, seed_start: int, camera_size: int, device: str = "cpu",
                     progress: bool = True, record_dir: Optional[Path] = None, meta: Optional[dict] = None,
                     disturbance: Optional[str] = None, image_stride: int = 5,
-                    task_options: Optional[dict] = None) -> dict:
+                    task_options: Optional[dict] = None, workers: int = 1) -> dict:
     """Success rate of ``policy`` over ``episodes`` seeds from ``seed_start`` (the task's default disturbance
     unless one is given; ``task_options``: gym.make kwargs of a narrowed setting). With ``record_dir``, each
-    episode's :class:`Recording` is written there."""
-    env = ManiSkillTorchRLEnv(task, camera_size=camera_size, seed=seed_start, disturbance=disturbance,
-                              scene_camera=record_dir is not None, **(task_options or {}))
-    successes, times = [], []
+    episode's :class:`Recording` is written there. ``workers`` > 1: the seeds' episodes run in that many
+    spawned processes, each with a copy of the policy and an env of its own; each episode is the one a single
+    process runs (the closed loop is on one thread either way, :func:`closed_loop_threads`)."""
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    seeds = range(seed_start, seed_start + episodes)
+    jobs = [(seed, task, device, record_dir, meta, disturbance, image_stride, task_options) for seed in seeds]
+    bar = dict(total=episodes, desc="evaluate", leave=False, disable=not progress)
     policy.eval()
-    for k in tqdm(range(episodes), desc="evaluate", leave=False, disable=not progress):
-        seed = seed_start + k
-        if record_dir is not None:
-            setting = dict(setting=task_options) if task_options else {}  # bvcf.replay makes the episode again
-            success, first, *_ = record_episode(env, policy, seed, record_dir, dict(meta or {}, task=task, **setting),
-                                                disturbance, image_stride, device)
-        else:
-            success, first, _ = run_episode(env, policy, seed, device)
-        successes.append(success)
-        if first is not None:
-            times.append(first)
-    env.close()
+    if workers > 1 and episodes > 1:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(min(workers, episodes), mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_start_worker,
+                                 initargs=(policy, task, camera_size, disturbance, record_dir is not None,
+                                           task_options)) as pool:
+            outcomes = list(tqdm(pool.map(_evaluate_seed, jobs), **bar))
+    else:
+        env = ManiSkillTorchRLEnv(task, camera_size=camera_size, seed=seed_start, disturbance=disturbance,
+                                  scene_camera=record_dir is not None, **(task_options or {}))
+        outcomes = [_episode_outcome(env, policy, *job) for job in tqdm(jobs, **bar)]
+        env.close()
     policy.train()
+    successes = [success for success, _ in outcomes]
+    times = [first for _, first in outcomes if first is not None]
     rate = sum(successes) / len(successes)
     return dict(success_rate=rate, successes=sum(successes), episodes=len(successes),
                 mean_steps_to_success=(sum(times) / len(times)) if times else math.nan)

@@ -133,6 +133,9 @@ class TrainConfig:
     eval_every: int = 0
     """evaluate every this many epochs during training (0: only at the end)"""
     eval_episodes: int = 100
+    workers: int = 2
+    """CPU worker processes that collect the demonstrations and run the evaluation's episodes side by side (the
+    same episodes as one process gives; 1: all in this process)"""
     eval_seed_start: int = VALIDATION_SEEDS.start
     """the end-of-training (and --eval-every) evaluation's seeds start here: validation seeds (bvcf.seeds), apart
     from the demonstrations' and from the test seeds of the published tables"""
@@ -298,7 +301,7 @@ def demo_collections(config: TrainConfig) -> list[CollectConfig]:
     return [CollectConfig(task=config.task, episodes=episodes, obs_mode="rgbd", disturbance=level,
                           seed_start=DEMO_LEVEL_SEED_START[level], camera_size=config.camera_size, out=path.parent,
                           action_noise=config.demo_action_noise, hold_steps=config.demo_hold_steps,
-                          objects=config.objects, pose_scale=config.pose_scale)
+                          objects=config.objects, pose_scale=config.pose_scale, num_envs=config.workers)
             for level, episodes, path in demo_shares(config)]
 
 
@@ -443,7 +446,7 @@ def check_config(config: TrainConfig) -> None:
         check_labellable(config.task)
     if config.dagger_level is not None and config.dagger_level not in PRESETS:
         raise ValueError(f"--dagger-level must be one of {', '.join(PRESETS)}, got {config.dagger_level!r}")
-    for name in ("dagger_episodes", "dagger_epochs"):
+    for name in ("dagger_episodes", "dagger_epochs", "workers"):
         if getattr(config, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(config, name)}")
     for name in ("eval_episodes", "eval_every", "augment_shift", "seed", "lambda_1", "lambda_2", "beta",
@@ -615,7 +618,7 @@ def train(config: TrainConfig) -> dict:
                 with acting_with(average):
                     result = evaluate_policy(actor, config.task, max(1, config.eval_episodes // 4),
                                              config.eval_seed_start, config.camera_size, config.device,
-                                             task_options=setting)
+                                             task_options=setting, workers=config.workers)
                 writer.add_scalar("eval/success_rate", result["success_rate"], step)
         progress.close()
         if step < phase_end:
@@ -634,7 +637,8 @@ def train(config: TrainConfig) -> dict:
         evaluation = evaluate_policy(actor, config.task, config.eval_episodes, config.eval_seed_start,
                                      config.camera_size, config.device, record_dir=run_dir / "recordings",
                                      meta=dict(method=identity_label(identity),
-                                               checkpoint=str(checkpoint_path)), task_options=setting)
+                                               checkpoint=str(checkpoint_path)), task_options=setting,
+                                     workers=config.workers)
         writer.add_scalar("eval/success_rate", evaluation["success_rate"], step)
         result.update(evaluation)
         print(f"{config.method} on {config.task}: success {evaluation['successes']}/{evaluation['episodes']} "

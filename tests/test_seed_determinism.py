@@ -37,3 +37,29 @@ def test_the_scene_camera_and_the_recording_leave_the_episode_unchanged(seed, tm
     assert len(bare) == STEPS
     np.testing.assert_array_equal(with_camera, bare, err_msg="the scene camera changed the episode")
     np.testing.assert_array_equal(recorded, with_camera, err_msg="recording changed the episode")
+
+
+def test_an_evaluation_in_worker_processes_runs_the_episodes_of_one_process(tmp_path):
+    """``evaluate_policy(workers=2)``: each seed's episode, a learned policy's actions included, is the one a
+    single process runs."""
+    import h5py
+    import torch
+
+    from bvcf.model.policy import BVCFPolicy
+    from bvcf.rollout import evaluate_policy
+    from bvcf.scaffold import task_scaffold, with_scaffold
+
+    torch.manual_seed(0)
+    policy = with_scaffold(BVCFPolicy(), task_scaffold(TASK))
+    actions = {}
+    for workers in (1, 2):
+        folder = tmp_path / f"workers{workers}"
+        result = evaluate_policy(policy, TASK, 2, 90000, 32, record_dir=folder, meta=dict(method="bvcf"),
+                                 progress=False, workers=workers)
+        assert result["episodes"] == 2
+        actions[workers] = {path.name: h5py.File(path)["action"][:] for path in sorted(folder.glob("*.h5"))}
+    assert len(actions[1]) == 2 and actions[1].keys() == actions[2].keys()
+    for name, executed in actions[1].items():
+        np.testing.assert_array_equal(actions[2][name], executed, err_msg=name)
+    with pytest.raises(ValueError, match="workers"):
+        evaluate_policy(policy, TASK, 1, 90000, 32, workers=0)
