@@ -110,7 +110,14 @@ def check_config(config: SweepConfig) -> None:
 
 
 def cell_file(out: Path, label: str, task: str, knob: str, scale: float) -> Path:
-    return Path(out) / "trials" / f"{label}__{task}__{knob}__{scale:g}.jsonl"
+    """Where a cell's trials are; scale 0 is one cell for every knob (each knob off is the same episode)."""
+    return Path(out) / "trials" / f"{label}__{task}__{knob if scale > 0 else 'off'}__{scale:g}.jsonl"
+
+
+def knob_values(knob: str, scale: float) -> dict:
+    """The values of ``knob``'s fields at ``scale``."""
+    disturbance = knob_disturbance(knob, scale)
+    return {name: getattr(disturbance, name) for name in KNOBS[knob]}
 
 
 def run_sweep_cell(config: SweepConfig, label: str, knob: str, scale: float, checkpoints: dict) -> dict:
@@ -129,7 +136,7 @@ def run_sweep_cell(config: SweepConfig, label: str, knob: str, scale: float, che
         policy.eval()
     disturbance = knob_disturbance(knob, scale)
     spec = EnvSpec(config.task, camera_size_of(config, checkpoint), disturbance)
-    values = {name: getattr(disturbance, name) for name in KNOBS[knob]}
+    values = knob_values(knob, scale)
     path.parent.mkdir(parents=True, exist_ok=True)
     for episode in run_episodes(spec, todo, policy, PrivilegedExpertPolicy if label == EXPERT_LABEL else None):
         append_jsonl(path, dict(method=label, task=config.task, knob=knob, scale=scale, values=values,
@@ -157,7 +164,7 @@ def summarise(config: SweepConfig) -> list[dict]:
                 low, high = wilson_interval(successes, len(trials))
                 rows.append(dict(method=label, task=config.task, knob=knob, scale=scale, successes=successes,
                                  trials=len(trials), rate=successes / len(trials), ci_low=low, ci_high=high,
-                                 values=json.dumps(trials[0]["values"], sort_keys=True)))
+                                 values=json.dumps(knob_values(knob, scale), sort_keys=True)))
     return rows
 
 
@@ -218,8 +225,9 @@ def sweep(config: SweepConfig) -> list[dict]:
     checkpoints, ignored = discover_checkpoints(config.runs, config.checkpoint)
     for path, message in ignored.items():
         print(f"ignored: {message}", file=sys.stderr)
-    jobs = [(config, label, knob, scale, checkpoints) for label in config.methods for knob in config.knobs
-            for scale in config.scales]
+    cells = {cell_file(config.out, label, config.task, knob, scale): (label, knob, scale)
+             for label in config.methods for knob in config.knobs for scale in config.scales}
+    jobs = [(config, *cell, checkpoints) for cell in cells.values()]  # one job per file: scale 0 runs once
     outcomes = []
     with tqdm(total=len(jobs), desc=f"sweep {config.task}", unit="cell") as progress:
         if config.workers > 1:

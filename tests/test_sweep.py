@@ -32,3 +32,12 @@ def test_the_sweep_on_two_seeds_and_two_points_writes_its_csv_and_figure(tmp_pat
     assert (tmp_path / "UR5eGrasp-v1.png").stat().st_size > 10_000
     assert "| expert | delay | 2 |" in (tmp_path / "README.md").read_text()
     assert sweep(config) == rows  # finished cells are not run again
+
+
+def test_every_knob_off_is_one_cell_run_once(tmp_path):
+    config = SweepConfig(methods=("expert",), knobs=("delay", "push"), scales=(0.0,), trials=1, seed_start=90000,
+                         out=tmp_path)
+    rows = sweep(config)
+    assert [r["knob"] for r in rows] == ["delay", "push"] and rows[0]["successes"] == rows[1]["successes"]
+    assert len(list((tmp_path / "trials").glob("*.jsonl"))) == 1
+    assert "push_force_n" in rows[1]["values"] and "push_force_n" not in rows[0]["values"]
