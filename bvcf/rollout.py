@@ -199,7 +199,8 @@ def evaluate_policy(policy, task: str, episodes: int, seed_start: int, camera_si
     unless one is given; ``task_options``: gym.make kwargs of a narrowed setting). With ``record_dir``, each
     episode's :class:`Recording` is written there. ``workers`` > 1: the seeds' episodes run in that many
     spawned processes, each with a copy of the policy and an env of its own; each episode is the one a single
-    process runs (the closed loop is on one thread either way, :func:`closed_loop_threads`)."""
+    process runs (the closed loop is on one thread either way, :func:`closed_loop_threads`); the processes
+    import the caller's main module again, so a script calls this under ``if __name__ == "__main__":``."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     seeds = range(seed_start, seed_start + episodes)

@@ -118,7 +118,7 @@ class TrainConfig:
     relative_arm: bool = False
     """BVCF and static attention: the arm's state relative to the visual target estimate, not absolute
     (BVCFConfig.relative_arm)"""
-    inflight_commands: bool = True
+    inflight_commands: bool = False
     """BVCF and static attention: the control node reads the commands of the last steps, still in flight under
     actuation delay (BVCFConfig.inflight_commands)"""
     state_token: bool = True
@@ -133,9 +133,10 @@ class TrainConfig:
     eval_every: int = 0
     """evaluate every this many epochs during training (0: only at the end)"""
     eval_episodes: int = 100
-    workers: int = 2
+    workers: int = 1
     """CPU worker processes that collect the demonstrations and run the evaluation's episodes side by side (the
-    same episodes as one process gives; 1: all in this process)"""
+    same episodes as one process gives); where the CPU renderer already spreads over every core, more workers
+    gain nothing"""
     eval_seed_start: int = VALIDATION_SEEDS.start
     """the end-of-training (and --eval-every) evaluation's seeds start here: validation seeds (bvcf.seeds), apart
     from the demonstrations' and from the test seeds of the published tables"""

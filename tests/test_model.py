@@ -295,13 +295,13 @@ def test_each_half_of_gat_tf_learns_without_the_other(switch, kept):
     assert not any(name.startswith(removed) for name in grads)
 
 
-@pytest.mark.parametrize("graph, memory, target_filter", [(True, True, False), (False, True, False),
-                                                           (True, False, False), (False, False, False),
-                                                           (True, True, True)])
-def test_act_step_by_step_equals_the_training_forward_over_the_same_window(graph, memory, target_filter):
+@pytest.mark.parametrize("graph, memory, target_filter, inflight", [
+    (True, True, False, False), (False, True, False, False), (True, False, False, False),
+    (False, False, False, False), (True, True, True, False), (True, True, False, True)])
+def test_act_step_by_step_equals_the_training_forward_over_the_same_window(graph, memory, target_filter, inflight):
     torch.manual_seed(0)
-    policy = BVCFPolicy(BVCFConfig(graph_attention=graph, temporal_memory=memory,
-                                   target_filter=target_filter)).eval()
+    policy = BVCFPolicy(BVCFConfig(graph_attention=graph, temporal_memory=memory, target_filter=target_filter,
+                                   inflight_commands=inflight)).eval()
     window = fake_batch(b=2, t=5)["observation"]
     with torch.no_grad():
         stepped = torch.stack([policy.act(window[:, k])["action"] for k in range(5)], 1)
@@ -467,7 +467,7 @@ def test_act_reads_the_commands_it_executed_as_the_dataset_records_them():
     """``inflight_commands``: the second step's control node reads the first step's command as the envs received
     it (a wrapper's change included), and a reset forgets them."""
     torch.manual_seed(0)
-    policy = BVCFPolicy().eval()
+    policy = BVCFPolicy(BVCFConfig(inflight_commands=True)).eval()
     obs = fake_batch(b=2, t=1)["observation"][:, 0]
     first = policy.act(obs)["action"]
     policy.executed(torch.zeros(2, 7))

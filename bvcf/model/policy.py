@@ -112,8 +112,10 @@ class BVCFConfig:
             up to this delay (:func:`.control.max_servo_gain`); 2 is the tasks' ``strong`` level.
         inflight_commands: the control node reads the commands executed at the last
             :data:`bvcf.envs.COMMAND_HISTORY` steps (``previous_actions``), as the expert's Smith predictor does:
-            with them and the arm's velocity the policy can tell how much of its motion is still in flight, so
-            that demonstrations at several actuation delays do not average into one slow descent.
+            with them and the arm's velocity the policy could tell how much of its motion is still in flight, so
+            that demonstrations at several actuation delays do not average into one slow descent. Off by default:
+            on, the policy copied its last command (the copycat problem of behaviour cloning with an action
+            history) and stalled above the object (docs/experiments.md).
     """
 
     # model
@@ -145,7 +147,7 @@ class BVCFConfig:
     delay_steps: int = 2
     joint_dropout: float = 0.5
     relative_arm: bool = False
-    inflight_commands: bool = True
+    inflight_commands: bool = False
 
     added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1,
                                         joint_dropout=0.0, relative_arm=False, inflight_commands=False)
