@@ -1,0 +1,42 @@
+"""``python -m bvcf.curves``: validation success against training steps, from the runs' TensorBoard logs."""
+
+import csv
+
+import pytest
+from torch.utils.tensorboard import SummaryWriter
+
+from bvcf.curves import CurvesConfig, flatness, main
+
+
+def _run(folder, points, resumed=()):
+    for part in (points, resumed):
+        if part:
+            writer = SummaryWriter(str(folder / "tb"))
+            for step, rate in part:
+                writer.add_scalar("eval/success_rate", rate, step)
+                writer.add_scalar("train/loss", 1.0 / (1 + step), step)
+            writer.close()
+    return folder
+
+
+def test_the_curves_of_two_runs_are_read_written_and_judged_flat_or_not(tmp_path):
+    rising = _run(tmp_path / "rising", [(100, 0.1), (200, 0.3), (300, 0.5)], resumed=[(300, 0.6), (400, 0.8)])
+    flat = _run(tmp_path / "flat", [(100, 0.5), (200, 0.7), (300, 0.72), (400, 0.74), (500, 0.76)])
+    curves = main(CurvesConfig(runs=(rising, flat), out=tmp_path / "out"))
+    # a step logged again by a resumed run keeps its last value
+    assert curves[0]["points"] == [(100, pytest.approx(0.1)), (200, pytest.approx(0.3)), (300, pytest.approx(0.6)),
+                                   (400, pytest.approx(0.8))]
+    with open(tmp_path / "out" / "curves.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 9 and rows[0]["method"] == "rising" and float(rows[-1]["success_rate"]) == pytest.approx(0.76)
+    readme = (tmp_path / "out" / "README.md").read_text()
+    assert "| rising | rising | ? | 4 | 60 -> 80 | not flat (+20 points) |" in readme
+    assert "| flat | flat | ? | 5 | 74 -> 76 | flat |" in readme
+    assert (tmp_path / "out" / "curves.png").stat().st_size > 10_000
+
+
+def test_a_curve_needs_two_points_to_be_judged_and_a_run_needs_its_log():
+    assert flatness([(1, 0.5)], 0.05) == "too few points"
+    assert flatness([(1, 0.5), (2, 0.56)], 0.05) == "not flat (+6 points)"
+    with pytest.raises(FileNotFoundError, match="--eval-every"):
+        main(CurvesConfig(runs=("/nonexistent-run",)))
