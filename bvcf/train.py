@@ -89,8 +89,10 @@ class TrainConfig:
     """one demonstration file instead of the default ones,
     demos/<task>-<camera_size>[-noise<n>]-<level>/trajectory.rgbd.pd_ee_delta_pose.physx_cpu.h5"""
     demo_levels: tuple[str, ...] = ("none", "moderate", "strong")
-    """disturbance levels the demonstrations are drawn at, in equal shares of --demos (the first levels take the
-    remainder); each level's episodes from its own seeds (bvcf.seeds.DEMO_LEVEL_SEED_START)"""
+    """disturbance levels the demonstrations are drawn at, in shares of --demos (--demo-weights; equal by
+    default); each level's episodes from its own seeds (bvcf.seeds.DEMO_LEVEL_SEED_START)"""
+    demo_weights: Optional[tuple[float, ...]] = None
+    """the weight of each of --demo-levels in --demos (``2 1 1``: half at the first level); default: equal"""
     demo_action_noise: float = 0.05
     """noise on the expert's commands while collecting (see bvcf.collect --action-noise)"""
     demo_hold_steps: int = 0
@@ -204,7 +206,7 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "inflight_commands": "inflight_commands"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
-DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_action_noise", "demo_hold_steps", "epochs",
+DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps", "epochs",
                          "batch_size", "window", "augment_shift", "dagger_rounds", "dagger_episodes", "dagger_epochs",
                          "dagger_level",
                          "no_scaffold", "scaffold_parts", "lr_schedule", "weight_average")
@@ -276,6 +278,16 @@ class LossModule(nn.Module):
         return self.policy.loss(batch)
 
 
+def level_episodes(total: int, weights: tuple[float, ...]) -> list[int]:
+    """``total`` episodes split in proportion to ``weights``, each share rounded down and the remainder given to
+    the largest fractions (the first shares on a tie), so that the shares sum to ``total``."""
+    exact = [total * w / sum(weights) for w in weights]
+    shares = [int(x) for x in exact]
+    for k in sorted(range(len(exact)), key=lambda k: (shares[k] - exact[k], k))[:total - sum(shares)]:
+        shares[k] += 1
+    return shares
+
+
 def demo_shares(config: TrainConfig) -> list[tuple[Optional[str], Optional[int], Path]]:
     """(disturbance level, episodes, file) of each share of the training demonstrations: one per level of
     ``--demo-levels`` by default, or the one ``--demo-path`` (all its episodes, at the level it was collected)."""
@@ -287,8 +299,7 @@ def demo_shares(config: TrainConfig) -> list[tuple[Optional[str], Optional[int],
     setting = setting_suffix(task_options(config)) + hold
     levels = config.demo_levels
     shares = []
-    for k, level in enumerate(levels):
-        episodes = config.demos // len(levels) + (k < config.demos % len(levels))
+    for level, episodes in zip(levels, level_episodes(config.demos, config.demo_weights or (1.0,) * len(levels))):
         folder = f"{config.task}-{config.camera_size}{noise}{setting}-{level}"
         shares.append((level, episodes, Path("demos") / folder / f"{trajectory_stem(collect_config)}.h5"))
     return [share for share in shares if share[1] > 0]
@@ -470,6 +481,10 @@ def check_config(config: TrainConfig) -> None:
     if unknown or not config.demo_levels or len(set(config.demo_levels)) != len(config.demo_levels):
         raise ValueError(f"--demo-levels {' '.join(config.demo_levels) or '(none)'}: give distinct levels of "
                          f"{', '.join(DEMO_LEVEL_SEED_START)}")
+    if config.demo_weights is not None and (len(config.demo_weights) != len(config.demo_levels)
+                                            or not all(w > 0 for w in config.demo_weights)):
+        raise ValueError(f"--demo-weights {' '.join(map(str, config.demo_weights))}: give one weight > 0 for each "
+                         f"of --demo-levels {' '.join(config.demo_levels)}")
 
 
 def train(config: TrainConfig) -> dict:

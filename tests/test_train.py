@@ -332,3 +332,19 @@ def test_the_run_hands_on_the_average_of_its_weights_under_a_cosine_rate(demos, 
     assert "live_model" not in torch.load(tmp_path / "last" / "checkpoint.pt", weights_only=True)
     with pytest.raises(ValueError, match="--lr-schedule"):
         check_config(tiny(demos, tmp_path, lr_schedule="step"))
+
+
+def test_the_demonstrations_are_shared_between_levels_by_their_weights():
+    from bvcf.train import demo_shares
+
+    def shares(**options):
+        config = TrainConfig(demos=150, **options)
+        check_config(config)
+        return [(level, episodes) for level, episodes, _ in demo_shares(config)]
+
+    assert shares() == [("none", 50), ("moderate", 50), ("strong", 50)]
+    assert shares(demo_weights=(4.0, 1.0, 1.0)) == [("none", 100), ("moderate", 25), ("strong", 25)]
+    assert shares(demo_levels=("none", "strong"), demo_weights=(1.0, 2.0)) == [("none", 50), ("strong", 100)]
+    for weights in ((1.0, 1.0), (1.0, 0.0, 1.0)):
+        with pytest.raises(ValueError, match="--demo-weights"):
+            check_config(TrainConfig(demos=150, demo_weights=weights))
