@@ -293,3 +293,38 @@ def test_the_sweep_view_lists_the_sweeps_and_plots_each_knob_with_every_method(t
     finally:
         app.close()
         server.stop()
+
+
+def test_the_learning_curve_view_lists_the_tables_and_plots_a_line_per_run(tmp_path):
+    import viser
+    from torch.utils.tensorboard import SummaryWriter
+
+    from bvcf.curves import CurvesConfig, main as write_curves
+    from bvcf.web.app import WebApp
+
+    runs = []
+    for name, rates in (("<b>a&", (0.2, 0.5, 0.6)), ("b", (0.1, 0.7, 0.7))):
+        run = tmp_path / "runs" / name
+        writer = SummaryWriter(str(run / "tb"))
+        for step, rate in zip((100, 200, 300), rates):
+            writer.add_scalar("eval/success_rate", rate, step)
+        writer.close()
+        runs.append(run)
+    out = tmp_path / "results" / "curves"
+    write_curves(CurvesConfig(runs=tuple(runs), out=out))
+    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    app = WebApp(server, tmp_path / "runs", tmp_path / "results")
+    try:
+        assert app._curve_tables() == [str(out / "curves.csv")]
+        app.curves_pick.value = str(out / "curves.csv")
+        app._show_curves()
+        traces = app.curves_plot.figure.data
+        assert len(traces) == 2 and [round(y) for y in traces[1].y] == [10, 70, 70]
+        assert "&lt;b&gt;a&amp;" in traces[0].name and "<b>" not in traces[0].name  # escaped
+        assert "2 runs, 6 points" in app.curves_note.content
+        app.curves_pick.value = str(tmp_path / "elsewhere.csv")
+        app._show_curves()
+        assert "refused" in app.curves_note.content
+    finally:
+        app.close()
+        server.stop()

@@ -9,8 +9,9 @@ timeline (slider, play/pause, speed), the cameras' RGB and depth, the GAT-TF
 attention of each head, plots over time of w_v/w_c, sigma_v/sigma_c,
 trajectory error and the wrist force with disturbance events marked and a
 cursor at the current step, the live mode, a download of the selected
-episode as an mp4, and the disturbance sweeps of ``python -m bvcf.sweep``
-(success against each knob alone, a panel per knob).
+episode as an mp4, the disturbance sweeps of ``python -m bvcf.sweep``
+(success against each knob alone, a panel per knob) and the learning curves
+of ``python -m bvcf.curves`` (validation success against training steps).
 
 Modules: :mod:`.scene` (one episode in the 3-D scene), :mod:`.plots` (the
 plots over time), :mod:`.live` (the live rollout), :mod:`.download` (the
@@ -38,7 +39,7 @@ from .colors import depth_image, upscale
 from .download import send_video
 from .live import run_live
 from .markup import plain
-from .plots import attention_figure, read_sweep, series, sweep_figure, timeline_figure
+from .plots import attention_figure, curves_figure, read_curves, read_sweep, series, sweep_figure, timeline_figure
 from .scene import SLOT_OFFSET, EpisodeView
 
 IMAGE_PIXELS = 192  # camera images are shown at least this wide, pixels kept sharp
@@ -46,6 +47,7 @@ PLAY_TICK_S = 0.05
 PLOT_REFRESH_S = 0.3  # the plots' cursor follows playback at most this often
 NO_COMPARISON = "(none)"
 NO_SWEEP = "(no sweep found)"
+NO_CURVES = "(no learning curves found)"
 LIVE_LEVELS = (DEFAULT_LEVEL, *PRESETS)
 """the live run's disturbance choices: the task's own preset first"""
 
@@ -115,6 +117,10 @@ class WebApp:
             self.sweep_pick = gui.add_dropdown("Sweep", self._sweeps() or [NO_SWEEP])
             self.sweep_note = gui.add_markdown("")
             self.sweep_plot = gui.add_plotly(go.Figure(), aspect=0.8)
+        with gui.add_folder("Learning curves", expand_by_default=False):
+            self.curves_pick = gui.add_dropdown("Curves", self._curve_tables() or [NO_CURVES])
+            self.curves_note = gui.add_markdown("")
+            self.curves_plot = gui.add_plotly(go.Figure(), aspect=0.6)
         with gui.add_folder("Live", expand_by_default=False):
             self.checkpoint = gui.add_dropdown("Checkpoint", self._checkpoints() or ["(none found)"])
             self.live_level = gui.add_dropdown("Disturbance", LIVE_LEVELS)
@@ -131,6 +137,7 @@ class WebApp:
         self.play.on_click(lambda _: self._toggle_play())
         self.live_run.on_click(lambda _: self._start_live())
         self.sweep_pick.on_update(lambda _: self._show_sweep())
+        self.curves_pick.on_update(lambda _: self._show_curves())
         self.live_stop_button.on_click(lambda _: self.live_stop.set())
 
     def _sweeps(self) -> list[str]:
@@ -140,16 +147,39 @@ class WebApp:
                  if (path.parent / "trials").is_dir() and path.with_suffix(".json").is_file()]
         return [str(path) for path in sorted(set(found))]
 
-    def _show_sweep(self) -> None:
-        if self.sweep_pick.value == NO_SWEEP:
-            return
-        if self.sweep_pick.value not in self._sweeps():  # a client can send any value for the dropdown
-            self.sweep_note.content = "refused: that is not one of the sweeps listed here"
-            return
+    def _curve_tables(self) -> list[str]:
+        """The learning-curve tables (``python -m bvcf.curves``) under the runs and results folders."""
+        roots = [self.runs] + ([self.results] if self.results is not None else [])
+        found = [path for root in roots if root.is_dir() for path in root.glob("**/curves.csv")
+                 if (path.parent / "README.md").is_file()]
+        return [str(path) for path in sorted(set(found))]
+
+    def _picked_table(self, pick, listed: list[str], none: str, note, read):
+        """The rows of the table a dropdown picks, read by ``read``; None (the reason in ``note``) for the
+        placeholder, a value not listed (a client can send any value for a dropdown) or an unreadable file."""
+        if pick.value == none:
+            return None
+        if pick.value not in listed:
+            note.content = "refused: that is not one of the tables listed here"
+            return None
         try:
-            rows = read_sweep(self.sweep_pick.value)
+            return read(pick.value)
         except (OSError, ValueError) as error:
-            self.sweep_note.content = f"**unreadable**: {plain(error)}"
+            note.content = f"**unreadable**: {plain(error)}"
+            return None
+
+    def _show_curves(self) -> None:
+        points = self._picked_table(self.curves_pick, self._curve_tables(), NO_CURVES, self.curves_note, read_curves)
+        if points is None:
+            return
+        runs = len({p["run"] for p in points})
+        self.curves_note.content = (f"{plain(runs)} runs, {plain(len(points))} points: validation success "
+                                    f"against training steps")
+        self.curves_plot.figure = curves_figure(points)
+
+    def _show_sweep(self) -> None:
+        rows = self._picked_table(self.sweep_pick, self._sweeps(), NO_SWEEP, self.sweep_note, read_sweep)
+        if rows is None:
             return
         trials = sorted({r["trials"] for r in rows})
         self.sweep_note.content = (f"{plain(len(rows))} cells, {plain('/'.join(map(str, trials)))} trials each; "

@@ -97,24 +97,26 @@ SWEEP_COLUMNS = ("method", "knob", "scale", "successes", "trials", "rate", "ci_l
 """the columns of a ``python -m bvcf.sweep`` csv that the sweep view reads"""
 
 
-def read_sweep(path) -> list[dict]:
-    """The rows of a sweep csv (``python -m bvcf.sweep``); ValueError for a csv that is not one."""
+def _table_rows(path, columns: tuple[str, ...], kind: str, numbers: dict) -> list[dict]:
+    """The rows of a csv that must have ``columns``, with ``numbers`` (column -> type) converted; ValueError
+    naming the file for a csv that is not a ``kind`` table."""
     import csv
 
     with open(path, newline="") as f:
         reader = csv.DictReader(f)
-        missing = [c for c in SWEEP_COLUMNS if c not in (reader.fieldnames or ())]
+        missing = [c for c in columns if c not in (reader.fieldnames or ())]
         if missing:
-            raise ValueError(f"{path}: not a sweep table (no {', '.join(missing)} column)")
-        rows = []
-        for row in reader:
-            try:
-                rows.append(dict(row, scale=float(row["scale"]), rate=float(row["rate"]),
-                                 ci_low=float(row["ci_low"]), ci_high=float(row["ci_high"]),
-                                 successes=int(row["successes"]), trials=int(row["trials"])))
-            except ValueError as error:
-                raise ValueError(f"{path}: a row that is not numbers where numbers go ({error})") from None
-    return rows
+            raise ValueError(f"{path}: not a {kind} table (no {', '.join(missing)} column)")
+        try:
+            return [dict(row, **{name: convert(row[name]) for name, convert in numbers.items()}) for row in reader]
+        except ValueError as error:
+            raise ValueError(f"{path}: a row that is not numbers where numbers go ({error})") from None
+
+
+def read_sweep(path) -> list[dict]:
+    """The rows of a sweep csv (``python -m bvcf.sweep``); ValueError for a csv that is not one."""
+    return _table_rows(path, SWEEP_COLUMNS, "sweep", dict(scale=float, rate=float, ci_low=float, ci_high=float,
+                                                             successes=int, trials=int))
 
 
 def sweep_figure(rows: list[dict]) -> go.Figure:
@@ -144,3 +146,32 @@ def sweep_figure(rows: list[dict]) -> go.Figure:
     fig.update_layout(height=260 * nrows + 60, margin=dict(l=40, r=10, t=30, b=40),
                       legend=dict(orientation="h", y=-0.12, font=dict(size=10)))
     return fig
+
+
+CURVE_COLUMNS = ("run", "method", "task", "step", "success_rate")
+"""the columns of a ``python -m bvcf.curves`` csv that the learning-curve view reads"""
+
+
+def read_curves(path) -> list[dict]:
+    """The points of a learning-curve csv (``python -m bvcf.curves``); ValueError for a csv that is not one."""
+    return _table_rows(path, CURVE_COLUMNS, "learning-curve", dict(step=int, success_rate=float))
+
+
+def curves_figure(points: list[dict]) -> go.Figure:
+    """Validation success (%) against training steps, a panel per task, a line per run."""
+    tasks = list(dict.fromkeys(p["task"] for p in points)) or [""]
+    fig = make_subplots(rows=1, cols=len(tasks), subplot_titles=[html_text(t) for t in tasks],
+                        horizontal_spacing=0.08)
+    for k, task in enumerate(tasks):
+        for run in dict.fromkeys(p["run"] for p in points if p["task"] == task):
+            line = sorted((p for p in points if p["run"] == run and p["task"] == task), key=lambda p: p["step"])
+            name = html_text(f"{line[0]['method']} ({run.rstrip('/').split('/')[-1]})")
+            fig.add_trace(go.Scatter(x=[p["step"] for p in line], y=[100 * p["success_rate"] for p in line],
+                                     mode="lines+markers", name=name,
+                                     hovertemplate="step %{x}: %{y:.0f}%<extra></extra>"), row=1, col=k + 1)
+    fig.update_yaxes(range=[-3, 103], title_text="validation success %", col=1)
+    fig.update_xaxes(title_text="training step (PPO: frames)")
+    fig.update_layout(height=340, margin=dict(l=40, r=10, t=30, b=40),
+                      legend=dict(orientation="h", y=-0.25, font=dict(size=10)))
+    return fig
+
