@@ -474,6 +474,12 @@ def write_report(out: Path, results: dict) -> Path:
                         "which ran two cells at a time where `--workers 2`. All the trials in the folder: "
                         f"{sum(float(t.get('wall_s') or 0.0) for t in trials) / 3600:.2f} h of trial time "
                         f"({len(trials)} trials).\n")
+    sweeps = sorted((out / "sweep").glob("*.png"))
+    if sweeps:  # python -m bvcf.sweep --out <folder>/sweep
+        sections.append("## Success against each disturbance knob\n\n" + "\n\n".join(
+            f"![{path.stem}](sweep/{path.name})" for path in sweeps) + "\n\n"
+            "Each knob alone, every other one off, from 0 to twice its `strong` value (`python -m bvcf.sweep`); "
+            "the table, its command and the 95% Wilson intervals: [sweep/README.md](sweep/README.md).\n")
     if results.get("missing"):
         sections.append("## Not evaluated\n\n" + "\n".join(f"- {m['message']}" for m in results["missing"]) + "\n")
     sections.append("## Versions and checkpoints\n\n" + "\n".join(

@@ -115,6 +115,11 @@ def test_the_report_renders_fixed_trials_byte_for_byte(tmp_path):
     assert (tmp_path / "table1.csv").read_text() == (EXPECTED / "table1.csv").read_text()
     report = (tmp_path / "report.md").read_text()
     assert "over the 2 comparisons of this table" in report and "Wilson" in report
+    assert "disturbance knob" not in report
+    (tmp_path / "sweep").mkdir()
+    (tmp_path / "sweep" / "UR5eGrasp-v1.png").write_bytes(b"")
+    write_report(tmp_path, results)  # beside a sweep, the report shows it
+    assert "![UR5eGrasp-v1](sweep/UR5eGrasp-v1.png)" in (tmp_path / "report.md").read_text()
 
 
 @pytest.mark.parametrize("task", ["UR5eGrasp-v1", "UR5ePegInsertion-v1", "UR5eDynamicOps-v1"])
