@@ -187,13 +187,10 @@ def with_task_budget(config: TrainConfig) -> TrainConfig:
 def policy_fields(config: TrainConfig) -> dict:
     task = task_class(config.task)
     # each method keeps the fields it has: the task's sentence (VLA), its goal input, image size, ...
-    fields = dict(lambda_1=config.lambda_1, lambda_2=config.lambda_2, beta=config.beta, memory=config.window,
-                  joint_dropout=config.joint_dropout, relative_arm=config.relative_arm,
-                  inflight_commands=config.inflight_commands, instruction=task.instruction, state_token=config.state_token, image_size=config.camera_size,
+    fields = {field: getattr(config, option) for option, field in METHOD_OPTIONS.items()}
+    fields.update(memory=config.window, instruction=task.instruction, image_size=config.camera_size,
                   task=config.task, goal=task_scaffold(config.task).goal,
-                  total_frames=config.rl_frames,
-                  frames_per_batch=config.rl_frames_per_batch, minibatch=min(250, config.rl_frames_per_batch),
-                  num_envs=config.rl_num_envs)
+                  minibatch=min(250, config.rl_frames_per_batch))
     for switch, changes in ABLATIONS.items():
         if getattr(config, switch):
             fields.update(changes)
@@ -206,10 +203,10 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "inflight_commands": "inflight_commands"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
-DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps", "epochs",
-                         "batch_size", "window", "augment_shift", "dagger_rounds", "dagger_episodes", "dagger_epochs",
-                         "dagger_level",
-                         "no_scaffold", "scaffold_parts", "lr_schedule", "weight_average")
+DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",
+                         "epochs", "batch_size", "window", "augment_shift", "dagger_rounds", "dagger_episodes",
+                         "dagger_epochs", "dagger_level", "no_scaffold", "scaffold_parts", "lr_schedule",
+                         "weight_average")
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import socket
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -127,6 +128,22 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@contextmanager
+def web_app(runs: Path, results: Path | None = None):
+    """A WebApp over ``runs`` (and ``results``) on a free local port, closed with its server afterwards."""
+    import viser
+
+    from bvcf.web.app import WebApp
+
+    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
+    app = WebApp(server, runs, results)
+    try:
+        yield app
+    finally:
+        app.close()
+        server.stop()
+
+
 def test_a_port_in_use_is_refused_naming_it(tmp_path):
     from bvcf.web.__main__ import WebConfig, serve
 
@@ -237,21 +254,16 @@ def test_page_shows_the_scene_and_follows_the_timeline(tmp_path):
 def test_live_mode_runs_a_checkpoint_and_saves_what_it_showed(tmp_path):
     import dataclasses
 
-    import viser
-
     from bvcf.data.demonstrations import CollectConfig, collect
     from bvcf.data.recording import find_recordings
     from bvcf.train import TrainConfig, train
-    from bvcf.web.app import WebApp
 
     demos = collect(CollectConfig(task="UR5eGrasp-v1", episodes=1, obs_mode="rgbd", camera_size=32,
                                   out=tmp_path / "demos")).trajectory_path
     run = tmp_path / "runs" / "tiny"
     train(dataclasses.replace(TrainConfig(), demo_path=demos, camera_size=32, epochs=1, batch_size=2, window=4,
                               run_dir=run, eval_episodes=0))
-    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
-    app = WebApp(server, tmp_path / "runs")
-    try:
+    with web_app(tmp_path / "runs") as app:
         assert app.checkpoint.value == str(run / "checkpoint.pt")
         app._live(run / "checkpoint.pt", "none", seed=5)
         assert app.live_status.content.startswith("live run done"), app.live_status.content
@@ -259,16 +271,10 @@ def test_live_mode_runs_a_checkpoint_and_saves_what_it_showed(tmp_path):
         assert app.primary is not None and len(app.primary) == app.primary.meta["steps"]
         assert app.primary.meta["live"] and app.primary.meta["seed"] == 5
         assert app.catalog.find("bvcf", "UR5eGrasp-v1", "none", 5).path == saved
-    finally:
-        app.close()
-        server.stop()
 
 
 def test_the_sweep_view_lists_the_sweeps_and_plots_each_knob_with_every_method(tmp_path):
-    import viser
-
     from bvcf.sweep import SweepConfig, write_outputs
-    from bvcf.web.app import WebApp
 
     rows = [dict(method=method, task="UR5eGrasp-v1", knob=knob, scale=scale, successes=s, trials=10, rate=s / 10,
                  ci_low=max(0.0, s / 10 - 0.2), ci_high=min(1.0, s / 10 + 0.2), values="{}")
@@ -279,9 +285,7 @@ def test_the_sweep_view_lists_the_sweeps_and_plots_each_knob_with_every_method(t
     (out / "UR5eGrasp-v1.json").write_text("{}")
     write_outputs(SweepConfig(methods=("expert", "<b>bvcf</b>"), knobs=("delay", "occlusion"), out=out), rows)
     (tmp_path / "runs").mkdir()
-    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
-    app = WebApp(server, tmp_path / "runs", tmp_path / "results")
-    try:
+    with web_app(tmp_path / "runs", tmp_path / "results") as app:
         assert app._sweeps() == [str(out / "UR5eGrasp-v1.csv")]
         app.sweep_pick.value = str(out / "UR5eGrasp-v1.csv")
         app._show_sweep()
@@ -290,17 +294,12 @@ def test_the_sweep_view_lists_the_sweeps_and_plots_each_knob_with_every_method(t
         expert_delay = next(t for t in traces if t.name == "expert")
         assert list(expert_delay.y) == [100.0, 60.0, 20.0]
         assert "12 cells" in app.sweep_note.content
-    finally:
-        app.close()
-        server.stop()
 
 
 def test_the_learning_curve_view_lists_the_tables_and_plots_a_line_per_run(tmp_path):
-    import viser
     from torch.utils.tensorboard import SummaryWriter
 
     from bvcf.curves import CurvesConfig, main as write_curves
-    from bvcf.web.app import WebApp
 
     runs = []
     for name, rates in (("<b>a&", (0.2, 0.5, 0.6)), ("b", (0.1, 0.7, 0.7))):
@@ -312,9 +311,7 @@ def test_the_learning_curve_view_lists_the_tables_and_plots_a_line_per_run(tmp_p
         runs.append(run)
     out = tmp_path / "results" / "curves"
     write_curves(CurvesConfig(runs=tuple(runs), out=out))
-    server = viser.ViserServer(host="127.0.0.1", port=_free_port(), verbose=False)
-    app = WebApp(server, tmp_path / "runs", tmp_path / "results")
-    try:
+    with web_app(tmp_path / "runs", tmp_path / "results") as app:
         assert app._curve_tables() == [str(out / "curves.csv")]
         app.curves_pick.value = str(out / "curves.csv")
         app._show_curves()
@@ -325,6 +322,3 @@ def test_the_learning_curve_view_lists_the_tables_and_plots_a_line_per_run(tmp_p
         app.curves_pick.value = str(tmp_path / "elsewhere.csv")
         app._show_curves()
         assert "refused" in app.curves_note.content
-    finally:
-        app.close()
-        server.stop()

@@ -214,7 +214,8 @@ class BVCFPolicy(Policy):
         self._history: Optional[torch.Tensor] = None  # (B, memory, .): the last steps' inputs of the LSTM
         self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset
         self._prior: Optional[torch.Tensor] = None  # (B, 3) m, world: the last fused target estimate
-        self._commands: Optional[torch.Tensor] = None  # (B, COMMAND_HISTORY * 7): the last steps' executed commands
+        self._commands: Optional[torch.Tensor] = None  # (B, COMMAND_HISTORY * 7), with inflight_commands: the last
+        # steps' executed commands
         self._compiled_graph = None  # act's per-step graph, once compile_inference has compiled it
 
     # one time step, flattened over (B*T) ---------------------------------------
@@ -394,17 +395,19 @@ class BVCFPolicy(Policy):
             self._history = torch.zeros(b, self.config.memory, self.temporal.step_input_size, device=obs.device)
             self._count = torch.zeros(b, dtype=torch.long, device=obs.device)
             self._prior = torch.zeros(b, 3, device=obs.device)
-            self._commands = torch.zeros(b, COMMAND_HISTORY * ACTION_DIM, device=obs.device)
+            self._commands = torch.zeros(b, COMMAND_HISTORY * ACTION_DIM, device=obs.device) \
+                if self.config.inflight_commands else None
         first = self._count == 0
-        self._commands = torch.where(first[:, None], torch.zeros_like(self._commands), self._commands)
-        if self.config.inflight_commands:
+        if self._commands is not None:  # an env's commands from before its reset are not in flight
+            self._commands = torch.where(first[:, None], torch.zeros_like(self._commands), self._commands)
             obs = obs.clone(False)
             obs["previous_actions"] = self._commands
         self._count = (self._count + 1).clamp(max=self.config.memory)
         step = (self._compiled_graph or self._act_graph)(obs, self._history, self._count, self._prior, first)
         self._history = step.pop("history")
         self._prior = step["fused_target"]
-        self._commands = torch.cat([step["action"], self._commands[:, :-ACTION_DIM]], -1)
+        if self._commands is not None:
+            self._commands = torch.cat([step["action"], self._commands[:, :-ACTION_DIM]], -1)
         attention = step.pop("attention")
         result = TensorDict(step, batch_size=obs.batch_size)
         if attention is not None:
