@@ -120,6 +120,9 @@ class TrainConfig:
     relative_arm: bool = False
     """BVCF and static attention: the arm's state relative to the visual target estimate, not absolute
     (BVCFConfig.relative_arm)"""
+    delay_steps: int = 2
+    """BVCF and static attention: the action delay (control steps) the control branch's servo gain is designed for
+    (BVCFConfig.delay_steps)"""
     inflight_commands: bool = False
     """BVCF and static attention: the control node reads the commands of the last steps, still in flight under
     actuation delay (BVCFConfig.inflight_commands)"""
@@ -200,7 +203,7 @@ def policy_fields(config: TrainConfig) -> dict:
 METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta", "rl_frames": "total_frames",
                   "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "state_token": "state_token",
                   "joint_dropout": "joint_dropout", "relative_arm": "relative_arm",
-                  "inflight_commands": "inflight_commands"}
+                  "delay_steps": "delay_steps", "inflight_commands": "inflight_commands"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",
