@@ -151,6 +151,32 @@ OLD_PROTOCOL_MARK = "(old protocol)"
 """beside a cell whose trials predate the fair protocol (docs/protocol.md): not comparable with the others"""
 
 
+IMAGE_READING_THRESHOLD = 0.1
+"""a policy whose action moves, when another seed's image is swapped in, by less than this fraction of how much
+the expert's own action differs between the two seeds (``bvcf.probe``: image sensitivity over expert spread) is
+marked as ignoring its image. A policy that locates the object from the picture moves about as much as the
+expert (BVCF's probe: 0.79 of the spread); one that learned the average motion moves by a thousandth (Diffusion
+Policy's first grasp run: 0.001); a tenth lies far from both"""
+IGNORES_IMAGE_MARK = "(ignores its image)"
+PROBES_FOLDER = "probes"
+"""the folder of an evaluation's results where the probes of its checkpoints are kept"""
+"""beside a cell whose checkpoint's probe falls below :data:`IMAGE_READING_THRESHOLD`"""
+
+
+def image_reading(probes: Path, checkpoints: dict) -> dict[str, float]:
+    """``method/task`` -> the image sensitivity over the expert spread of the probe (``probes/*.json``, written by
+    ``python -m bvcf.probe --out``) of that cell's checkpoint; cells without a probe are absent."""
+    by_path = {}
+    for path in sorted(Path(probes).glob("*.json")):
+        try:
+            probe = json.loads(path.read_text())
+            by_path[str(probe["checkpoint"])] = float(probe["image sensitivity"]) / float(probe["expert spread"])
+        except (OSError, ValueError, KeyError, TypeError, ZeroDivisionError):
+            continue
+    return {cell: by_path[str(entry["path"])] for cell, entry in checkpoints.items()
+            if isinstance(entry, dict) and str(entry.get("path")) in by_path}
+
+
 ROW_NAMES = {EXPERT_LABEL: "privileged expert (reference: sees the true state)",
              "rl_ppo": "rl_ppo (reads the state, no images)"}
 """how a table names a row that reads more than the vision-based methods do"""
@@ -161,6 +187,8 @@ def _table(rows: list[dict]) -> tuple[list[str], list[list[str]]]:
     for row in rows:
         method = ROW_NAMES.get(row["method"], row["method"]) + (f" {OLD_PROTOCOL_MARK}" if row.get("old_protocol")
                                                                  else "")
+        if row.get("image_reading", math.inf) < IMAGE_READING_THRESHOLD:
+            method += f" {IGNORES_IMAGE_MARK}"
         low, high = row["interval"]
         error_low, error_high = row["trajectory_error_ci"]
         ratio, ratio_low, ratio_high = row["robustness"]
@@ -198,6 +226,11 @@ def table_note(rows: list[dict], results: dict, level: str) -> str:
                f"carried task knowledge no baseline had, choices were made on these seeds, and the disturbances "
                f"drew other values per seed); its comparison with a cell of the new protocol means little. "
                if any(row.get("old_protocol") for row in rows) else "")
+            + (f"A cell marked {IGNORES_IMAGE_MARK} is a policy whose action, with another seed's image swapped "
+               f"in, moves by less than {IMAGE_READING_THRESHOLD:g} of how much the expert's action differs "
+               f"between the two seeds (`python -m bvcf.probe`, `{PROBES_FOLDER}/`): it did not learn to read the "
+               f"picture. " if any(row.get("image_reading", math.inf) < IMAGE_READING_THRESHOLD for row in rows)
+               else "")
             + ("Commands (one folder, filled over several runs): " if len(commands) > 1 else "Command: ")
             + "; ".join(f"`{c}`" for c in commands) + "\n")
 
@@ -442,8 +475,12 @@ def write_report(out: Path, results: dict) -> Path:
                 "Mann-Whitney U, each Bonferroni-corrected over the table's family of comparisons; Cliff's delta "
                 "is BVCF (Full) against the method (negligible < 0.147 <= small < 0.33 <= medium < 0.474 <= "
                 "large).\n"]
+    reading = image_reading(out / PROBES_FOLDER, results.get("checkpoints", {}))
     for name, methods, title in (("table1", TABLE1, "Table 1: methods"), ("table2", TABLE2, "Table 2: ablations")):
         rows = cell_rows(trials, methods, tasks, level)
+        for row in rows:
+            if f"{row['method']}/{row['task']}" in reading:
+                row["image_reading"] = reading[f"{row['method']}/{row['task']}"]
         header, body = _table(rows)
         sections.append(f"## {title}\n\n" + (_write_table(out, name, header, body) + "\n" +
                                                 table_note(rows, results, level) if body else "no trials\n"))

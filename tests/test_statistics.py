@@ -1,6 +1,7 @@
 """The report's statistics: Wilson intervals, McNemar on shared seeds, per-cell tests, Cliff's delta direction,
 robustness, and Tables 1-2 rendered from fixed trials byte for byte."""
 
+import json
 import math
 from pathlib import Path
 
@@ -168,6 +169,30 @@ def test_a_cell_run_before_the_fair_protocol_is_marked_in_the_table_and_its_note
     assert names == ["bvcf", f"dvs {OLD_PROTOCOL_MARK}"]
     note = table_note(rows, dict(config=dict(seed_start=0), command="c"), "default")
     assert OLD_PROTOCOL_MARK in note and "docs/protocol.md" in note
+
+
+def test_a_cell_whose_probe_shows_it_ignores_its_image_is_marked_and_one_that_reads_it_is_not(tmp_path):
+    from bvcf.report import IGNORES_IMAGE_MARK, IMAGE_READING_THRESHOLD, _table, image_reading, table_note
+
+    probes = tmp_path / "probes"
+    probes.mkdir()
+    for name, sensitivity in (("blind", 7e-5), ("seeing", 0.058)):
+        (probes / f"{name}.json").write_text(json.dumps({"checkpoint": f"runs/{name}/checkpoint.pt",
+                                                         "image sensitivity": sensitivity,
+                                                         "expert spread": 0.074}))
+    (probes / "broken.json").write_text("{")
+    checkpoints = {"bvcf/A": {"path": "runs/seeing/checkpoint.pt"}, "dvs/A": {"path": "runs/blind/checkpoint.pt"},
+                   "dvs/B": {"path": "runs/unprobed/checkpoint.pt"}}
+    reading = image_reading(probes, checkpoints)
+    assert set(reading) == {"bvcf/A", "dvs/A"}
+    assert reading["dvs/A"] < IMAGE_READING_THRESHOLD < reading["bvcf/A"]
+    rows = cell_rows(two_task_trials(), ("bvcf", "dvs"), ["A"], "default")
+    for row in rows:
+        row["image_reading"] = reading[f"{row['method']}/A"]
+    names = [cells[0] for cells in _table(rows)[1]]
+    assert names == ["bvcf", f"dvs {IGNORES_IMAGE_MARK}"]
+    note = table_note(rows, dict(config=dict(seed_start=0), command="c"), "default")
+    assert IGNORES_IMAGE_MARK in note and "bvcf.probe" in note
 
 
 def test_figure_6s_substitute_counts_success_at_each_disturbance_level_a_trial_met(tmp_path):
