@@ -45,42 +45,20 @@ ROBOT_STATE_KEYS = ("qpos", "qvel", "tcp_pose", "ft_wrench")
 """the proprioceptive and F/T observation keys every learned vision-based method reads beside the image"""
 
 
-HOLD_STATE_SIZE = 2
-"""the width of :func:`hold_state`"""
-
-
-def hold_state(obs) -> torch.Tensor:
-    """(..., 2) the task scaffold's hold as a policy input: whether the hold is latched (0 or 1) and the steps
-    latched so far over the hold's wait (0 to 1, 1 once the lift has begun); zeros where the observation has no
-    latch state (a task without a hold, a run without the scaffold). The scaffold keeps the latch from the
-    policy's own gripper commands, so this tells a policy that it is holding, which a wide object's closed
-    jaws, seen or felt, do not: without it the gripper command drifted open during holds."""
-    from bvcf.tasks.scaffold import HOLD_WAIT_STEPS
-
-    if "hold_latched" not in obs.keys():
-        return torch.zeros(*obs.batch_size, HOLD_STATE_SIZE, device=obs.device)
-    latched = obs["hold_latched"].float()
-    waited = (obs["hold_steps"].float() / HOLD_WAIT_STEPS).clamp(0.0, 1.0)
-    return torch.stack([latched, waited], -1)
-
-
-def robot_state_size(goal: bool, hold: bool = False) -> int:
+def robot_state_size(goal: bool) -> int:
     """The width of :func:`robot_state`."""
     from bvcf.envs import GOAL_SIZE, state_size
 
-    return state_size(ROBOT_STATE_KEYS) + (GOAL_SIZE if goal else 0) + (HOLD_STATE_SIZE if hold else 0)
+    return state_size(ROBOT_STATE_KEYS) + (GOAL_SIZE if goal else 0)
 
 
-def robot_state(normalizer, obs, goal: bool, hold: bool = False) -> torch.Tensor:
-    """(B, robot_state_size) the normalised joint state, TCP pose and wrist wrench, with ``goal`` the goal
-    relative to the TCP in dm, and with ``hold`` the scaffold's hold (:func:`hold_state`): the non-image inputs
-    every learned method gets alike."""
-    parts = [normalizer.cat(obs, ROBOT_STATE_KEYS)]
-    if goal:
-        parts.append((obs["goal_position"].float() - obs["tcp_pose"][..., :3].float()) * 10.0)
-    if hold:
-        parts.append(hold_state(obs).to(parts[0].dtype))
-    return torch.cat(parts, -1) if len(parts) > 1 else parts[0]
+def robot_state(normalizer, obs, goal: bool) -> torch.Tensor:
+    """(B, robot_state_size) the normalised joint state, TCP pose and wrist wrench, and, with ``goal``, the goal
+    relative to the TCP in dm: the non-image inputs every learned method gets alike."""
+    state = normalizer.cat(obs, ROBOT_STATE_KEYS)
+    if not goal:
+        return state
+    return torch.cat([state, (obs["goal_position"].float() - obs["tcp_pose"][..., :3].float()) * 10.0], -1)
 
 
 TARGET_LABEL_WEIGHT = 0.1

@@ -161,28 +161,3 @@ def test_a_checkpoint_from_before_the_scaffold_is_refused_saying_how_to_retrain(
                      model=policy.state_dict(), step=1), path)
     with pytest.raises(CheckpointError, match="retrain it: python -m bvcf.train --method dvs --task UR5eGrasp-v1"):
         load_policy(path)
-
-
-@pytest.mark.parametrize("method", OFFLINE)
-def test_every_learned_method_reads_the_hold_state_the_scaffold_hands_it(method):
-    """The latch state changes what a method learns from a window, unless its ``hold_input`` is off; a window
-    without the latch state (a run without the scaffold) reads as not holding."""
-    from test_model import fake_batch
-
-    def loss(policy, batch):
-        torch.manual_seed(0)  # the same diffusion noise for each call
-        return float(policy.loss(batch)["loss"].detach())
-
-    batch = fake_batch(b=2, t=16 if method == "diffusion_policy" else 3)
-    held = batch.clone()
-    held["observation", "hold_latched"] = torch.ones(batch.batch_size, dtype=torch.bool)
-    held["observation", "hold_position"] = torch.zeros(*batch.batch_size, 3)
-    held["observation", "hold_steps"] = torch.full(batch.batch_size, HOLD_WAIT_STEPS)
-    open_jaws = held.clone()
-    open_jaws["observation", "hold_latched"] = torch.zeros(batch.batch_size, dtype=torch.bool)
-    open_jaws["observation", "hold_steps"] = torch.zeros(batch.batch_size, dtype=torch.long)
-    for hold_input in (True, False):
-        torch.manual_seed(0)
-        policy = build_policy(method, method_config(method, hold_input=hold_input)).eval()
-        assert (loss(policy, held) != loss(policy, batch)) == hold_input
-        assert loss(policy, open_jaws) == loss(policy, batch)

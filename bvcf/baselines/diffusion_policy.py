@@ -27,7 +27,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
-from typing import ClassVar, Optional
+from typing import Optional
 
 import torch
 import torch.nn.functional as F
@@ -38,7 +38,6 @@ from bvcf.data.normalization import ObservationNormalizer
 from bvcf.model.perception import VisualPerception
 from bvcf.envs import ACTION_DIM, policy_inputs
 from bvcf.policy_interface import Policy, register_policy
-from bvcf.scaffold import LATCH_KEYS
 
 from bvcf.layers import ROBOT_STATE_KEYS, TargetLabelHead, conv_encoder, robot_state, robot_state_size
 
@@ -60,12 +59,6 @@ class DiffusionPolicyConfig:
     ema_decay: float = 0.995
     goal: bool = False
     """the task gives ``goal_position``, an input of every observation step (set by bvcf.train)"""
-    hold_input: bool = True
-    """the task scaffold's hold state is an input of every observation step (bvcf.layers.hold_state), as for every
-    learned method"""
-
-    added_fields: ClassVar[dict] = dict(hold_input=False)
-    """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
 
 class SinusoidalStepEmbedding(nn.Module):
@@ -143,12 +136,12 @@ class ObservationEncoder(nn.Module):
     """(B, obs_horizon) observations -> (B, cond_dim): per step, image features and the robot's state
     (:func:`bvcf.layers.robot_state`, the goal included where the task gives one)."""
 
-    def __init__(self, channels: int, obs_horizon: int, goal: bool = False, hold: bool = False):
+    def __init__(self, channels: int, obs_horizon: int, goal: bool = False):
         super().__init__()
-        self.goal, self.hold = goal, hold
+        self.goal = goal
         self.image = conv_encoder(channels)
         self.normalizer = ObservationNormalizer(ROBOT_STATE_KEYS)
-        self.step_dim = 2 * channels + robot_state_size(goal, hold)
+        self.step_dim = 2 * channels + robot_state_size(goal)
         self.dim = obs_horizon * self.step_dim
 
     def steps(self, obs: TensorDict) -> torch.Tensor:
@@ -156,7 +149,7 @@ class ObservationEncoder(nn.Module):
         b, t = obs.batch_size[:2]
         flat = obs.reshape(b * t)
         features = self.image(VisualPerception.image_tensor(flat["rgb"], flat["depth"]))
-        return torch.cat([features, robot_state(self.normalizer, flat, self.goal, self.hold)], -1).reshape(b, t, -1)
+        return torch.cat([features, robot_state(self.normalizer, flat, self.goal)], -1).reshape(b, t, -1)
 
     def forward(self, obs: TensorDict) -> torch.Tensor:
         return self.steps(obs).flatten(1)
@@ -174,7 +167,7 @@ class DiffusionPolicy(Policy):
         if not 1 <= c.action_horizon <= c.pred_horizon - c.obs_horizon + 1:
             raise ValueError(f"action_horizon must be in 1..pred_horizon - obs_horizon + 1, got {c.action_horizon}")
         self.required_keys = policy_inputs(c.goal)
-        self.encoder = ObservationEncoder(c.channels, c.obs_horizon, c.goal, c.hold_input)
+        self.encoder = ObservationEncoder(c.channels, c.obs_horizon, c.goal)
         self.target_head = TargetLabelHead(self.encoder.step_dim)
         self.denoiser = ConditionalUnet1D(ACTION_DIM, self.encoder.dim, c.down_dims, c.kernel_size, c.step_embed_dim)
         # the acting copy, an EMA of the trained weights; not trained itself
@@ -287,8 +280,7 @@ class DiffusionPolicy(Policy):
     def act(self, obs: TensorDict) -> TensorDict:
         c = self.config
         b = obs.batch_size[0]
-        # the scaffold's latch state joins the history where the scaffold hands it over
-        current = obs.select(*self.required_keys, *(LATCH_KEYS if c.hold_input else ()), strict=False)[:, None]
+        current = obs.select(*self.required_keys)[:, None]
         if self._queue is None or self._queue.shape[0] != b:
             self._obs_history = current.expand(b, c.obs_horizon).clone()  # the first step, repeated
             self._queue = torch.zeros(b, c.action_horizon, ACTION_DIM, device=obs.device)

@@ -14,7 +14,7 @@ task scaffold gives the label, an auxiliary head's error on the target position.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import ClassVar, Optional
+from typing import Optional
 
 import torch
 from tensordict import TensorDict
@@ -35,18 +35,12 @@ class DVSConfig:
         hidden: MLP width.
         translation_weight: weight of the translation dimensions in the action error.
         goal: the task gives ``goal_position``, an input (set by bvcf.train).
-        hold_input: the task scaffold's hold state is an input (:func:`bvcf.layers.hold_state`), as for every
-            learned method.
     """
 
     channels: int = 32
     hidden: int = 256
     translation_weight: float = 10.0
     goal: bool = False
-    hold_input: bool = True
-
-    added_fields: ClassVar[dict] = dict(hold_input=False)
-    """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
 
 @register_policy("dvs", DVSConfig)
@@ -58,7 +52,7 @@ class DVSPolicy(Policy):
         self.required_keys = policy_inputs(c.goal)
         self.encoder = conv_encoder(c.channels)
         self.normalizer = ObservationNormalizer(ROBOT_STATE_KEYS)
-        features = 2 * c.channels + robot_state_size(c.goal, c.hold_input)
+        features = 2 * c.channels + robot_state_size(c.goal)
         self.head = nn.Sequential(nn.Linear(features, c.hidden), nn.ReLU(),
                                   nn.Linear(c.hidden, c.hidden), nn.ReLU(), nn.Linear(c.hidden, ACTION_DIM))
         self.target_head = TargetLabelHead(features)
@@ -66,7 +60,7 @@ class DVSPolicy(Policy):
     def features(self, obs: TensorDict) -> torch.Tensor:
         """(B,) observations -> (B, F): image features and the robot's state."""
         image = VisualPerception.image_tensor(obs["rgb"], obs["depth"])
-        return torch.cat([self.encoder(image), robot_state(self.normalizer, obs, self.config.goal, self.config.hold_input)], -1)
+        return torch.cat([self.encoder(image), robot_state(self.normalizer, obs, self.config.goal)], -1)
 
     def forward(self, obs: TensorDict) -> torch.Tensor:
         """(B,) observations -> (B, 7) actions in [-1, 1]."""

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import ClassVar, Optional
+from typing import Optional
 
 import torch
 import torch.nn.functional as F
@@ -110,12 +110,6 @@ class VLAFusionConfig:
     every learned method gets) beside the image and instruction tokens"""
     goal: bool = False
     """the task gives ``goal_position`` (set by bvcf.train)"""
-    hold_input: bool = True
-    """with the state token: the task scaffold's hold state in it (bvcf.layers.hold_state), as for every learned
-    method"""
-
-    added_fields: ClassVar[dict] = dict(hold_input=False)
-    """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
 
 def _encoder(dim: int, heads: int, layers: int) -> nn.TransformerEncoder:
@@ -137,7 +131,7 @@ class VLAFusionPolicy(Policy):
         self.required_keys = policy_inputs(c.goal) if c.state_token else ("rgb", "depth")
         if c.state_token:
             self.normalizer = ObservationNormalizer(ROBOT_STATE_KEYS)
-            self.proprio = nn.Linear(robot_state_size(c.goal, c.hold_input), c.dim)
+            self.proprio = nn.Linear(robot_state_size(c.goal), c.dim)
         self.target_head = TargetLabelHead(c.dim)
         self.action_queries = nn.Parameter(torch.randn(ACTION_DIM, c.dim) * 0.02)
         self.type_embedding = nn.Parameter(torch.randn(4, c.dim) * 0.02)  # vision, language, state, action
@@ -163,7 +157,7 @@ class VLAFusionPolicy(Policy):
         queries = self.action_queries.expand(b, -1, -1)
         parts = [vision + self.type_embedding[0], language + self.type_embedding[1]]
         if c.state_token:
-            state = robot_state(self.normalizer, obs, c.goal, c.hold_input)
+            state = robot_state(self.normalizer, obs, c.goal)
             parts.append(self.proprio(state)[:, None] + self.type_embedding[2])
         tokens = self.fusion(torch.cat(parts + [queries + self.type_embedding[3]], 1))
         logits = self.readout(tokens[:, -ACTION_DIM:])

@@ -50,7 +50,7 @@ from bvcf.agents.ur5e.kinematics import position_jacobian
 
 from bvcf.data.normalization import ObservationNormalizer
 from bvcf.envs import ACTION_DIM, COMMAND_HISTORY, GOAL_SIZE, policy_inputs, state_size
-from bvcf.layers import HOLD_STATE_SIZE, hold_state, weighted_action_error
+from bvcf.layers import weighted_action_error
 from bvcf.policy_interface import Policy, register_policy
 
 from .control import SlidingModeImpedance, lyapunov, lyapunov_hinge, visual_error_correction, wrench_to_world
@@ -88,9 +88,6 @@ class BVCFConfig:
             fitted by its Gaussian negative log-likelihood against the scaffold's ``target_position`` label; off,
             the keypoints' spatial spread, which nothing ties to the estimate's error.
         goal: the task gives ``goal_position`` (m, world), an input of the joint node relative to the TCP.
-        hold_input: the head reads the task scaffold's hold state (:func:`bvcf.layers.hold_state`: latched, and how
-            far into the hold's wait), as every learned method's inputs do; outside the joint node, so that joint
-            dropout never hides it.
     Loss:
         lambda_1: weight of L_stab (eq. 18).
         lambda_2: weight of L_recon (eq. 18).
@@ -151,11 +148,9 @@ class BVCFConfig:
     joint_dropout: float = 0.5
     relative_arm: bool = False
     inflight_commands: bool = False
-    hold_input: bool = True
 
     added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1,
-                                        joint_dropout=0.0, relative_arm=False, inflight_commands=False,
-                                        hold_input=False)
+                                        joint_dropout=0.0, relative_arm=False, inflight_commands=False)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
     def __post_init__(self):
@@ -213,8 +208,7 @@ class BVCFPolicy(Policy):
         self.force_encoder = nn.Sequential(nn.Linear(state_size(("ft_wrench",)), c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, c.feature_dim))
         self.temporal = GATTemporalFusion(c.feature_dim, 4, c.heads, c.head_dim, c.hidden, graph=c.graph_attention,
                                           memory=c.temporal_memory)
-        head_inputs = c.hidden + c.feature_dim + (HOLD_STATE_SIZE if c.hold_input else 0)
-        self.head = nn.Sequential(nn.Linear(head_inputs, c.hidden), nn.ReLU(), nn.Linear(c.hidden, ACTION_DIM))
+        self.head = nn.Sequential(nn.Linear(c.hidden + c.feature_dim, c.hidden), nn.ReLU(), nn.Linear(c.hidden, ACTION_DIM))
         self.decoder = nn.Sequential(nn.Conv2d(c.channels, c.channels, 3, padding=1), nn.ReLU(), nn.Conv2d(c.channels, 4, 1))
         self.normalizer = ObservationNormalizer()
         self._history: Optional[torch.Tensor] = None  # (B, memory, .): the last steps' inputs of the LSTM
@@ -347,7 +341,7 @@ class BVCFPolicy(Policy):
         updated, attention = self.temporal.attend(step["nodes"])
         history = torch.cat([history[:, 1:], self.temporal.step_input(updated)[:, None]], 1)
         out = self.temporal.window_output(history, counts)
-        action = self._action(self.head(self._head_input(out, step["x_f"], obs)), step["ctrl"].v_cmd)
+        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd)
         per, ctrl = step["per"], step["ctrl"]
         return dict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=seen["sigma_v"], sigma_c=ctrl.sigma_c,
                     V=ctrl.V, keypoints=per.keypoints_pixel, visual_target=step["estimate"],
@@ -374,15 +368,8 @@ class BVCFPolicy(Policy):
         flat = obs.reshape(b * t)
         step = self._step_features(flat, window=(b, t))
         out, attention, state = self.temporal(step["nodes"].view(b, t, *step["nodes"].shape[1:]), state)
-        raw = self.head(self._head_input(out, step["x_f"].view(b, t, -1), obs))
+        raw = self.head(torch.cat([out, step["x_f"].view(b, t, -1)], -1))
         return self._action(raw, step["ctrl"].v_cmd.view(b, t, 3)), step, attention, state
-
-    def _head_input(self, memory: torch.Tensor, fused: torch.Tensor, obs: TensorDict) -> torch.Tensor:
-        """The head's input: GAT-TF's output, the fused state x_f and, with ``hold_input``, the hold state."""
-        parts = [memory, fused]
-        if self.config.hold_input:
-            parts.append(hold_state(obs).to(memory.dtype))
-        return torch.cat(parts, -1)
 
     def _action(self, head: torch.Tensor, v_cmd: torch.Tensor) -> torch.Tensor:
         """The control branch's velocity command as the translation step, plus the head's correction;
