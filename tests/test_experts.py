@@ -238,3 +238,31 @@ def test_the_peg_labeller_that_follows_the_state_descends_where_the_learner_line
             break
     env.close()
     assert success == follow_state
+
+
+def test_a_labeller_that_follows_the_state_centres_low_jaws_beside_the_object_and_lifts_far_ones():
+    """The learner brings the jaws 2 cm above the object's centre but 12 mm beside it: the labeller that follows
+    the state labels a move across towards it at that height, jaws open, not a climb back to the approach height
+    (which taught a learner to hover above objects it would have grasped); jaws 5 cm beside it go up first."""
+    env = gym.make("UR5eGrasp-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose", disturbance="none",
+                   objects=("cube_small",))
+    env.reset(seed=3)
+    u = env.unwrapped
+    expert = EXPERTS["UR5eGrasp-v1"](env)
+    expert.reset()
+    for _ in range(100):  # the expert's own descent, until its jaws are 2 cm above the object's centre
+        env.step(expert.act())
+        if float(u.agent.tcp_pose.p[0, 2] - u.obj.pose.p[0, 2]) < 0.02:
+            break
+    labels = {}
+    for offset in (0.012, 0.05):
+        pose = u.obj.pose.raw_pose.clone()
+        pose[0, :2] = u.agent.tcp_pose.p[0, :2] + torch.tensor([offset, 0.0])
+        u.obj.set_pose(pose)
+        labeller = EXPERTS["UR5eGrasp-v1"](env, follow_state=True)
+        labeller.reset()
+        labels[offset] = labeller.act()[0]
+    env.close()
+    near, far = labels[0.012], labels[0.05]
+    assert abs(float(near[2])) < 0.05 and float(near[0]) > 0.02 and float(near[6]) > 0
+    assert float(far[2]) > 0.2 and float(far[6]) > 0

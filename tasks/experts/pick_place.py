@@ -47,6 +47,8 @@ LOST_STEPS = 3  # control steps without both pads on the object, after the grasp
 # with the height above the grasp point (the expert's own descents start within REACHED, 0.1 m up)
 FUNNEL_BASE, FUNNEL_SLOPE = 0.006, 0.1
 FUNNEL_YAW = 0.2  # rad; the descent goes on turning the jaws, which must be within AT_OBJECT_YAW to close
+CENTRE_REACH = 0.03  # m: a labeller that follows the state centres jaws this close to the object where they are,
+# and sends jaws farther away up to the approach height first
 AT_OBJECT_HEIGHT = 0.008  # m of height error within which the jaws are at the grasp point
 AT_OBJECT_YAW = 0.05  # rad
 # a released object within this of the TCP (across and in height) is grasped again where it lies: rising and
@@ -134,6 +136,14 @@ class PickPlaceExpert:
         phase = self.phase
         target = grasp_point.clone()
         target[phase == ABOVE, 2] += APPROACH_HEIGHT
+        if self.follow_state:
+            # a learner's jaws low beside the object: centre them at the height they are at, then descend; rising
+            # to the approach height first would label states a centimetre off the object, from which centring
+            # still grasps, with a 10 cm climb, and a learner taught that hovers above the object
+            # (docs/experiments.md)
+            beside = torch.linalg.norm(tcp_p[:, :2] - grasp_point[:, :2], dim=1) < CENTRE_REACH
+            low = (phase == ABOVE) & beside & (tcp_p[:, 2] < target[:, 2])
+            target[low, 2] = tcp_p[low, 2]
         holding = (phase == LIFT_UP) | (phase == HOLD) | (phase == RETREAT)
         target[holding] = self.hold_target[holding]
         still = (phase == CLOSE) | (phase == OPEN)
