@@ -158,9 +158,14 @@ marked as ignoring its image. A policy that locates the object from the picture 
 expert (BVCF's probe: 0.79 of the spread); one that learned the average motion moves by a thousandth (Diffusion
 Policy's first grasp run: 0.001); a tenth lies far from both"""
 IGNORES_IMAGE_MARK = "(ignores its image)"
+"""beside a cell whose checkpoint's probe falls below :data:`IMAGE_READING_THRESHOLD`"""
 PROBES_FOLDER = "probes"
 """the folder of an evaluation's results where the probes of its checkpoints are kept"""
-"""beside a cell whose checkpoint's probe falls below :data:`IMAGE_READING_THRESHOLD`"""
+
+
+def ignores_image(row: dict) -> bool:
+    """Whether a table row's checkpoint was probed and falls below :data:`IMAGE_READING_THRESHOLD`."""
+    return row.get("image_reading", math.inf) < IMAGE_READING_THRESHOLD
 
 
 def image_reading(probes: Path, checkpoints: dict) -> dict[str, float]:
@@ -187,7 +192,7 @@ def _table(rows: list[dict]) -> tuple[list[str], list[list[str]]]:
     for row in rows:
         method = ROW_NAMES.get(row["method"], row["method"]) + (f" {OLD_PROTOCOL_MARK}" if row.get("old_protocol")
                                                                  else "")
-        if row.get("image_reading", math.inf) < IMAGE_READING_THRESHOLD:
+        if ignores_image(row):
             method += f" {IGNORES_IMAGE_MARK}"
         low, high = row["interval"]
         error_low, error_high = row["trajectory_error_ci"]
@@ -229,8 +234,7 @@ def table_note(rows: list[dict], results: dict, level: str) -> str:
             + (f"A cell marked {IGNORES_IMAGE_MARK} is a policy whose action, with another seed's image swapped "
                f"in, moves by less than {IMAGE_READING_THRESHOLD:g} of how much the expert's action differs "
                f"between the two seeds (`python -m bvcf.probe`, `{PROBES_FOLDER}/`): it did not learn to read the "
-               f"picture. " if any(row.get("image_reading", math.inf) < IMAGE_READING_THRESHOLD for row in rows)
-               else "")
+               f"picture. " if any(ignores_image(row) for row in rows) else "")
             + ("Commands (one folder, filled over several runs): " if len(commands) > 1 else "Command: ")
             + "; ".join(f"`{c}`" for c in commands) + "\n")
 
@@ -479,8 +483,9 @@ def write_report(out: Path, results: dict) -> Path:
     for name, methods, title in (("table1", TABLE1, "Table 1: methods"), ("table2", TABLE2, "Table 2: ablations")):
         rows = cell_rows(trials, methods, tasks, level)
         for row in rows:
-            if f"{row['method']}/{row['task']}" in reading:
-                row["image_reading"] = reading[f"{row['method']}/{row['task']}"]
+            cell_reading = reading.get(f"{row['method']}/{row['task']}")
+            if cell_reading is not None:
+                row["image_reading"] = cell_reading
         header, body = _table(rows)
         sections.append(f"## {title}\n\n" + (_write_table(out, name, header, body) + "\n" +
                                                 table_note(rows, results, level) if body else "no trials\n"))
