@@ -117,10 +117,10 @@ class TrainConfig:
     beta: float = 1.0
     joint_dropout: float = 0.5
     """BVCF and static attention: the probability that a training step's joint node is zeroed (BVCFConfig)"""
-    relative_arm: bool = False
+    relative_arm: bool = True
     """BVCF and static attention: the arm's state relative to the visual target estimate, not absolute
     (BVCFConfig.relative_arm)"""
-    delay_steps: int = 2
+    delay_steps: int = 1
     """BVCF and static attention: the action delay (control steps) the control branch's servo gain is designed for
     (BVCFConfig.delay_steps)"""
     inflight_commands: bool = False
@@ -157,9 +157,10 @@ class TrainConfig:
     """rl_ppo: steps collected per PPO update"""
     rl_num_envs: int = 2
     """rl_ppo: envs collecting side by side, one process each"""
-    dagger_rounds: int = 0
+    dagger_rounds: Optional[int] = None
     """DAgger: after training, this many rounds of rolling the policy out, labelling the states it visits with
-    the privileged expert's commands (bvcf.data.dagger), and training on everything so far"""
+    the privileged expert's commands (bvcf.data.dagger), and training on everything so far; default: the task's
+    (TASK_BUDGETS; 0 for a method that learns online)"""
     dagger_episodes: int = 30
     """episodes rolled out per DAgger round"""
     dagger_epochs: int = 20
@@ -171,18 +172,22 @@ class TrainConfig:
     """end this invocation (checkpointed) once this many steps are done; --resume goes on"""
 
 
-TASK_BUDGETS = {"UR5eGrasp-v1": dict(demos=150, epochs=100),
-                "UR5ePegInsertion-v1": dict(demos=4000, epochs=20),
-                "UR5eDynamicOps-v1": dict(demos=250, epochs=50)}
-"""the demonstration budget of each task where --demos and --epochs are not given, the same for every method that
-learns from demonstrations (chosen under the old protocol: docs/protocol.md, docs/experiments.md)"""
-DEFAULT_BUDGET = dict(demos=150, epochs=100)
+TASK_BUDGETS = {"UR5eGrasp-v1": dict(demos=150, epochs=70, dagger_rounds=1),
+                "UR5ePegInsertion-v1": dict(demos=4000, epochs=20, dagger_rounds=0),
+                "UR5eDynamicOps-v1": dict(demos=250, epochs=50, dagger_rounds=0)}
+"""the demonstration budget of each task where --demos, --epochs and --dagger-rounds are not given, the same for
+every method that learns from demonstrations (grasp's on validation seeds; the others' under the old protocol:
+docs/protocol.md, docs/experiments.md)"""
+DEFAULT_BUDGET = dict(demos=150, epochs=100, dagger_rounds=0)
 """the budget of a task not in TASK_BUDGETS"""
 
 
 def with_task_budget(config: TrainConfig) -> TrainConfig:
-    """``config`` with --demos and --epochs, where not given, from the task's budget."""
-    budget = TASK_BUDGETS.get(config.task, DEFAULT_BUDGET)
+    """``config`` with --demos, --epochs and --dagger-rounds, where not given, from the task's budget (no DAgger
+    for a method that learns online)."""
+    budget = dict(TASK_BUDGETS.get(config.task, DEFAULT_BUDGET))
+    if learns_online(config.method):
+        budget["dagger_rounds"] = 0
     return dataclasses.replace(config, **{name: value for name, value in budget.items()
                                           if getattr(config, name) is None})
 

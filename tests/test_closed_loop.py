@@ -57,7 +57,7 @@ def lifts(policy) -> int:
 def test_dvs_trained_on_twenty_demonstrations_lifts_held_out_cubes_and_the_mean_action_does_not(tmp_path):
     demos = collect(CollectConfig(task="UR5eGrasp-v1", episodes=20, obs_mode="rgbd", camera_size=32,
                                   out=tmp_path / "demos", action_noise=0.05, hold_steps=20, **SETTING)).trajectory_path
-    config = dataclasses.replace(TrainConfig(), method="dvs", demo_path=demos, camera_size=32, epochs=250,
+    config = dataclasses.replace(TrainConfig(), method="dvs", demo_path=demos, dagger_rounds=0, camera_size=32, epochs=250,
                                  eval_episodes=0, run_dir=tmp_path / "run", **SETTING)
     policy = train(config)["policy"].eval()
     mean = load_demonstrations(demos)["action"].float().mean(0)

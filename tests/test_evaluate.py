@@ -46,7 +46,7 @@ def runs(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     demos = collect(CollectConfig(task="UR5eGrasp-v1", episodes=1, obs_mode="rgbd", camera_size=32,
                                   out=root / "demos")).trajectory_path
-    train(dataclasses.replace(TrainConfig(), demo_path=demos, camera_size=32, epochs=1, batch_size=2, window=4,
+    train(dataclasses.replace(TrainConfig(), demo_path=demos, dagger_rounds=0, camera_size=32, epochs=1, batch_size=2, window=4,
                               run_dir=root / "bvcf-UR5eGrasp-v1", eval_episodes=0))
     return root
 

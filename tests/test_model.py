@@ -431,8 +431,8 @@ def test_the_fused_target_is_the_weighted_mean_of_estimate_and_prediction_and_ol
     # a checkpoint saved before these fields existed is rebuilt as it was trained
     old = dict(method="bvcf", policy=dict(fusion="uncertainty", memory=8))
     config = method_config("bvcf", **saved_policy_fields(old))
-    assert (config.target_filter, config.calibrated_uncertainty, config.delay_steps) == (False, False, 1)
-    assert method_config("bvcf").calibrated_uncertainty and method_config("bvcf").delay_steps == 2
+    assert (config.target_filter, config.calibrated_uncertainty, config.relative_arm) == (False, False, False)
+    assert method_config("bvcf").calibrated_uncertainty and method_config("bvcf").relative_arm
 
 
 def test_joint_dropout_zeroes_the_arm_node_in_training_only():

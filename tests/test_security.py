@@ -218,7 +218,7 @@ def demos(tmp_path_factory):
 def _tiny_train(demos, run_dir, **changes):
     from bvcf.train import TrainConfig
 
-    return dataclasses.replace(TrainConfig(demo_path=demos, camera_size=32, epochs=1, batch_size=2, window=4,
+    return dataclasses.replace(TrainConfig(demo_path=demos, dagger_rounds=0, camera_size=32, epochs=1, batch_size=2, window=4,
                                            run_dir=run_dir, eval_episodes=0), **changes)
 
 

@@ -23,7 +23,7 @@ def demos(tmp_path_factory):
 
 
 def tiny(demos, run_dir, **changes):
-    base = TrainConfig(demo_path=demos, camera_size=32, epochs=2, batch_size=2, window=4, run_dir=run_dir,
+    base = TrainConfig(demo_path=demos, dagger_rounds=0, camera_size=32, epochs=2, batch_size=2, window=4, run_dir=run_dir,
                        checkpoint_every=3, eval_episodes=0)
     return dataclasses.replace(base, **changes)
 
@@ -240,6 +240,9 @@ def test_each_task_trains_by_default_with_the_budget_it_was_measured_with():
     assert with_task_budget(TrainConfig(task="UR5eDynamicOps-v1")).epochs == TASK_BUDGETS["UR5eDynamicOps-v1"]["epochs"]
     given = with_task_budget(TrainConfig(task="UR5ePegInsertion-v1", demos=7, epochs=3))
     assert (given.demos, given.epochs) == (7, 3)  # given on the command line: kept
+    assert with_task_budget(TrainConfig()).dagger_rounds == TASK_BUDGETS["UR5eGrasp-v1"]["dagger_rounds"] >= 1
+    assert with_task_budget(TrainConfig(method="rl_ppo")).dagger_rounds == 0  # PPO learns from rewards
+    assert with_task_budget(TrainConfig(dagger_rounds=0)).dagger_rounds == 0
     with pytest.raises(ValueError, match="--demos must be >= 1"):
         check_config(TrainConfig(demos=0))
 

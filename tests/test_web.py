@@ -261,7 +261,7 @@ def test_live_mode_runs_a_checkpoint_and_saves_what_it_showed(tmp_path):
     demos = collect(CollectConfig(task="UR5eGrasp-v1", episodes=1, obs_mode="rgbd", camera_size=32,
                                   out=tmp_path / "demos")).trajectory_path
     run = tmp_path / "runs" / "tiny"
-    train(dataclasses.replace(TrainConfig(), demo_path=demos, camera_size=32, epochs=1, batch_size=2, window=4,
+    train(dataclasses.replace(TrainConfig(), demo_path=demos, dagger_rounds=0, camera_size=32, epochs=1, batch_size=2, window=4,
                               run_dir=run, eval_episodes=0))
     with web_app(tmp_path / "runs") as app:
         assert app.checkpoint.value == str(run / "checkpoint.pt")

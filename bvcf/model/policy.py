@@ -107,9 +107,11 @@ class BVCFConfig:
         relative_arm: the joint node and the servo target's offset read the TCP's position relative to the visual
             target estimate (dm) with its orientation and the gripper's joints, in place of the absolute arm
             state (every joint position, the TCP's world position), so that no absolute height tells the
-            policy when to close (docs/experiments.md: the runs closed at a height, not at the object).
+            policy when to close (on by default; docs/experiments.md: the runs closed at a height, not at the
+            object).
         delay_steps: the action delay (control steps) the servo gain is designed for: its dominant poles stay real
-            up to this delay (:func:`.control.max_servo_gain`); 2 is the tasks' ``strong`` level.
+            up to this delay (:func:`.control.max_servo_gain`); 2 is the tasks' ``strong`` level, 1 by default
+            (designed for 2, the bound slows the descent at every level: docs/experiments.md).
         inflight_commands: the control node reads the commands executed at the last
             :data:`bvcf.envs.COMMAND_HISTORY` steps (``previous_actions``), as the expert's Smith predictor does:
             with them and the arm's velocity the policy could tell how much of its motion is still in flight, so
@@ -144,9 +146,9 @@ class BVCFConfig:
     pos_scale: float = 0.1
     impedance_yield: float = 0.0
     lateral_offset: float = 0.2
-    delay_steps: int = 2
+    delay_steps: int = 1
     joint_dropout: float = 0.5
-    relative_arm: bool = False
+    relative_arm: bool = True
     inflight_commands: bool = False
 
     added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1,
