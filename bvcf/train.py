@@ -172,7 +172,7 @@ class TrainConfig:
     """end this invocation (checkpointed) once this many steps are done; --resume goes on"""
 
 
-TASK_BUDGETS = {"UR5eGrasp-v1": dict(demos=150, epochs=70, dagger_rounds=1),
+TASK_BUDGETS = {"UR5eGrasp-v1": dict(demos=150, epochs=100, dagger_rounds=1),
                 "UR5ePegInsertion-v1": dict(demos=4000, epochs=20, dagger_rounds=0),
                 "UR5eDynamicOps-v1": dict(demos=250, epochs=50, dagger_rounds=0)}
 """the demonstration budget of each task where --demos, --epochs and --dagger-rounds are not given, the same for
@@ -397,13 +397,18 @@ class WeightAverage:
     def __init__(self, policy: nn.Module, decay: float):
         from torch.optim.swa_utils import AveragedModel
 
-        def blend(averaged, current, n_averaged):
+        @torch.no_grad()
+        def blend(averaged: list, current: list, n_averaged: torch.Tensor) -> None:
             # the warm-up of diffusers' EMAModel: early on the average follows the weights, as a short run needs
-            rate = torch.clamp((1 + n_averaged) / (10 + n_averaged), max=decay).to(averaged.dtype)
-            return averaged * rate + current * (1 - rate)
+            rate = min((1 + float(n_averaged)) / (10 + float(n_averaged)), decay)
+            if torch.is_floating_point(averaged[0]):  # one foreach kernel per dtype group, not one per tensor
+                torch._foreach_lerp_(averaged, current, 1 - rate)
+            else:
+                for mean, value in zip(averaged, current):
+                    mean.copy_(mean * rate + value * (1 - rate))
 
         self.policy = policy
-        self.average = AveragedModel(policy, avg_fn=blend, use_buffers=True)
+        self.average = AveragedModel(policy, multi_avg_fn=blend, use_buffers=True)
 
     def update(self) -> None:
         self.average.update_parameters(self.policy)
@@ -544,7 +549,8 @@ def train(config: TrainConfig) -> dict:
         # static: the same parameters take part in every step, some of them never (a switched-off term's)
         loss_module = nn.parallel.DistributedDataParallel(loss_module, static_graph=True)
     policy.fit_to_data(steps)  # dataset statistics the method keeps (normalisation, action ranges, bins)
-    optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=config.lr)
+    # fused: one kernel over every parameter (CPU and CUDA), the same update as the per-tensor loop
+    optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=config.lr, fused=True)
     average = WeightAverage(policy, config.weight_average) \
         if config.weight_average > 0 and not policy.averages_own_weights else None
     augment_generator = torch.Generator().manual_seed(config.seed * 1000 + rank)

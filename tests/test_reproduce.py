@@ -33,7 +33,7 @@ def test_a_killed_reproduction_resumes_without_redoing_a_finished_cell(tmp_path,
     monkeypatch.chdir(tmp_path)  # demonstrations go under ./demos
     config = ReproduceConfig(tasks=("UR5eGrasp-v1",), methods=("dvs", "expert"), trials=1, runs=tmp_path / "runs",
                              out=tmp_path / "results")
-    budget = dict(demos=2, epochs=1, camera_size=32, batch_size=2, window=4)
+    budget = dict(demos=2, epochs=1, dagger_rounds=0, camera_size=32, batch_size=2, window=4)
     real_run_cell = bvcf.evaluate.run_cell
     calls = {"n": 0}
 

@@ -21,7 +21,7 @@ from bvcf.reproduce import (CellsFailed, ReproduceConfig, main, plan, ray_addres
                             reproduce)
 
 TASK = "UR5eGrasp-v1"
-BUDGET = dict(demos=2, epochs=1, camera_size=32, batch_size=2, window=4)
+BUDGET = dict(demos=2, epochs=1, dagger_rounds=0, camera_size=32, batch_size=2, window=4)
 """the tiny training cells of tests/test_reproduce.py"""
 
 

@@ -7,6 +7,7 @@ import sys
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 from bvcf.checkpoint import CheckpointError
 from bvcf.data.demonstrations import CollectConfig, collect
@@ -96,7 +97,7 @@ def test_a_nan_loss_stops_naming_the_step_and_term(demos, tmp_path, monkeypatch)
 
 def test_ddp_with_torchrun_on_two_processes(demos, tmp_path):
     command = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2", "-m", "bvcf.train",
-               "--demo-path", str(demos), "--camera-size", "32", "--epochs", "1", "--batch-size", "2", "--window", "4",
+               "--demo-path", str(demos), "--dagger-rounds", "0", "--camera-size", "32", "--epochs", "1", "--batch-size", "2", "--window", "4",
                "--eval-episodes", "0", "--run-dir", str(tmp_path)]
     done = subprocess.run(command, capture_output=True, text=True, timeout=300, env=dict(os.environ, OMP_NUM_THREADS="1"))
     assert done.returncode == 0, done.stderr[-2000:]
@@ -351,3 +352,31 @@ def test_the_demonstrations_are_shared_between_levels_by_their_weights():
     for weights in ((1.0, 1.0), (1.0, 0.0, 1.0)):
         with pytest.raises(ValueError, match="--demo-weights"):
             check_config(TrainConfig(demos=150, demo_weights=weights))
+
+
+def test_the_shift_augmentation_moves_the_image_and_its_principal_point_together_and_pads_with_the_edge():
+    from bvcf.data.dataset import augment
+
+    b, t, size = 6, 3, 16
+    rgb = torch.zeros(b, t, size, size, 3, dtype=torch.uint8)
+    rgb[:, :, 7, 9] = 200  # one bright pixel at row 7, column 9 of every frame
+    depth = torch.zeros(b, t, size, size, 1, dtype=torch.int16)
+    depth[:, :, :, 0] = 500  # the left edge: what replicate padding repeats on a shift to the right
+    intrinsic = torch.eye(3).expand(b, t, 3, 3).clone()
+    intrinsic[..., 0, 2], intrinsic[..., 1, 2] = 8.0, 8.0
+    obs = TensorDict(dict(rgb=rgb, depth=depth, intrinsic=intrinsic), batch_size=[b, t])
+    out = augment(obs, 3, torch.Generator().manual_seed(0))
+    assert out["rgb"].dtype == torch.uint8 and out["depth"].dtype == torch.int16
+    assert out["rgb"].shape == rgb.shape and out["depth"].shape == depth.shape
+    moved = 0
+    for i in range(b):
+        bright = (out["rgb"][i, :, :, :, 0] > 100).nonzero()[:, 1:]  # (row, column) in each of the t frames
+        assert len(bright) == t and (bright == bright[0]).all()  # one shift per window, shared over its steps
+        row, column = bright[0].tolist()
+        # the pixel and the principal point move together, so the pixel keeps its ray
+        assert torch.allclose(out["intrinsic"][i, :, 0, 2], torch.tensor(8.0 + column - 9))
+        assert torch.allclose(out["intrinsic"][i, :, 1, 2], torch.tensor(8.0 + row - 7))
+        if column > 9:  # shifted right: the new left columns repeat the edge
+            assert (out["depth"][i, :, :, :column - 9, 0] == 500).all()
+        moved += (row, column) != (7, 9)
+    assert moved > 0

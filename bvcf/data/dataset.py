@@ -163,26 +163,25 @@ def augment(observation: TensorDict, max_shift: int, generator: torch.Generator 
     b = rgb.shape[0]
     height, width = rgb.shape[-3:-1]
     shifts = torch.randint(-max_shift, max_shift + 1, (b, 2), generator=generator)
-    pad = max_shift
+    # clamping the crop's indices to the image is replicate padding, done in the images' own dtypes
+    rows = (shifts[:, 1, None] + torch.arange(height)).clamp(0, height - 1)
+    cols = (shifts[:, 0, None] + torch.arange(width)).clamp(0, width - 1)
+    batch = torch.arange(b)[:, None, None]
 
-    def padded(image):  # (B, ..., H, W, C) -> (B, prod(...) * C, H + 2 pad, W + 2 pad)
-        planes = image.movedim(-1, -3).float()
-        return torch.nn.functional.pad(planes.reshape(b, -1, height, width), (pad, pad, pad, pad), mode="replicate")
+    def cropped(image):  # (B, ..., H, W, C): advanced indices first, (B, H, W, ..., C), then back in place
+        crop = image.movedim(-3, 1).movedim(-2, 2)[batch, rows[:, :, None], cols[:, None, :]]
+        n = image.dim()
+        return crop.permute(0, *range(3, n - 1), 1, 2, n - 1)
 
-    rgb_p, depth_p = padded(rgb), padded(depth)
-    rgb_out, depth_out = torch.empty_like(rgb), torch.empty_like(depth)
+    rgb_out, depth_out = cropped(rgb), cropped(depth)
     intrinsic = observation["intrinsic"].clone()
-    for i in range(b):
-        dx, dy = int(shifts[i, 0]), int(shifts[i, 1])
-        ys, xs = slice(pad + dy, pad + dy + height), slice(pad + dx, pad + dx + width)
-        rgb_out[i] = rgb_p[i, :, ys, xs].reshape(rgb.movedim(-1, -3).shape[1:]).movedim(-3, -1).to(rgb.dtype)
-        depth_out[i] = depth_p[i, :, ys, xs].reshape(depth.movedim(-1, -3).shape[1:]).movedim(-3, -1).to(depth.dtype)
-        intrinsic[i, ..., 0, 2] -= dx
-        intrinsic[i, ..., 1, 2] -= dy
+    offset = shifts.to(intrinsic.dtype).view((b,) + (1,) * (intrinsic.dim() - 3) + (2,))
+    intrinsic[..., 0, 2] -= offset[..., 0]
+    intrinsic[..., 1, 2] -= offset[..., 1]
     gain = 1 + 0.2 * (torch.rand(b, generator=generator) * 2 - 1)
     bias = 20 * (torch.rand(b, generator=generator) * 2 - 1)
     shape = (b,) + (1,) * (rgb.dim() - 1)
-    rgb_out = (rgb_out.float() * gain.view(shape) + bias.view(shape)).round().clamp(0, 255).to(torch.uint8)
+    rgb_out = torch.addcmul(bias.view(shape), rgb_out.float(), gain.view(shape)).round_().clamp_(0, 255).to(torch.uint8)
     out = observation.clone(False)
     out["rgb"], out["depth"], out["intrinsic"] = rgb_out, depth_out, intrinsic
     return out
