@@ -389,6 +389,12 @@ def lr_factor(schedule: str, step: int, steps: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * (step - warmup) / max(1, steps - warmup)))
 
 
+def training_optimizer(policy: nn.Module, lr: float) -> torch.optim.Adam:
+    """Adam over the policy's trainable parameters, fused: one kernel over all of them (CPU and CUDA), the same
+    update as the per-tensor loop."""
+    return torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=lr, fused=True)
+
+
 class WeightAverage:
     """An exponential moving average of a policy's parameters and buffers (torch.optim.swa_utils), which is what
     a run evaluates and saves; ``swapped_in`` lends the average to the live policy for a rollout (DAgger,
@@ -549,8 +555,7 @@ def train(config: TrainConfig) -> dict:
         # static: the same parameters take part in every step, some of them never (a switched-off term's)
         loss_module = nn.parallel.DistributedDataParallel(loss_module, static_graph=True)
     policy.fit_to_data(steps)  # dataset statistics the method keeps (normalisation, action ranges, bins)
-    # fused: one kernel over every parameter (CPU and CUDA), the same update as the per-tensor loop
-    optimizer = torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=config.lr, fused=True)
+    optimizer = training_optimizer(policy, config.lr)
     average = WeightAverage(policy, config.weight_average) \
         if config.weight_average > 0 and not policy.averages_own_weights else None
     augment_generator = torch.Generator().manual_seed(config.seed * 1000 + rank)

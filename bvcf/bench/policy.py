@@ -6,7 +6,9 @@ import torch
 from tensordict import TensorDict
 
 from bvcf.envs import PROPRIO_SIZES, state_size
+from bvcf.data.dataset import augment
 from bvcf.model.policy import BVCFPolicy
+from bvcf.train import WeightAverage, training_optimizer
 
 from .timing import compiled_copy, median_seconds, observation_batch
 
@@ -43,16 +45,20 @@ def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
               f"x{results['act_ms_batch1'] / (seconds * 1e3):.2f} eager")
 
     policy.train()
-    optimizer = torch.optim.Adam(policy.parameters(), lr=3e-4)
+    optimizer, average = training_optimizer(policy, 3e-4), WeightAverage(policy, 0.999)
     windows, steps = 16, 8
     obs = observation_batch(windows * steps, resolution).reshape(windows, steps)
     batch = TensorDict(observation=obs, action=torch.rand(windows, steps, 7) * 2 - 1, batch_size=[windows, steps])
+    generator = torch.Generator().manual_seed(0)
 
-    def train_step():
-        loss = policy.loss(batch)["loss"]
+    def train_step():  # what one step of bvcf.train does, the replay buffer's sampling aside
+        step_batch = batch.clone(False)
+        step_batch["observation"] = augment(batch["observation"], 3, generator)
+        loss = policy.loss(step_batch)["loss"]
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
+        average.update()
 
     seconds = median_seconds(train_step, max(5, repeats // 5), warmup=2)
     results["train_samples_per_s"] = windows * steps / seconds
