@@ -41,6 +41,7 @@ from tqdm import tqdm
 from bvcf.data.demonstrations import CollectConfig, collect, task_options, trajectory_stem
 from bvcf.data.dagger import check_labellable, collect_round, round_file
 from bvcf.data.dataset import augment, load_demonstrations, pad_episodes, window_buffer
+from bvcf.model.policy import BVCFConfig
 from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, clean_run_folder,  # noqa: F401
                              plain_config, resume_checkpoint)
 from bvcf.cli import run_command
@@ -112,18 +113,19 @@ class TrainConfig:
     """decay of the exponential moving average of the weights that the run evaluates, saves and hands on, reached
     after a warm-up (step n's rate is min(decay, (1 + n) / (10 + n))); 0: the last weights. A method that
     averages its own weights (Diffusion Policy) keeps its own"""
-    lambda_1: float = 0.1
-    lambda_2: float = 0.1
-    beta: float = 1.0
-    joint_dropout: float = 0.5
+    # BVCF's options default to BVCFConfig's own values, so that the method's defaults have one home
+    lambda_1: float = BVCFConfig.lambda_1
+    lambda_2: float = BVCFConfig.lambda_2
+    beta: float = BVCFConfig.beta
+    joint_dropout: float = BVCFConfig.joint_dropout
     """BVCF and static attention: the probability that a training step's joint node is zeroed (BVCFConfig)"""
-    relative_arm: bool = True
+    relative_arm: bool = BVCFConfig.relative_arm
     """BVCF and static attention: the arm's state relative to the visual target estimate, not absolute
     (BVCFConfig.relative_arm)"""
-    delay_steps: int = 1
+    delay_steps: int = BVCFConfig.delay_steps
     """BVCF and static attention: the action delay (control steps) the control branch's servo gain is designed for
     (BVCFConfig.delay_steps)"""
-    inflight_commands: bool = False
+    inflight_commands: bool = BVCFConfig.inflight_commands
     """BVCF and static attention: the control node reads the commands of the last steps, still in flight under
     actuation delay (BVCFConfig.inflight_commands)"""
     state_token: bool = True
