@@ -226,13 +226,14 @@ def _curve_span_s(tb_dir: Path) -> float | None:
     return total if found else None
 
 
-TRAINING_COST_KEYS = ("train_wall_s", "collect_wall_s", "steps", "train_wall_source")
+TRAINING_COST_KEYS = ("train_wall_s", "collect_wall_s", "steps", "train_wall_source", "dagger_rounds")
 
 
 def training_cost(path: Path) -> dict:
     """What training the checkpoint at ``path`` took: ``train_wall_s`` (the training loop, every invocation of
     a resumed run; the evaluation after it excluded), ``collect_wall_s`` (collecting demonstrations in that run:
-    about 0 where the file already held them; None where not recorded), ``steps`` and ``train_wall_source``."""
+    about 0 where the file already held them; None where not recorded), ``steps``, ``train_wall_source`` and
+    ``dagger_rounds`` (the DAgger rounds it was trained with; None where not recorded)."""
     path = Path(path)
     checkpoint = load_checkpoint(path, mmap=True)
     wall, source = checkpoint.get("train_wall_s"), "checkpoint"
@@ -246,6 +247,8 @@ def training_cost(path: Path) -> dict:
     except (OSError, ValueError):
         pass
     step = checkpoint.get("step")
+    rounds = (checkpoint.get("train_config") or {}).get("dagger_rounds")
     return dict(train_wall_s=None if wall is None else round(float(wall), 1), collect_wall_s=collect,
                 steps=int(step) if isinstance(step, (int, float)) else None,
-                train_wall_source=source if wall is not None else "not recorded")
+                train_wall_source=source if wall is not None else "not recorded",
+                dagger_rounds=int(rounds) if isinstance(rounds, int) else None)

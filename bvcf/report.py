@@ -48,7 +48,8 @@ from bvcf.stats import (bonferroni, bootstrap_ci, cliffs_delta, cliffs_magnitude
 from bvcf.cli import run_command  # noqa: E402
 from bvcf.files import read_jsonl  # noqa: E402
 from bvcf.model.gat_tf import NODE_NAMES  # noqa: E402
-from bvcf.registry import EXPERT_LABEL, TABLE1_ROWS as TABLE1, TABLE2_METHODS as TABLE2  # noqa: E402
+from bvcf.policy_interface import METHODS  # noqa: E402
+from bvcf.registry import EXPERT_LABEL, TABLE1_ROWS as TABLE1, TABLE2_METHODS as TABLE2, learns_online  # noqa: E402
 from bvcf.seeds import PROTOCOL  # noqa: E402
 REFERENCE = "bvcf"
 EVENT_COLORS = {"object_push": "tab:red", "arm_push": "tab:orange", "occluded": "0.6"}
@@ -159,6 +160,10 @@ expert (BVCF's probe: 0.79 of the spread); one that learned the average motion m
 Policy's first grasp run: 0.001); a tenth lies far from both"""
 IGNORES_IMAGE_MARK = "(ignores its image)"
 """beside a cell whose checkpoint's probe falls below :data:`IMAGE_READING_THRESHOLD`"""
+OTHER_DAGGER_MARK = "(other DAgger rounds than BVCF's)"
+"""beside a cell trained from demonstrations with another number of DAgger rounds than BVCF's cell of its task
+(a checkpoint whose evaluation did not record its rounds counts as none: such cells were all evaluated
+before a task budget held a round): the comparison then measures the rounds as well as the method"""
 PROBES_FOLDER = "probes"
 """the folder of an evaluation's results where the probes of its checkpoints are kept"""
 
@@ -166,6 +171,23 @@ PROBES_FOLDER = "probes"
 def ignores_image(row: dict) -> bool:
     """Whether a table row's checkpoint was probed and falls below :data:`IMAGE_READING_THRESHOLD`."""
     return row.get("image_reading", math.inf) < IMAGE_READING_THRESHOLD
+
+
+def other_dagger_rounds(checkpoints: dict) -> set[str]:
+    """The ``method/task`` cells whose checkpoints were trained with another number of DAgger rounds than
+    BVCF's checkpoint of the task (:data:`OTHER_DAGGER_MARK`); none on a task where BVCF's rounds are not
+    recorded, and never a method that learns online (DAgger is not part of its recipe)."""
+    marked = set()
+    for cell, entry in checkpoints.items():
+        label, task = cell.split("/", 1)
+        reference = checkpoints.get(f"{REFERENCE}/{task}", {})
+        method = label.split("-", 1)[0]
+        if not isinstance(entry, dict) or reference.get("dagger_rounds") is None or \
+                (method in METHODS and learns_online(method)):
+            continue
+        if (entry.get("dagger_rounds") or 0) != reference["dagger_rounds"]:
+            marked.add(cell)
+    return marked
 
 
 def image_reading(probes: Path, checkpoints: dict) -> dict[str, float]:
@@ -194,6 +216,8 @@ def _table(rows: list[dict]) -> tuple[list[str], list[list[str]]]:
                                                                  else "")
         if ignores_image(row):
             method += f" {IGNORES_IMAGE_MARK}"
+        if row.get("other_dagger_rounds"):
+            method += f" {OTHER_DAGGER_MARK}"
         low, high = row["interval"]
         error_low, error_high = row["trajectory_error_ci"]
         ratio, ratio_low, ratio_high = row["robustness"]
@@ -235,6 +259,9 @@ def table_note(rows: list[dict], results: dict, level: str) -> str:
                f"in, moves by less than {IMAGE_READING_THRESHOLD:g} of how much the expert's action differs "
                f"between the two seeds (`python -m bvcf.probe`, `{PROBES_FOLDER}/`): it did not learn to read the "
                f"picture. " if any(ignores_image(row) for row in rows) else "")
+            + (f"A cell marked {OTHER_DAGGER_MARK} was trained with another number of DAgger rounds than BVCF's "
+               f"cell of its task (a cell whose evaluation did not record its rounds had none), so its comparison "
+               f"with BVCF measures the rounds too. " if any(row.get("other_dagger_rounds") for row in rows) else "")
             + ("Commands (one folder, filled over several runs): " if len(commands) > 1 else "Command: ")
             + "; ".join(f"`{c}`" for c in commands) + "\n")
 
@@ -480,12 +507,14 @@ def write_report(out: Path, results: dict) -> Path:
                 "is BVCF (Full) against the method (negligible < 0.147 <= small < 0.33 <= medium < 0.474 <= "
                 "large).\n"]
     reading = image_reading(out / PROBES_FOLDER, results.get("checkpoints", {}))
+    other_rounds = other_dagger_rounds(results.get("checkpoints", {}))
     for name, methods, title in (("table1", TABLE1, "Table 1: methods"), ("table2", TABLE2, "Table 2: ablations")):
         rows = cell_rows(trials, methods, tasks, level)
         for row in rows:
             cell_reading = reading.get(f"{row['method']}/{row['task']}")
             if cell_reading is not None:
                 row["image_reading"] = cell_reading
+            row["other_dagger_rounds"] = f"{row['method']}/{row['task']}" in other_rounds
         header, body = _table(rows)
         sections.append(f"## {title}\n\n" + (_write_table(out, name, header, body) + "\n" +
                                                 table_note(rows, results, level) if body else "no trials\n"))

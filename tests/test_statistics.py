@@ -195,6 +195,23 @@ def test_a_cell_whose_probe_shows_it_ignores_its_image_is_marked_and_one_that_re
     assert IGNORES_IMAGE_MARK in note and "bvcf.probe" in note
 
 
+def test_a_cell_trained_with_other_dagger_rounds_than_bvcfs_is_marked_and_online_learners_are_not():
+    from bvcf.report import OTHER_DAGGER_MARK, _table, other_dagger_rounds, table_note
+
+    checkpoints = {"bvcf/A": dict(dagger_rounds=1), "dvs/A": dict(dagger_rounds=1),
+                   "static_attention/A": {},  # evaluated before the rounds were recorded: none
+                   "bvcf-no_e2e/A": dict(dagger_rounds=0), "rl_ppo/A": dict(dagger_rounds=0),
+                   "dvs/B": dict(dagger_rounds=0)}  # no BVCF checkpoint on B: nothing to compare with
+    assert other_dagger_rounds(checkpoints) == {"static_attention/A", "bvcf-no_e2e/A"}
+    assert other_dagger_rounds({"bvcf/A": {}, "dvs/A": dict(dagger_rounds=2)}) == set()
+    rows = cell_rows(two_task_trials(), ("bvcf", "dvs"), ["A"], "default")
+    for row in rows:
+        row["other_dagger_rounds"] = row["method"] == "dvs"
+    names = [cells[0] for cells in _table(rows)[1]]
+    assert names == ["bvcf", f"dvs {OTHER_DAGGER_MARK}"]
+    assert OTHER_DAGGER_MARK in table_note(rows, dict(config=dict(seed_start=0), command="c"), "default")
+
+
 def test_figure_6s_substitute_counts_success_at_each_disturbance_level_a_trial_met(tmp_path):
     """Success per (task, method) at none / moderate / strong, by the disturbance each trial met (a task whose own
     level is moderate counts its default trials there); levels not run are absent, not zero."""

@@ -226,6 +226,7 @@ def test_the_training_cost_comes_from_the_checkpoint_or_for_an_older_one_from_it
     assert cost["train_wall_source"] == "checkpoint" and cost["steps"] == result["steps"]
     assert cost["train_wall_s"] == pytest.approx(result["train_wall_s"], abs=0.2)
     assert cost["collect_wall_s"] == 0.0  # the demonstrations were given, nothing was collected
+    assert cost["dagger_rounds"] == result["dagger_rounds"] == 0  # what the report compares methods' rounds by
     older = torch.load(path, weights_only=True)
     del older["train_wall_s"]
     atomic_save(older, path)
