@@ -418,9 +418,11 @@ def evaluate(config: EvaluateConfig) -> dict:
         cell = f"{label}/{task}"
         if cell in hashes and (label, task) in used:
             known = cells.get(cell, {})
-            # the training cost of a checkpoint already summarised is kept (reading old curves takes seconds)
-            cost = {k: known[k] for k in TRAINING_COST_KEYS if k in known} \
-                if known.get("sha256") == hashes[cell] and "train_wall_s" in known else training_cost(path)
+            # the training cost of a checkpoint already summarised is kept (reading old curves takes seconds);
+            # a summary written before a cost key existed is read again, so that every key is filled
+            cost = {k: known[k] for k in TRAINING_COST_KEYS} \
+                if known.get("sha256") == hashes[cell] and all(k in known for k in TRAINING_COST_KEYS) \
+                else training_cost(path)
             cells[cell] = dict(path=str(path), sha256=hashes[cell], **cost)
     unmet = {(m["method"], m["task"]): m["message"] for m in earlier.get("missing", [])}
     unmet.update(missing)
