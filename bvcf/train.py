@@ -133,6 +133,12 @@ class TrainConfig:
     gets (off: OpenVLA's own, image and instruction)"""
     augment_shift: int = 3
     """pixels of random shift of the wrist RGB-D"""
+    augment_gain: float = 0.2
+    """relative range of the random brightness of the training images, in [0, 1) (bvcf.data.dataset.augment)"""
+    augment_color: float = 0.0
+    """relative range of each colour channel's random gain, a coloured light, in [0, 1)"""
+    augment_shading: float = 0.0
+    """largest relative brightness change of a random linear ramp across the image, a tilted light, in [0, 1)"""
     seed: int = 0
     device: str = "cpu"
     run_dir: Path = Path("runs/train")
@@ -214,7 +220,8 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",
-                         "epochs", "batch_size", "window", "augment_shift", "dagger_rounds", "dagger_episodes",
+                         "epochs", "batch_size", "window", "augment_shift", "augment_gain",
+                         "augment_color", "augment_shading", "dagger_rounds", "dagger_episodes",
                          "dagger_epochs", "dagger_level", "no_scaffold", "scaffold_parts", "lr_schedule",
                          "weight_average")
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
@@ -483,6 +490,9 @@ def check_config(config: TrainConfig) -> None:
                  "dagger_rounds"):
         if not getattr(config, name) >= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(config, name)}")
+    for name in ("augment_gain", "augment_color", "augment_shading"):
+        if not 0 <= getattr(config, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1), got {getattr(config, name)}")
     if not config.allow_test_seeds:
         check_not_test_seeds(config.eval_seed_start, config.eval_episodes)
     if not (config.lr > 0 and math.isfinite(config.lr)):
@@ -610,7 +620,8 @@ def train(config: TrainConfig) -> dict:
                         disable=not main_rank or step >= phase_end)
         while step < end:
             batch = buffer.sample().reshape(config.batch_size, window).to(config.device)
-            batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator)
+            batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator,
+                                           config.augment_gain, config.augment_color, config.augment_shading)
             terms = loss_module(batch)
             for name, value in terms.items():
                 if not torch.isfinite(value):

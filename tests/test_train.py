@@ -247,6 +247,8 @@ def test_each_task_trains_by_default_with_the_budget_it_was_measured_with():
     assert with_task_budget(TrainConfig(dagger_rounds=0)).dagger_rounds == 0
     with pytest.raises(ValueError, match="--demos must be >= 1"):
         check_config(TrainConfig(demos=0))
+    with pytest.raises(ValueError, match=r"--augment-color must be in \[0, 1\)"):
+        check_config(TrainConfig(demos=150, augment_color=1.5))
 
 
 def test_no_method_on_any_task_evaluates_on_a_test_seed_while_training(demos, tmp_path, monkeypatch):
@@ -353,6 +355,32 @@ def test_the_demonstrations_are_shared_between_levels_by_their_weights():
     for weights in ((1.0, 1.0), (1.0, 0.0, 1.0)):
         with pytest.raises(ValueError, match="--demo-weights"):
             check_config(TrainConfig(demos=150, demo_weights=weights))
+
+
+def test_the_lighting_augmentation_casts_a_colour_and_a_shading_ramp_shared_over_a_window():
+    from bvcf.data.dataset import augment
+
+    b, t, size = 8, 3, 16
+    grey = torch.full((b, t, size, size, 3), 120, dtype=torch.uint8)
+    depth = torch.full((b, t, size, size, 1), 400, dtype=torch.int16)
+    intrinsic = torch.eye(3).expand(b, t, 3, 3).clone()
+    obs = TensorDict(dict(rgb=grey, depth=depth, intrinsic=intrinsic), batch_size=[b, t])
+    plain = augment(obs, 0, torch.Generator().manual_seed(0))["rgb"].float()
+    # the brightness alone: every pixel and channel of a frame alike
+    assert (plain == plain[:, :, :1, :1, :1]).all()
+    coloured = augment(obs, 0, torch.Generator().manual_seed(0), color=0.5)["rgb"].float()
+    assert (coloured == coloured[:, :, :1, :1]).all()  # uniform over the image
+    assert (coloured.amax(-1) - coloured.amin(-1)).amax() > 20  # the channels parted
+    shaded = augment(obs, 0, torch.Generator().manual_seed(0), shading=0.5)["rgb"].float()
+    assert (shaded == shaded[..., :1]).all()  # a grey light
+    assert (shaded == shaded[:, :1]).all()  # one ramp per window, shared over its steps
+    corners = shaded[:, 0, [0, 0, -1, -1], [0, -1, 0, -1], 0]
+    assert (corners.amax(1) - corners.amin(1)).amax() > 20  # brighter on one side than the other
+    centre = shaded[:, 0, size // 2 - 1:size // 2 + 1, size // 2 - 1:size // 2 + 1, 0].mean((1, 2))
+    assert torch.allclose(centre, plain[:, 0, 0, 0, 0], atol=8)  # a ramp about the picture's middle
+    assert torch.equal(augment(obs, 0, torch.Generator().manual_seed(0), shading=0.5)["depth"], depth)
+    with pytest.raises(ValueError, match="shading"):
+        augment(obs, 0, shading=1.0)
 
 
 def test_the_shift_augmentation_moves_the_image_and_its_principal_point_together_and_pads_with_the_edge():

@@ -8,13 +8,15 @@ label (the expert's clean command, ``expert_actions``, where the file has
 it; else the executed action), the executed action and an ``episode`` index; ``window_buffer`` puts it in a ``LazyTensorStorage``
 with a ``SliceSampler`` that draws windows of consecutive steps from one
 episode, as the LSTM of GAT-TF needs. ``augment`` shifts RGB and depth by
-the same random crop (moving the principal point with them) and jitters RGB
-brightness and contrast, leaving depth values untouched.
+the same random crop (moving the principal point with them) and changes the
+picture's lighting as the disturbance levels do (brightness, contrast, a
+colour cast and a shading ramp), leaving depth values untouched.
 """
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Optional
 
@@ -157,8 +159,13 @@ def window_buffer(steps: TensorDict, window: int, batch_windows: int) -> TensorD
     return buffer
 
 
-def augment(observation: TensorDict, max_shift: int, generator: torch.Generator | None = None) -> TensorDict:
-    """Random shift of the wrist RGB-D (one per window: (B, T, ...) batches share it over T) and RGB jitter."""
+def augment(observation: TensorDict, max_shift: int, generator: torch.Generator | None = None,
+            gain: float = 0.2, color: float = 0.0, shading: float = 0.0) -> TensorDict:
+    """Random shift of the wrist RGB-D and a random change of the RGB's lighting, one draw per window ((B, T, ...)
+    batches share it over T). Lighting, on 0-255 values: ``gain`` scales the whole picture by 1 + U[-gain, gain]
+    (with a bias of U[-20, 20]), ``color`` each channel by 1 + U[-color, color] (a coloured light), ``shading`` by
+    a linear ramp across the image, 1 + a (u cos t + v sin t) with a in U[0, shading] and u, v in [-1, 1] (a
+    tilted key light); each in [0, 1)."""
     rgb, depth = observation["rgb"], observation["depth"]
     b = rgb.shape[0]
     height, width = rgb.shape[-3:-1]
@@ -178,10 +185,31 @@ def augment(observation: TensorDict, max_shift: int, generator: torch.Generator 
     offset = shifts.to(intrinsic.dtype).view((b,) + (1,) * (intrinsic.dim() - 3) + (2,))
     intrinsic[..., 0, 2] -= offset[..., 0]
     intrinsic[..., 1, 2] -= offset[..., 1]
-    gain = 1 + 0.2 * (torch.rand(b, generator=generator) * 2 - 1)
-    bias = 20 * (torch.rand(b, generator=generator) * 2 - 1)
-    shape = (b,) + (1,) * (rgb.dim() - 1)
-    rgb_out = torch.addcmul(bias.view(shape), rgb_out.float(), gain.view(shape)).round_().clamp_(0, 255).to(torch.uint8)
+    rgb_out = relit(rgb_out, generator, gain, color, shading)
     out = observation.clone(False)
     out["rgb"], out["depth"], out["intrinsic"] = rgb_out, depth_out, intrinsic
     return out
+
+
+def relit(rgb: torch.Tensor, generator: torch.Generator | None, gain: float, color: float,
+          shading: float) -> torch.Tensor:
+    """``rgb`` (B, ..., H, W, 3) uint8 under a random change of lighting, one per batch row (see :func:`augment`)."""
+    for name, value in (("gain", gain), ("color", color), ("shading", shading)):
+        if not 0 <= value < 1:
+            raise ValueError(f"augmentation {name} must be in [0, 1), got {value}")
+    b, height, width = rgb.shape[0], rgb.shape[-3], rgb.shape[-2]
+    middle = (1,) * (rgb.dim() - 4)
+    scale = 1 + gain * (torch.rand(b, 1, 1, 1, generator=generator) * 2 - 1)
+    bias = 20 * (torch.rand(b, 1, 1, 1, generator=generator) * 2 - 1)
+    # the draws above come first and always, so that gain and bias stay the same draws whatever color and shading are
+    if color > 0:
+        scale = scale * (1 + color * (torch.rand(b, 1, 1, 3, generator=generator) * 2 - 1))
+    if shading > 0:
+        amplitude = shading * torch.rand(b, generator=generator)
+        angle = 2 * math.pi * torch.rand(b, generator=generator)
+        v, u = torch.meshgrid(torch.linspace(-1, 1, height), torch.linspace(-1, 1, width), indexing="ij")
+        ramp = u * angle.cos()[:, None, None] + v * angle.sin()[:, None, None]
+        scale = scale * (1 + amplitude[:, None, None, None] * ramp[..., None])
+    shape = (b,) + middle + scale.shape[1:]
+    return torch.addcmul(bias.view((b,) + middle + (1, 1, 1)), rgb.float(), scale.view(shape)) \
+        .round_().clamp_(0, 255).to(torch.uint8)
