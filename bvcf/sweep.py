@@ -43,13 +43,19 @@ KNOBS: dict[str, tuple[str, ...]] = {
     "sensor_noise": ("rgb_noise_std", "depth_noise_coeff", "depth_dropout_prob", "ft_force_noise_std",
                      "ft_torque_noise_std"),
     "light": ("light_intensity_range", "light_color_jitter", "light_direction_jitter_deg"),
+    "light_intensity": ("light_intensity_range",),
+    "light_color": ("light_color_jitter",),
+    "light_direction": ("light_direction_jitter_deg",),
     "occlusion": ("occlusion_prob", "occluder_size"),
     "push": ("push_force_n", "push_object_speed"),
     "delay": ("action_delay_steps",),
     "calibration": ("camera_position_jitter_mm", "camera_rotation_jitter_deg"),
 }
-"""knob -> the disturbance fields it scales together"""
-HELD_WHILE_ON = {"light": ("light_change_period_s",), "push": ("push_rate_hz",)}
+"""knob -> the disturbance fields it scales together (``light_*``: one part of the light alone)"""
+DEFAULT_KNOBS = ("sensor_noise", "light", "occlusion", "push", "delay", "calibration")
+"""the knobs a sweep runs unless told: every kind of disturbance, the light as one"""
+HELD_WHILE_ON = {"push": ("push_rate_hz",),
+                 **{knob: ("light_change_period_s",) for knob in KNOBS if knob.startswith("light")}}
 """knob -> fields set to ``strong``'s value whenever the knob is on (a period or a rate, not a strength)"""
 
 
@@ -79,7 +85,8 @@ class SweepConfig:
     task: str = "UR5eGrasp-v1"
     methods: tuple[str, ...] = (EXPERT_LABEL,)
     """method labels as bvcf.evaluate takes them (expert, ibvs, bvcf, a baseline, an ablation)"""
-    knobs: tuple[str, ...] = tuple(KNOBS)
+    knobs: tuple[str, ...] = DEFAULT_KNOBS
+    """knobs of KNOBS to sweep; light_intensity, light_color and light_direction split the light into its parts"""
     scales: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0)
     """multiples of each knob's strong values (1 = strong)"""
     trials: int = 50

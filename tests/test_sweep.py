@@ -20,6 +20,19 @@ def test_a_knob_at_scale_one_is_strongs_setting_of_it_and_leaves_every_other_kno
         knob_disturbance("wind", 1.0)
 
 
+def test_the_parts_of_the_light_each_alone_make_up_the_light_knob():
+    strong = PRESETS["strong"]
+    color = knob_disturbance("light_color", 1.0)
+    assert color.light_color_jitter == strong.light_color_jitter
+    assert color.light_intensity_range == 0 and color.light_direction_jitter_deg == 0
+    assert color.light_change_period_s == strong.light_change_period_s  # it drifts as strong's light does
+    parts = [knob_disturbance(f"light_{part}", 1.0) for part in ("intensity", "color", "direction")]
+    whole = knob_disturbance("light", 1.0)
+    for name in ("light_intensity_range", "light_color_jitter", "light_direction_jitter_deg"):
+        assert sum(getattr(part, name) for part in parts) == getattr(whole, name)
+    assert "light_color" not in SweepConfig().knobs  # a sweep runs the light as one unless told
+
+
 def test_the_sweep_on_two_seeds_and_two_points_writes_its_csv_and_figure(tmp_path):
     config = SweepConfig(methods=("expert",), knobs=("delay",), scales=(0.0, 2.0), trials=2, seed_start=90000,
                          out=tmp_path)
