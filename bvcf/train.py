@@ -190,6 +190,11 @@ DEFAULT_BUDGET = dict(demos=150, epochs=100, dagger_rounds=0)
 """the budget of a task not in TASK_BUDGETS"""
 
 
+LIGHTING_AUGMENTATION = dict(gain=TrainConfig.augment_gain, color=TrainConfig.augment_color,
+                             shading=TrainConfig.augment_shading)
+"""the default lighting augmentation of the training images (--augment-gain, --augment-color, --augment-shading)"""
+
+
 def with_task_budget(config: TrainConfig) -> TrainConfig:
     """``config`` with --demos, --epochs and --dagger-rounds, where not given, from the task's budget (no DAgger
     for a method that learns online)."""
@@ -542,6 +547,9 @@ def train(config: TrainConfig) -> dict:
     identity["scaffold"] = scaffold is not None
     if scaffold is not None and config.scaffold_parts is not None:
         identity["scaffold_parts"] = list(scaffold.parts)
+    lighting = dict(gain=config.augment_gain, color=config.augment_color, shading=config.augment_shading)
+    if lighting != LIGHTING_AUGMENTATION:  # the images' lighting is part of the data; the default keeps its identity
+        identity["lighting_augmentation"] = lighting
     shares = demo_shares(config)
     identity["demonstrations"] = [dict(level=level, episodes=episodes) for level, episodes, _ in shares]
 

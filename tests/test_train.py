@@ -64,6 +64,8 @@ def test_a_checkpoint_of_another_config_is_refused(demos, tmp_path):
     train(tiny(demos, tmp_path, stop_after_steps=3))
     with pytest.raises(CheckpointError, match="fusion"):
         train(tiny(demos, tmp_path, no_uaaf=True, resume=True))
+    with pytest.raises(CheckpointError, match="lighting_augmentation"):
+        train(tiny(demos, tmp_path, augment_color=0.25, resume=True))
 
 
 def test_missing_or_corrupt_demonstrations_name_the_file_and_the_command(tmp_path):
