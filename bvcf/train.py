@@ -40,7 +40,7 @@ from tqdm import tqdm
 
 from bvcf.data.demonstrations import CollectConfig, collect, task_options, trajectory_stem
 from bvcf.data.dagger import check_labellable, collect_round, round_file
-from bvcf.data.dataset import augment, load_demonstrations, pad_episodes, window_buffer
+from bvcf.data.dataset import augment, check_lighting, load_demonstrations, pad_episodes, window_buffer
 from bvcf.model.policy import BVCFConfig
 from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, clean_run_folder,  # noqa: F401
                              plain_config, resume_checkpoint)
@@ -190,9 +190,13 @@ DEFAULT_BUDGET = dict(demos=150, epochs=100, dagger_rounds=0)
 """the budget of a task not in TASK_BUDGETS"""
 
 
-LIGHTING_AUGMENTATION = dict(gain=TrainConfig.augment_gain, color=TrainConfig.augment_color,
-                             shading=TrainConfig.augment_shading)
-"""the default lighting augmentation of the training images (--augment-gain, --augment-color, --augment-shading)"""
+def lighting_augmentation(config: TrainConfig) -> dict[str, float]:
+    """The lighting ranges of ``augment`` a run trains with (--augment-gain, --augment-color, --augment-shading)."""
+    return dict(gain=config.augment_gain, color=config.augment_color, shading=config.augment_shading)
+
+
+DEFAULT_LIGHTING = lighting_augmentation(TrainConfig)
+"""the default lighting augmentation, which leaves a run's identity as it was before the option existed"""
 
 
 def with_task_budget(config: TrainConfig) -> TrainConfig:
@@ -495,9 +499,7 @@ def check_config(config: TrainConfig) -> None:
                  "dagger_rounds"):
         if not getattr(config, name) >= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(config, name)}")
-    for name in ("augment_gain", "augment_color", "augment_shading"):
-        if not 0 <= getattr(config, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be in [0, 1), got {getattr(config, name)}")
+    check_lighting({f"--augment-{name}": value for name, value in lighting_augmentation(config).items()})
     if not config.allow_test_seeds:
         check_not_test_seeds(config.eval_seed_start, config.eval_episodes)
     if not (config.lr > 0 and math.isfinite(config.lr)):
@@ -547,8 +549,8 @@ def train(config: TrainConfig) -> dict:
     identity["scaffold"] = scaffold is not None
     if scaffold is not None and config.scaffold_parts is not None:
         identity["scaffold_parts"] = list(scaffold.parts)
-    lighting = dict(gain=config.augment_gain, color=config.augment_color, shading=config.augment_shading)
-    if lighting != LIGHTING_AUGMENTATION:  # the images' lighting is part of the data; the default keeps its identity
+    lighting = lighting_augmentation(config)
+    if lighting != DEFAULT_LIGHTING:  # the images' lighting is part of the data; the default keeps its identity
         identity["lighting_augmentation"] = lighting
     shares = demo_shares(config)
     identity["demonstrations"] = [dict(level=level, episodes=episodes) for level, episodes, _ in shares]
@@ -628,8 +630,7 @@ def train(config: TrainConfig) -> dict:
                         disable=not main_rank or step >= phase_end)
         while step < end:
             batch = buffer.sample().reshape(config.batch_size, window).to(config.device)
-            batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator,
-                                           config.augment_gain, config.augment_color, config.augment_shading)
+            batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator, **lighting)
             terms = loss_module(batch)
             for name, value in terms.items():
                 if not torch.isfinite(value):

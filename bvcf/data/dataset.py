@@ -191,12 +191,17 @@ def augment(observation: TensorDict, max_shift: int, generator: torch.Generator 
     return out
 
 
+def check_lighting(ranges: dict[str, float]) -> None:
+    """Each of :func:`augment`'s lighting ranges (named as the caller calls them) is in [0, 1)."""
+    for name, value in ranges.items():
+        if not 0 <= value < 1:
+            raise ValueError(f"{name} must be in [0, 1), got {value}")
+
+
 def relit(rgb: torch.Tensor, generator: torch.Generator | None, gain: float, color: float,
           shading: float) -> torch.Tensor:
     """``rgb`` (B, ..., H, W, 3) uint8 under a random change of lighting, one per batch row (see :func:`augment`)."""
-    for name, value in (("gain", gain), ("color", color), ("shading", shading)):
-        if not 0 <= value < 1:
-            raise ValueError(f"augmentation {name} must be in [0, 1), got {value}")
+    check_lighting({"augmentation gain": gain, "augmentation color": color, "augmentation shading": shading})
     b, height, width = rgb.shape[0], rgb.shape[-3], rgb.shape[-2]
     middle = (1,) * (rgb.dim() - 4)
     scale = 1 + gain * (torch.rand(b, 1, 1, 1, generator=generator) * 2 - 1)
