@@ -128,6 +128,9 @@ class TrainConfig:
     inflight_commands: bool = BVCFConfig.inflight_commands
     """BVCF and static attention: the control node reads the commands of the last steps, still in flight under
     actuation delay (BVCFConfig.inflight_commands)"""
+    white_balance: bool = BVCFConfig.white_balance
+    """BVCF and static attention: the wrist RGB white-balanced by its grey world before perception
+    (BVCFConfig.white_balance)"""
     state_token: bool = True
     """VLA fusion: a robot-state token beside the image and instruction tokens, the inputs every learned method
     gets (off: OpenVLA's own, image and instruction)"""
@@ -225,7 +228,8 @@ def policy_fields(config: TrainConfig) -> dict:
 METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta", "rl_frames": "total_frames",
                   "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "state_token": "state_token",
                   "joint_dropout": "joint_dropout", "relative_arm": "relative_arm",
-                  "delay_steps": "delay_steps", "inflight_commands": "inflight_commands"}
+                  "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
+                  "white_balance": "white_balance"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",

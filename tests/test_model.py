@@ -483,3 +483,18 @@ def test_act_reads_the_commands_it_executed_as_the_dataset_records_them():
     history = previous_actions(executed)
     torch.testing.assert_close(history[0], torch.zeros(14))
     torch.testing.assert_close(history[2], torch.cat([executed[1], executed[0]]))
+
+
+def test_a_white_balanced_perception_sees_the_same_under_a_coloured_light_and_a_plain_one_does_not():
+    obs = fake_batch(b=2, t=1)["observation"][:, 0]
+    obs["rgb"] = obs["rgb"] // 2 + 40  # in 40-167, so that a 20% cast neither clips nor rounds much
+    cast = (obs["rgb"].float() * torch.tensor([1.2, 1.0, 0.8])).round().to(torch.uint8)
+    misses = {}
+    for white_balance in (False, True):
+        torch.manual_seed(0)
+        perception = BVCFPolicy(BVCFConfig(white_balance=white_balance)).perception
+        with torch.no_grad():
+            seen = [perception(rgb, obs["depth"], obs["intrinsic"], obs["extrinsic"]).features
+                    for rgb in (obs["rgb"], cast)]
+        misses[white_balance] = float((seen[0] - seen[1]).abs().max() / seen[0].abs().max())
+    assert misses[False] > 0.02 and misses[True] < 0.01, misses

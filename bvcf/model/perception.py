@@ -34,6 +34,13 @@ def entropy(p: torch.Tensor) -> torch.Tensor:
     return -(p * torch.log(p.clamp(min=1e-12))).sum(-1)
 
 
+def gray_world(rgb: torch.Tensor) -> torch.Tensor:
+    """(B, 3, H, W) RGB in [0, 1] with each channel scaled to the picture's mean brightness (the grey-world white
+    balance): a colour cast of the whole scene's light, one gain per channel, cancels, the brightness stays."""
+    means = rgb.mean((-2, -1), keepdim=True)
+    return rgb * (means.mean(-3, keepdim=True) / means.clamp(min=1e-3))
+
+
 def pixel_grid(height: int, width: int, image_height: int, image_width: int, device=None) -> torch.Tensor:
     """(h*w, 2) pixel coordinates (u, v) in the full image of the centres of an h x w grid's cells."""
     v = (torch.arange(height, device=device, dtype=torch.float32) + 0.5) * image_height / height
@@ -78,11 +85,13 @@ class PerceptionOutput:
 
 class VisualPerception(nn.Module):
     """Eq. 5-7 on one RGB-D camera. Input: rgb uint8 (B, H, W, 3), depth int16 mm (B, H, W, 1),
-    intrinsic (B, 3, 3), extrinsic_cv (B, 3, 4)."""
+    intrinsic (B, 3, 3), extrinsic_cv (B, 3, 4). ``white_balance``: the RGB goes in through :func:`gray_world`."""
 
-    def __init__(self, num_keypoints: int = 16, channels: int = 32, feature_dim: int = 64):
+    def __init__(self, num_keypoints: int = 16, channels: int = 32, feature_dim: int = 64,
+                 white_balance: bool = False):
         super().__init__()
         self.num_keypoints = num_keypoints
+        self.white_balance = white_balance
         self.trunk = nn.Sequential(
             nn.Conv2d(4, channels, 5, stride=2, padding=2), nn.GroupNorm(4, channels), nn.ReLU(),
             nn.Conv2d(channels, channels, 3, stride=2, padding=1), nn.GroupNorm(4, channels), nn.ReLU(),
@@ -95,15 +104,17 @@ class VisualPerception(nn.Module):
         self.channels = channels
 
     @staticmethod
-    def image_tensor(rgb: torch.Tensor, depth_mm: torch.Tensor) -> torch.Tensor:
-        """(B, 4, H, W) float: RGB in [0, 1], depth in m."""
+    def image_tensor(rgb: torch.Tensor, depth_mm: torch.Tensor, white_balance: bool = False) -> torch.Tensor:
+        """(B, 4, H, W) float: RGB in [0, 1] (white-balanced by :func:`gray_world` if asked), depth in m."""
         rgb = rgb.float().permute(0, 3, 1, 2) / 255.0
+        if white_balance:
+            rgb = gray_world(rgb)
         depth = depth_mm.float().permute(0, 3, 1, 2) / 1000.0
         return torch.cat([rgb, depth], 1)
 
     def forward(self, rgb: torch.Tensor, depth_mm: torch.Tensor, intrinsic: torch.Tensor,
                 extrinsic_cv: torch.Tensor) -> PerceptionOutput:
-        image = self.image_tensor(rgb, depth_mm)
+        image = self.image_tensor(rgb, depth_mm, self.white_balance)
         b, _, height, width = image.shape
         maps = self.trunk(image)
         logits = self.keypoint_logits(maps)

@@ -118,6 +118,8 @@ class BVCFConfig:
             that demonstrations at several actuation delays do not average into one slow descent. Off by default:
             on, the policy copied its last command (the copycat problem of behaviour cloning with an action
             history) and stalled above the object (docs/experiments.md).
+        white_balance: the wrist RGB goes in white-balanced (:func:`.perception.gray_world`), so that a coloured
+            light, one gain per channel, does not change what perception sees.
     """
 
     # model
@@ -150,9 +152,11 @@ class BVCFConfig:
     joint_dropout: float = 0.5
     relative_arm: bool = True
     inflight_commands: bool = False
+    white_balance: bool = False
 
     added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1,
-                                        joint_dropout=0.0, relative_arm=False, inflight_commands=False)
+                                        joint_dropout=0.0, relative_arm=False, inflight_commands=False,
+                                        white_balance=False)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
     def __post_init__(self):
@@ -191,7 +195,7 @@ class BVCFPolicy(Policy):
         super().__init__()
         self.config = c = config or BVCFConfig()
         self.required_keys = policy_inputs(c.goal)
-        self.perception = VisualPerception(c.num_keypoints, c.channels, c.feature_dim)
+        self.perception = VisualPerception(c.num_keypoints, c.channels, c.feature_dim, c.white_balance)
         self.target_weights = nn.Linear(c.feature_dim, c.num_keypoints)
         if c.calibrated_uncertainty:  # log diag(Sigma_v) of the target estimate, dm^2, from what perception saw
             self.estimate_log_var = nn.Sequential(nn.Linear(c.feature_dim + 2, c.feature_dim), nn.ReLU(),
@@ -446,7 +450,8 @@ class BVCFPolicy(Policy):
                                                             step["estimate_log_var"].exp())
         loss_stab = self.stability_hinge(step, action.reshape(b * t, -1)).mean()
         image = self.perception.image_tensor(obs["rgb"].reshape(b * t, *obs["rgb"].shape[2:]),
-                                             obs["depth"].reshape(b * t, *obs["depth"].shape[2:]))
+                                             obs["depth"].reshape(b * t, *obs["depth"].shape[2:]),
+                                             c.white_balance)
         reconstruction = self.decoder(per.feature_maps)
         loss_recon = F.mse_loss(reconstruction, F.adaptive_avg_pool2d(image, reconstruction.shape[-2:]))
         total = loss_task + c.lambda_1 * loss_stab + c.lambda_2 * loss_recon
