@@ -41,6 +41,7 @@ from tqdm import tqdm
 from bvcf.data.demonstrations import CollectConfig, collect, task_options, trajectory_stem
 from bvcf.data.dagger import check_labellable, collect_round, round_file
 from bvcf.data.dataset import augment, check_lighting, load_demonstrations, pad_episodes, window_buffer
+from bvcf.model.perception import WHITE_BALANCE
 from bvcf.model.policy import BVCFConfig
 from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, clean_run_folder,  # noqa: F401
                              plain_config, resume_checkpoint)
@@ -128,9 +129,9 @@ class TrainConfig:
     inflight_commands: bool = BVCFConfig.inflight_commands
     """BVCF and static attention: the control node reads the commands of the last steps, still in flight under
     actuation delay (BVCFConfig.inflight_commands)"""
-    white_balance: bool = BVCFConfig.white_balance
-    """BVCF and static attention: the wrist RGB white-balanced by its grey world before perception
-    (BVCFConfig.white_balance)"""
+    white_balance: bool = WHITE_BALANCE
+    """every method that reads the wrist RGB: the picture white-balanced by its grey world before it goes in
+    (bvcf.model.perception.gray_world)"""
     state_token: bool = True
     """VLA fusion: a robot-state token beside the image and instruction tokens, the inputs every learned method
     gets (off: OpenVLA's own, image and instruction)"""

@@ -27,7 +27,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
-from typing import Optional
+from typing import ClassVar, Optional
 
 import torch
 import torch.nn.functional as F
@@ -35,7 +35,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from bvcf.data.normalization import ObservationNormalizer
-from bvcf.model.perception import VisualPerception
+from bvcf.model.perception import WHITE_BALANCE, VisualPerception
 from bvcf.envs import ACTION_DIM, policy_inputs
 from bvcf.policy_interface import Policy, register_policy
 
@@ -59,6 +59,11 @@ class DiffusionPolicyConfig:
     ema_decay: float = 0.995
     goal: bool = False
     """the task gives ``goal_position``, an input of every observation step (set by bvcf.train)"""
+    white_balance: bool = WHITE_BALANCE
+    """the wrist RGB goes in white-balanced (:func:`bvcf.model.perception.gray_world`)"""
+
+    added_fields: ClassVar[dict] = dict(white_balance=False)
+    """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
 
 class SinusoidalStepEmbedding(nn.Module):
@@ -148,7 +153,7 @@ class ObservationEncoder(nn.Module):
         """(B, T) observations -> (B, T, step_dim) features of each step."""
         b, t = obs.batch_size[:2]
         flat = obs.reshape(b * t)
-        features = self.image(VisualPerception.image_tensor(flat["rgb"], flat["depth"]))
+        features = self.image(VisualPerception.image_tensor(flat["rgb"], flat["depth"], self.config.white_balance))
         return torch.cat([features, robot_state(self.normalizer, flat, self.goal)], -1).reshape(b, t, -1)
 
     def forward(self, obs: TensorDict) -> torch.Tensor:

@@ -14,7 +14,7 @@ task scaffold gives the label, an auxiliary head's error on the target position.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Optional
+from typing import ClassVar, Optional
 
 import torch
 from tensordict import TensorDict
@@ -22,7 +22,7 @@ from torch import nn
 
 from bvcf.data.normalization import ObservationNormalizer
 from bvcf.envs import ACTION_DIM, policy_inputs
-from bvcf.model.perception import VisualPerception
+from bvcf.model.perception import WHITE_BALANCE, VisualPerception
 from bvcf.layers import (ROBOT_STATE_KEYS, TargetLabelHead, conv_encoder, robot_state, robot_state_size,
                          weighted_action_error)
 from bvcf.policy_interface import Policy, register_policy
@@ -35,12 +35,17 @@ class DVSConfig:
         hidden: MLP width.
         translation_weight: weight of the translation dimensions in the action error.
         goal: the task gives ``goal_position``, an input (set by bvcf.train).
+        white_balance: the wrist RGB goes in white-balanced (:func:`bvcf.model.perception.gray_world`).
     """
 
     channels: int = 32
     hidden: int = 256
     translation_weight: float = 10.0
     goal: bool = False
+    white_balance: bool = WHITE_BALANCE
+
+    added_fields: ClassVar[dict] = dict(white_balance=False)
+    """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
 
 @register_policy("dvs", DVSConfig)
@@ -59,7 +64,7 @@ class DVSPolicy(Policy):
 
     def features(self, obs: TensorDict) -> torch.Tensor:
         """(B,) observations -> (B, F): image features and the robot's state."""
-        image = VisualPerception.image_tensor(obs["rgb"], obs["depth"])
+        image = VisualPerception.image_tensor(obs["rgb"], obs["depth"], self.config.white_balance)
         return torch.cat([self.encoder(image), robot_state(self.normalizer, obs, self.config.goal)], -1)
 
     def forward(self, obs: TensorDict) -> torch.Tensor:

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass
-from typing import Optional
+from typing import ClassVar, Optional
 
 import torch
 import torch.nn.functional as F
@@ -38,7 +38,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from bvcf.data.normalization import ObservationNormalizer
-from bvcf.model.perception import VisualPerception
+from bvcf.model.perception import WHITE_BALANCE, VisualPerception
 from bvcf.envs import ACTION_DIM, policy_inputs
 from bvcf.layers import ROBOT_STATE_KEYS, TargetLabelHead, robot_state, robot_state_size
 from bvcf.policy_interface import Policy, register_policy
@@ -110,6 +110,11 @@ class VLAFusionConfig:
     every learned method gets) beside the image and instruction tokens"""
     goal: bool = False
     """the task gives ``goal_position`` (set by bvcf.train)"""
+    white_balance: bool = WHITE_BALANCE
+    """the wrist RGB goes in white-balanced (:func:`bvcf.model.perception.gray_world`)"""
+
+    added_fields: ClassVar[dict] = dict(white_balance=False)
+    """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
 
 def _encoder(dim: int, heads: int, layers: int) -> nn.TransformerEncoder:
@@ -148,7 +153,7 @@ class VLAFusionPolicy(Policy):
     def logits(self, obs: TensorDict, with_tokens: bool = False):
         """(B,) observations -> (B, 7, bins) (and, ``with_tokens``, the fused tokens (B, N, dim))."""
         c = self.config
-        image = VisualPerception.image_tensor(obs["rgb"], obs["depth"])
+        image = VisualPerception.image_tensor(obs["rgb"], obs["depth"], self.config.white_balance)
         if image.shape[-1] != c.image_size or image.shape[-2] != c.image_size:
             image = F.interpolate(image, size=(c.image_size, c.image_size), mode="bilinear", align_corners=False)
         b = image.shape[0]

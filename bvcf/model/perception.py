@@ -34,6 +34,10 @@ def entropy(p: torch.Tensor) -> torch.Tensor:
     return -(p * torch.log(p.clamp(min=1e-12))).sum(-1)
 
 
+WHITE_BALANCE = False
+"""whether the learned methods read the wrist RGB white-balanced (:func:`gray_world`) unless told otherwise"""
+
+
 def gray_world(rgb: torch.Tensor) -> torch.Tensor:
     """(B, 3, H, W) RGB in [0, 1] with each channel scaled to the picture's mean brightness (the grey-world white
     balance): a colour cast of the whole scene's light, one gain per channel, cancels, the brightness stays."""

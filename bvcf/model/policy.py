@@ -56,7 +56,7 @@ from bvcf.policy_interface import Policy, register_policy
 from .control import SlidingModeImpedance, lyapunov, lyapunov_hinge, visual_error_correction, wrench_to_world
 from .fusion import FUSION_MODES, UAAF
 from .gat_tf import GATTemporalFusion
-from .perception import VisualPerception, normalize_pixels
+from .perception import WHITE_BALANCE, VisualPerception, normalize_pixels
 
 
 RELATIVE_ARM_SIZE = 3 + 4 + 2
@@ -152,7 +152,7 @@ class BVCFConfig:
     joint_dropout: float = 0.5
     relative_arm: bool = True
     inflight_commands: bool = False
-    white_balance: bool = False
+    white_balance: bool = WHITE_BALANCE
 
     added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1,
                                         joint_dropout=0.0, relative_arm=False, inflight_commands=False,
