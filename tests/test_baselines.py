@@ -256,3 +256,26 @@ def test_vla_reads_the_robot_state_by_default_and_not_without_the_state_token():
     with_state = build_policy("vla_fusion", method_config("vla_fusion"))
     assert {"qpos", "ft_wrench"} <= set(with_state.required_keys)
     assert not torch.allclose(with_state.logits(moved), with_state.logits(obs))
+
+
+@pytest.mark.parametrize("method", [name for name, (_, cls) in METHODS.items() if cls.learns == "offline"])
+def test_with_white_balance_every_learned_method_sees_past_a_coloured_light(method):
+    from bvcf.train import TrainConfig, policy_fields
+
+    misses = {}
+    for white_balance in (False, True):
+        torch.manual_seed(0)
+        policy = build_policy(method, method_config(method, **policy_fields(TrainConfig(method=method,
+                                                                                      white_balance=white_balance))))
+        batch = fake_batch(b=2, t=policy.window or 3)
+        batch["observation", "rgb"] = batch["observation", "rgb"] // 2 + 40  # a 20% cast neither clips nor rounds much
+        cast = batch.clone()
+        cast["observation", "rgb"] = (batch["observation", "rgb"].float() * torch.tensor([1.2, 1.0, 0.8])).round() \
+            .to(torch.uint8)
+        losses = []
+        for seen in (batch, cast):
+            torch.manual_seed(1)  # the same dropout and diffusion noise for both pictures
+            with torch.no_grad():
+                losses.append(float(policy.loss(seen)["loss"]))
+        misses[white_balance] = abs(losses[0] - losses[1]) / abs(losses[0])
+    assert misses[True] < 5e-5 and misses[False] > 3 * misses[True], misses

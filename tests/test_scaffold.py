@@ -140,13 +140,6 @@ def test_every_learned_method_gets_the_same_scaffold_and_the_same_inputs(task):
     assert ("goal_position" in next(iter(inputs.values()))) == (task == "UR5eDynamicOps-v1")
 
 
-@pytest.mark.parametrize("white_balance", [False, True])
-def test_every_learned_method_reads_the_picture_white_balanced_alike(white_balance):
-    for method in OFFLINE:
-        config = TrainConfig(method=method, white_balance=white_balance)
-        assert method_config(method, **policy_fields(config)).white_balance is white_balance, method
-
-
 def test_bvcf_holds_no_task_switch_and_imports_nothing_from_the_experts():
     for path in sorted((ROOT / "bvcf" / "model").glob("*.py")):
         tree = ast.parse(path.read_text())

@@ -139,11 +139,13 @@ class ConditionalUnet1D(nn.Module):
 
 class ObservationEncoder(nn.Module):
     """(B, obs_horizon) observations -> (B, cond_dim): per step, image features and the robot's state
-    (:func:`bvcf.layers.robot_state`, the goal included where the task gives one)."""
+    (:func:`bvcf.layers.robot_state`, the goal included where the task gives one); ``white_balance``: the
+    RGB goes in through :func:`bvcf.model.perception.gray_world`."""
 
-    def __init__(self, channels: int, obs_horizon: int, goal: bool = False):
+    def __init__(self, channels: int, obs_horizon: int, goal: bool = False, white_balance: bool = False):
         super().__init__()
         self.goal = goal
+        self.white_balance = white_balance
         self.image = conv_encoder(channels)
         self.normalizer = ObservationNormalizer(ROBOT_STATE_KEYS)
         self.step_dim = 2 * channels + robot_state_size(goal)
@@ -153,7 +155,7 @@ class ObservationEncoder(nn.Module):
         """(B, T) observations -> (B, T, step_dim) features of each step."""
         b, t = obs.batch_size[:2]
         flat = obs.reshape(b * t)
-        features = self.image(VisualPerception.image_tensor(flat["rgb"], flat["depth"], self.config.white_balance))
+        features = self.image(VisualPerception.image_tensor(flat["rgb"], flat["depth"], self.white_balance))
         return torch.cat([features, robot_state(self.normalizer, flat, self.goal)], -1).reshape(b, t, -1)
 
     def forward(self, obs: TensorDict) -> torch.Tensor:
@@ -172,7 +174,7 @@ class DiffusionPolicy(Policy):
         if not 1 <= c.action_horizon <= c.pred_horizon - c.obs_horizon + 1:
             raise ValueError(f"action_horizon must be in 1..pred_horizon - obs_horizon + 1, got {c.action_horizon}")
         self.required_keys = policy_inputs(c.goal)
-        self.encoder = ObservationEncoder(c.channels, c.obs_horizon, c.goal)
+        self.encoder = ObservationEncoder(c.channels, c.obs_horizon, c.goal, c.white_balance)
         self.target_head = TargetLabelHead(self.encoder.step_dim)
         self.denoiser = ConditionalUnet1D(ACTION_DIM, self.encoder.dim, c.down_dims, c.kernel_size, c.step_embed_dim)
         # the acting copy, an EMA of the trained weights; not trained itself
