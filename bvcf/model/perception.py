@@ -116,9 +116,13 @@ class VisualPerception(nn.Module):
         depth = depth_mm.float().permute(0, 3, 1, 2) / 1000.0
         return torch.cat([rgb, depth], 1)
 
+    def seen_image(self, rgb: torch.Tensor, depth_mm: torch.Tensor) -> torch.Tensor:
+        """:meth:`image_tensor` as this perception reads its camera (white-balanced or not)."""
+        return self.image_tensor(rgb, depth_mm, self.white_balance)
+
     def forward(self, rgb: torch.Tensor, depth_mm: torch.Tensor, intrinsic: torch.Tensor,
                 extrinsic_cv: torch.Tensor) -> PerceptionOutput:
-        image = self.image_tensor(rgb, depth_mm, self.white_balance)
+        image = self.seen_image(rgb, depth_mm)
         b, _, height, width = image.shape
         maps = self.trunk(image)
         logits = self.keypoint_logits(maps)

@@ -449,9 +449,8 @@ class BVCFPolicy(Policy):
                 loss_task = loss_task + F.gaussian_nll_loss(step["estimate"].detach() * 10.0, label * 10.0,
                                                             step["estimate_log_var"].exp())
         loss_stab = self.stability_hinge(step, action.reshape(b * t, -1)).mean()
-        image = self.perception.image_tensor(obs["rgb"].reshape(b * t, *obs["rgb"].shape[2:]),
-                                             obs["depth"].reshape(b * t, *obs["depth"].shape[2:]),
-                                             c.white_balance)
+        image = self.perception.seen_image(obs["rgb"].reshape(b * t, *obs["rgb"].shape[2:]),
+                                           obs["depth"].reshape(b * t, *obs["depth"].shape[2:]))
         reconstruction = self.decoder(per.feature_maps)
         loss_recon = F.mse_loss(reconstruction, F.adaptive_avg_pool2d(image, reconstruction.shape[-2:]))
         total = loss_task + c.lambda_1 * loss_stab + c.lambda_2 * loss_recon
