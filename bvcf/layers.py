@@ -1,4 +1,4 @@
-"""Building blocks several methods share: the behaviour-cloning action error and a small RGB-D encoder."""
+"""Building blocks several methods share: the behaviour-cloning action error and the RGB-D encoders."""
 
 from __future__ import annotations
 
@@ -39,6 +39,43 @@ def conv_encoder(channels: int) -> nn.Sequential:
         nn.Conv2d(2 * c, 2 * c, 3, stride=2, padding=1), nn.GroupNorm(4, 2 * c), nn.ReLU(),
         nn.Conv2d(2 * c, 2 * c, 3, stride=1, padding=1), nn.GroupNorm(4, 2 * c), nn.ReLU(),
         nn.Conv2d(2 * c, c, 1), SpatialSoftArgmax())
+
+
+class ResidualBlock(nn.Module):
+    """ResNet's basic block (two 3x3 convolutions and the identity, or a strided 1x1 projection, beside them),
+    with GroupNorm in place of BatchNorm: one group per 16 channels, as Diffusion Policy's encoder replaces it
+    (batch statistics and an EMA of the weights do not go together)."""
+
+    def __init__(self, cin: int, cout: int, stride: int):
+        super().__init__()
+        self.body = nn.Sequential(
+            nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False), nn.GroupNorm(cout // 16, cout), nn.ReLU(),
+            nn.Conv2d(cout, cout, 3, padding=1, bias=False), nn.GroupNorm(cout // 16, cout))
+        self.skip = nn.Identity() if stride == 1 and cin == cout else nn.Sequential(
+            nn.Conv2d(cin, cout, 1, stride=stride, bias=False), nn.GroupNorm(cout // 16, cout))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.relu(self.body(x) + self.skip(x))
+
+
+def resnet18_encoder(width: int = 64, keypoints: int = 32, feature_dim: int = 64) -> nn.Sequential:
+    """RGB-D (B, 4, H, W) -> (B, feature_dim): ResNet-18 (a 7x7 stem with max pooling, four stages of two
+    :class:`ResidualBlock` of ``width`` x 1-2-4-8 channels; 64 is ResNet-18's own, a multiple of 16), its global
+    pooling and classifier replaced by a 1x1 convolution to ``keypoints`` maps, a spatial soft-argmax and a linear
+    layer, as in Diffusion Policy's image encoder (robomimic's ``VisualCore`` with ``SpatialSoftmax``). Randomly
+    initialised: no pretrained weights."""
+    if width < 16 or width % 16:
+        raise ValueError(f"the ResNet-18 width must be a multiple of 16 (one GroupNorm group per 16 channels), "
+                         f"got {width}")
+    widths = tuple(width * m for m in (1, 2, 4, 8))
+    stages = []
+    for k, channels in enumerate(widths):
+        cin = widths[max(k - 1, 0)]
+        stages += [ResidualBlock(cin, channels, 1 if k == 0 else 2), ResidualBlock(channels, channels, 1)]
+    return nn.Sequential(
+        nn.Conv2d(4, width, 7, stride=2, padding=3, bias=False), nn.GroupNorm(width // 16, width), nn.ReLU(),
+        nn.MaxPool2d(3, stride=2, padding=1), *stages,
+        nn.Conv2d(widths[-1], keypoints, 1), SpatialSoftArgmax(), nn.Linear(2 * keypoints, feature_dim))
 
 
 ROBOT_STATE_KEYS = ("qpos", "qvel", "tcp_pose", "ft_wrench")

@@ -28,6 +28,10 @@ class Policy(nn.Module):
         learns: ``offline`` (from demonstrations, through :meth:`loss`), ``online`` (in the simulator, with
             its own trainer) or ``none`` (nothing to train).
         window: consecutive steps per training sample, None for the trainer's ``--window``.
+        supervised_steps: steps of each training window its loss supervises, None for all of them; an epoch
+            passes every demonstration step once as a supervised one, so that the methods' epochs are alike.
+        training_defaults: its own training recipe where the command line gives none (``lr``, ``batch_size``
+            in windows per step); the trainer's defaults otherwise.
         padding: steps each demonstration episode is padded with, before and after
             (:func:`bvcf.data.dataset.pad_episodes`).
         replan_every: control steps one inference serves (an action chunk's horizon; 1 for a policy that
@@ -39,6 +43,8 @@ class Policy(nn.Module):
     required_keys: tuple[str, ...] = ()
     learns: ClassVar[Learning] = "offline"
     window: Optional[int] = None
+    supervised_steps: Optional[int] = None
+    training_defaults: ClassVar[dict] = {}
     padding: tuple[int, int] = (0, 0)
     replan_every: int = 1
 
@@ -71,8 +77,14 @@ class Policy(nn.Module):
     """the method keeps an average of its weights itself (Diffusion Policy's EMA), so the training loop's
     ``--weight-average`` leaves it alone"""
 
-    def after_optimizer_step(self) -> None:
-        """Called after every optimizer step (a method's own EMA of its weights); default nothing."""
+    def optimizer(self, lr: float) -> torch.optim.Optimizer:
+        """The optimizer that trains it at learning rate ``lr``. Default: Adam over the trainable parameters,
+        fused (one kernel over all of them on the CPU and CUDA, the same update as the per-tensor loop)."""
+        return torch.optim.Adam([p for p in self.parameters() if p.requires_grad], lr=lr, fused=True)
+
+    def after_optimizer_step(self, step: int) -> None:
+        """Called after every optimizer step, ``step`` of the run (0 the first): a method's own EMA of its
+        weights; default nothing."""
 
 
 METHODS: dict[str, tuple[type, type]] = {}

@@ -107,8 +107,8 @@ class ScaffoldedPolicy(Policy):
     def fit_to_data(self, steps: TensorDict) -> None:
         self.policy.fit_to_data(steps)
 
-    def after_optimizer_step(self) -> None:
-        self.policy.after_optimizer_step()
+    def after_optimizer_step(self, step: int) -> None:
+        self.policy.after_optimizer_step(step)
 
     def compile_inference(self) -> bool:
         return self.policy.compile_inference()

@@ -43,6 +43,7 @@ from bvcf.data.dagger import check_labellable, collect_round, round_file
 from bvcf.data.dataset import augment, check_lighting, load_demonstrations, pad_episodes, window_buffer
 from bvcf.model.perception import WHITE_BALANCE
 from bvcf.model.policy import BVCFConfig
+from bvcf.baselines.diffusion_policy import IMAGE_ENCODERS, DiffusionPolicyConfig
 from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, clean_run_folder,  # noqa: F401
                              plain_config, resume_checkpoint)
 from bvcf.cli import run_command
@@ -100,12 +101,14 @@ class TrainConfig:
     demo_hold_steps: int = 0
     """steps recorded after the expert's first success while collecting (see bvcf.collect --hold-steps)"""
     epochs: Optional[int] = None
-    """passes over the demonstration steps; default: the task's (TASK_BUDGETS)"""
-    batch_size: int = 16
-    """windows per gradient step"""
+    """passes over the demonstration steps, each step once as a supervised one (a window is one sample for a method
+    that supervises one step of it, as Diffusion Policy's chunk); default: the task's (TASK_BUDGETS)"""
+    batch_size: Optional[int] = None
+    """windows per gradient step; default: the method's recipe (Diffusion Policy's 64), else 16"""
     window: int = 8
     """consecutive steps per window (the LSTM's horizon in training)"""
-    lr: float = 3e-4
+    lr: Optional[float] = None
+    """the peak learning rate; default: the method's recipe (Diffusion Policy's 1e-4), else 3e-4"""
     lr_schedule: str = "cosine"
     """constant, or cosine: the rate rises linearly over the first 2% of a phase's steps, then decays to zero
     along a cosine (each DAgger phase again); a constant rate leaves the last weights wherever the noise of the
@@ -132,6 +135,10 @@ class TrainConfig:
     white_balance: bool = WHITE_BALANCE
     """every method that reads the wrist RGB: the picture white-balanced by its grey world before it goes in
     (bvcf.model.perception.gray_world)"""
+    image_encoder: str = DiffusionPolicyConfig.encoder
+    """Diffusion Policy: its image encoder, resnet18 (the reference's) or small (DiffusionPolicyConfig.encoder)"""
+    image_encoder_width: int = DiffusionPolicyConfig.encoder_width
+    """Diffusion Policy: the ResNet-18's first-stage channels, a multiple of 16 (64 is ResNet-18's)"""
     state_token: bool = True
     """VLA fusion: a robot-state token beside the image and instruction tokens, the inputs every learned method
     gets (off: OpenVLA's own, image and instruction)"""
@@ -192,6 +199,8 @@ every method that learns from demonstrations (grasp's on validation seeds; the o
 docs/protocol.md, docs/experiments.md)"""
 DEFAULT_BUDGET = dict(demos=150, epochs=100, dagger_rounds=0)
 """the budget of a task not in TASK_BUDGETS"""
+DEFAULT_RECIPE = dict(lr=3e-4, batch_size=16)
+"""--lr and --batch-size where neither the command line nor the method's ``training_defaults`` give them"""
 
 
 def lighting_augmentation(config: TrainConfig) -> dict[str, float]:
@@ -205,10 +214,12 @@ DEFAULT_LIGHTING = lighting_augmentation(TrainConfig)
 
 def with_task_budget(config: TrainConfig) -> TrainConfig:
     """``config`` with --demos, --epochs and --dagger-rounds, where not given, from the task's budget (no DAgger
-    for a method that learns online)."""
+    for a method that learns online), and --lr and --batch-size from the method's recipe."""
     budget = dict(TASK_BUDGETS.get(config.task, DEFAULT_BUDGET))
     if learns_online(config.method):
         budget["dagger_rounds"] = 0
+    recipe = METHODS[config.method][1].training_defaults if config.method in METHODS else {}
+    budget.update({name: recipe.get(name, value) for name, value in DEFAULT_RECIPE.items()})
     return dataclasses.replace(config, **{name: value for name, value in budget.items()
                                           if getattr(config, name) is None})
 
@@ -230,7 +241,8 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "state_token": "state_token",
                   "joint_dropout": "joint_dropout", "relative_arm": "relative_arm",
                   "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
-                  "white_balance": "white_balance"}
+                  "white_balance": "white_balance", "image_encoder": "encoder",
+                  "image_encoder_width": "encoder_width"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",
@@ -412,12 +424,6 @@ def lr_factor(schedule: str, step: int, steps: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * (step - warmup) / max(1, steps - warmup)))
 
 
-def training_optimizer(policy: nn.Module, lr: float) -> torch.optim.Adam:
-    """Adam over the policy's trainable parameters, fused: one kernel over all of them (CPU and CUDA), the same
-    update as the per-tensor loop."""
-    return torch.optim.Adam([p for p in policy.parameters() if p.requires_grad], lr=lr, fused=True)
-
-
 class WeightAverage:
     """An exponential moving average of a policy's parameters and buffers (torch.optim.swa_utils), which is what
     a run evaluates and saves; ``swapped_in`` lends the average to the live policy for a rollout (DAgger,
@@ -486,6 +492,10 @@ def check_config(config: TrainConfig) -> None:
                       ("checkpoint_every", 1), ("rl_frames", 1), ("rl_frames_per_batch", 1), ("rl_num_envs", 1)):
         if getattr(config, name) < low:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(config, name)}")
+    if config.image_encoder not in IMAGE_ENCODERS:
+        raise ValueError(f"--image-encoder must be one of {', '.join(IMAGE_ENCODERS)}, got {config.image_encoder!r}")
+    if config.image_encoder_width < 16 or config.image_encoder_width % 16:
+        raise ValueError(f"--image-encoder-width must be a multiple of 16, got {config.image_encoder_width}")
     if config.lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {config.lr_schedule!r}")
     if not 0 <= config.weight_average < 1:
@@ -582,7 +592,7 @@ def train(config: TrainConfig) -> dict:
         # static: the same parameters take part in every step, some of them never (a switched-off term's)
         loss_module = nn.parallel.DistributedDataParallel(loss_module, static_graph=True)
     policy.fit_to_data(steps)  # dataset statistics the method keeps (normalisation, action ranges, bins)
-    optimizer = training_optimizer(policy, config.lr)
+    optimizer = policy.optimizer(config.lr)
     average = WeightAverage(policy, config.weight_average) \
         if config.weight_average > 0 and not policy.averages_own_weights else None
     augment_generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
@@ -625,7 +635,7 @@ def train(config: TrainConfig) -> dict:
         aggregated = torch.cat(datasets) if len(datasets) > 1 else steps
         buffer = window_buffer(pad_episodes(aggregated, *policy.padding), window,
                                config.batch_size)
-        steps_per_epoch = max(1, len(aggregated) // (config.batch_size * window))
+        steps_per_epoch = max(1, len(aggregated) // (config.batch_size * (policy.supervised_steps or window)))
         phase_steps = (config.epochs if phase == 0 else config.dagger_epochs) * steps_per_epoch
         phase_end = phase_start + phase_steps
         total_steps = phase_end
@@ -646,7 +656,7 @@ def train(config: TrainConfig) -> dict:
             optimizer.zero_grad()
             terms["loss"].backward()
             optimizer.step()
-            policy.after_optimizer_step()  # e.g. a method's own EMA of its weights
+            policy.after_optimizer_step(step)  # e.g. a method's own EMA of its weights
             if average is not None:
                 average.update()
             step += 1

@@ -7,6 +7,8 @@ from test_model import fake_batch
 from bvcf.registry import METHODS, build_policy, method_config
 
 LEARNED = ["static_attention", "dvs", "diffusion_policy", "vla_fusion"]
+IMAGE_SIZE = {"diffusion_policy": 64}
+"""the side of a method's test pictures where 32 px is too small for it (Diffusion Policy's ResNet-18)"""
 
 
 def overfit(policy, batch, steps=60, lr=1e-3):
@@ -25,7 +27,7 @@ def overfit(policy, batch, steps=60, lr=1e-3):
 def test_learned_baselines_fit_a_tiny_dataset_and_act_in_the_action_layout(method):
     torch.manual_seed(0)
     policy = build_policy(method, method_config(method))
-    batch = fake_batch(b=2, t=policy.window or 3)
+    batch = fake_batch(b=2, t=policy.window or 3, size=IMAGE_SIZE.get(method, 32))
     batch["action"] = 0.5 * batch["action"][:, :1].expand_as(batch["action"]).clone()  # one chunk per sample
     # the denoising loss is noisy (random noise and diffusion step per sample): more steps, longer means
     steps, span = (300, 50) if method == "diffusion_policy" else (60, 5)
@@ -62,11 +64,11 @@ def test_diffusion_policy_samples_finite_actions_inside_the_bounds_and_replans_e
     torch.manual_seed(0)
     policy = build_policy("diffusion_policy", method_config("diffusion_policy", inference_steps=5))
     c = policy.config
-    steps = TensorDict(action=torch.rand(50, 7) * 0.4 - 0.2, observation=fake_batch(b=50, t=1)["observation"][:, 0],
-                       batch_size=[50])
+    steps = TensorDict(action=torch.rand(50, 7) * 0.4 - 0.2,
+                       observation=fake_batch(b=50, t=1, size=64)["observation"][:, 0], batch_size=[50])
     steps["action"][:, 3:5] = 0.0  # dimensions the demonstrations never move
     policy.fit_to_data(steps)
-    obs = fake_batch(b=3, t=c.obs_horizon)["observation"]
+    obs = fake_batch(b=3, t=c.obs_horizon, size=64)["observation"]
     chunk = policy.sample(obs, generator=torch.Generator().manual_seed(0))
     assert chunk.shape == (3, c.pred_horizon, 7) and bool(torch.isfinite(chunk).all())
     assert bool((chunk >= policy.action_low - 1e-6).all() and (chunk <= policy.action_high + 1e-6).all())
@@ -76,7 +78,7 @@ def test_diffusion_policy_samples_finite_actions_inside_the_bounds_and_replans_e
     original = policy.sample
     policy.sample = lambda window, **kw: calls.append(window.batch_size[0]) or original(window, **kw)
     policy.reset()
-    step_obs = fake_batch(b=3, t=1)["observation"][:, 0]
+    step_obs = fake_batch(b=3, t=1, size=64)["observation"][:, 0]
     actions = [policy.act(step_obs)["action"] for _ in range(c.action_horizon + 1)]
     assert calls == [3, 3] and all(a.shape == (3, 7) for a in actions)
     policy.reset(torch.tensor([1]))  # one env starts over: only it samples at the next step
@@ -84,11 +86,63 @@ def test_diffusion_policy_samples_finite_actions_inside_the_bounds_and_replans_e
     assert calls == [3, 3, 1]
 
 
+def test_diffusion_policy_trains_by_the_reference_recipe_unless_told_otherwise():
+    from bvcf.train import TrainConfig, with_task_budget
+
+    recipe = with_task_budget(TrainConfig(method="diffusion_policy"))
+    assert (recipe.lr, recipe.batch_size) == (1e-4, 64)
+    assert (with_task_budget(TrainConfig()).lr, with_task_budget(TrainConfig()).batch_size) == (3e-4, 16)
+    told = with_task_budget(TrainConfig(method="diffusion_policy", lr=3e-4, batch_size=8))
+    assert (told.lr, told.batch_size) == (3e-4, 8)
+    torch.manual_seed(0)
+    policy = build_policy("diffusion_policy", method_config("diffusion_policy"))
+    optimizer = policy.optimizer(1e-4)
+    assert isinstance(optimizer, torch.optim.AdamW)
+    group = optimizer.param_groups[0]
+    assert group["betas"] == (0.95, 0.999) and group["weight_decay"] == 1e-6
+    assert not any(p is q for p in group["params"] for q in policy.ema.parameters())  # the EMA is not trained
+    # the EMA's warm-up: the first update copies the live weights, later ones keep more and more of the average
+    decays = [policy.ema_decay_after(step) for step in (0, 1, 10, 1000, 10**7)]
+    assert decays[0] == 0.0 and decays == sorted(decays) and decays[-1] == policy.config.ema_decay == 0.9999
+    with torch.no_grad():
+        for p in policy.denoiser.parameters():
+            p.add_(1.0)
+    policy.after_optimizer_step(0)
+    for ema, live in zip(policy.ema["denoiser"].parameters(), policy.denoiser.parameters()):
+        torch.testing.assert_close(ema, live)
+
+
+def test_diffusion_policy_resnet_refuses_a_picture_too_small_to_see_naming_what_to_do():
+    policy = build_policy("diffusion_policy", method_config("diffusion_policy"))
+    with pytest.raises(ValueError, match=r"32 x 32 image .* --image-encoder small"):
+        policy.loss(fake_batch(b=1, t=policy.window, size=32))
+    small = build_policy("diffusion_policy", method_config("diffusion_policy", encoder="small"))
+    assert torch.isfinite(small.loss(fake_batch(b=1, t=small.window, size=32))["loss"])
+
+
+def test_a_diffusion_policy_checkpoint_from_before_the_recipe_keeps_its_encoder_and_its_constant_ema():
+    import dataclasses
+
+    from bvcf.baselines.diffusion_policy import DiffusionPolicyConfig
+    from bvcf.checkpoint import saved_policy_fields
+
+    torch.manual_seed(0)
+    before = dataclasses.asdict(DiffusionPolicyConfig(encoder="small", ema_decay=0.995, ema_power=None))
+    for name in ("encoder", "encoder_width", "ema_power", "white_balance"):  # the fields it did not have
+        before.pop(name)
+    written = build_policy("diffusion_policy", method_config("diffusion_policy", encoder="small", ema_decay=0.995,
+                                                             ema_power=None))
+    fields = saved_policy_fields(dict(method="diffusion_policy", policy=before))
+    loaded = build_policy("diffusion_policy", method_config("diffusion_policy", **fields))
+    loaded.load_state_dict(written.state_dict())
+    assert loaded.config.encoder == "small" and loaded.ema_decay_after(0) == loaded.ema_decay_after(10**6) == 0.995
+
+
 def _recorded_episode(length: int):
     """An episode whose observation carries its step (qpos[0] = t) and whose action is unique per step."""
     from tensordict import TensorDict
 
-    obs = fake_batch(b=1, t=length)["observation"][0]
+    obs = fake_batch(b=1, t=length, size=64)["observation"][0]
     obs["qpos"][:, 0] = torch.arange(length, dtype=torch.float32)
     action = torch.zeros(length, 7)
     action[:, 0] = torch.arange(length) / 100.0
@@ -267,7 +321,7 @@ def test_with_white_balance_every_learned_method_sees_past_a_coloured_light(meth
         torch.manual_seed(0)
         policy = build_policy(method, method_config(method, **policy_fields(TrainConfig(method=method,
                                                                                       white_balance=white_balance))))
-        batch = fake_batch(b=2, t=policy.window or 3)
+        batch = fake_batch(b=2, t=policy.window or 3, size=IMAGE_SIZE.get(method, 32))
         batch["observation", "rgb"] = batch["observation", "rgb"] // 2 + 40  # a 20% cast neither clips nor rounds much
         cast = batch.clone()
         cast["observation", "rgb"] = (batch["observation", "rgb"].float() * torch.tensor([1.2, 1.0, 0.8])).round() \

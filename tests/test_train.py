@@ -127,10 +127,15 @@ def test_the_final_evaluation_records_each_episode_and_the_checkpoint_reloads(de
 def test_baselines_train_and_checkpoint_through_the_same_loop(demos, tmp_path, method):
     from bvcf.checkpoint import load_policy
 
-    result = train(tiny(demos, tmp_path, method=method, epochs=1))
+    # the demonstrations' 32 px pictures are too small for Diffusion Policy's ResNet-18 (it says so)
+    options = dict(image_encoder="small") if method == "diffusion_policy" else {}
+    result = train(tiny(demos, tmp_path, method=method, epochs=1, **options))
     policy, identity = load_policy(tmp_path / "checkpoint.pt")
     assert identity["method"] == method and result["steps"] > 0
     assert type(policy) is type(result["policy"])
+    # an epoch passes every step once as a supervised one: all of a window's, one of a chunk's
+    supervised = 1 if method == "diffusion_policy" else 4
+    assert result["steps"] == result["demo_steps"] // (2 * supervised)
 
 
 def test_a_method_that_needs_keys_the_demonstrations_lack_is_refused(demos, tmp_path, monkeypatch):

@@ -4,8 +4,9 @@ As in the reference implementation (real-stanford/diffusion_policy, the
 CNN-based variant):
 
 - observations: the last ``obs_horizon`` = 2 steps of the wrist RGB-D
-  (a convolutional encoder, the same for both steps) and the arm's state
-  (joint positions, TCP pose), concatenated into the global condition;
+  (a ResNet-18 with GroupNorm and a spatial soft-argmax, randomly
+  initialised, the same for both steps) and the arm's state (joint
+  positions, TCP pose), concatenated into the global condition;
 - the denoiser: a 1-D temporal U-Net over the ``pred_horizon`` = 16 action
   chunk (down dims 64-128-256, kernel 5, GroupNorm, Mish), each residual block
   conditioned by FiLM (per-channel scale and bias) on the diffusion step's
@@ -18,8 +19,11 @@ CNN-based variant):
   what was demonstrated and inside the controller's bounds;
 - receding horizon: of each sampled chunk, the ``action_horizon`` = 8
   actions from the current step on are executed, then it samples again;
-- an exponential moving average of the weights (decay ``ema_decay``) is
-  what acts; training updates it after every optimizer step.
+- an exponential moving average of the weights is what acts; training
+  updates it after every optimizer step with the reference's warm-up,
+  decay 1 - (1 + step)^-``ema_power`` up to ``ema_decay``;
+- AdamW (lr 1e-4, betas 0.95 / 0.999, weight decay 1e-6) over batches of 64
+  chunks, each chunk one sample of an epoch (:attr:`DiffusionPolicy.recipe`).
 """
 
 from __future__ import annotations
@@ -39,7 +43,8 @@ from bvcf.model.perception import WHITE_BALANCE, VisualPerception
 from bvcf.envs import ACTION_DIM, policy_inputs
 from bvcf.policy_interface import Policy, register_policy
 
-from bvcf.layers import ROBOT_STATE_KEYS, TargetLabelHead, conv_encoder, robot_state, robot_state_size
+from bvcf.layers import (ROBOT_STATE_KEYS, TargetLabelHead, conv_encoder, resnet18_encoder, robot_state,
+                         robot_state_size)
 
 
 @dataclass
@@ -47,8 +52,13 @@ class DiffusionPolicyConfig:
     obs_horizon: int = 2
     action_horizon: int = 8
     pred_horizon: int = 16
+    encoder: str = "resnet18"
+    """the image encoder: ``resnet18`` (Chi et al.'s, :func:`bvcf.layers.resnet18_encoder`) or ``small`` (four
+    convolutions, :func:`bvcf.layers.conv_encoder`)"""
+    encoder_width: int = 64
+    """``resnet18``: its first stage's channels (64 is ResNet-18's; 32 costs this CPU about a third as much)"""
     channels: int = 32
-    """image encoder width (features: 2 x channels per step)"""
+    """``small``: its width (features: 2 x channels per step)"""
     down_dims: tuple[int, ...] = (64, 128, 256)
     kernel_size: int = 5
     step_embed_dim: int = 64
@@ -56,13 +66,17 @@ class DiffusionPolicyConfig:
     """DDPM diffusion steps"""
     inference_steps: int = 10
     """DDIM steps when acting"""
-    ema_decay: float = 0.995
+    ema_decay: float = 0.9999
+    """the EMA's largest decay"""
+    ema_power: Optional[float] = 0.75
+    """the EMA's warm-up: decay 1 - (1 + step)^-power after optimizer step ``step`` (0 the first), capped at
+    ``ema_decay`` (the reference's inv_gamma 1, power 0.75); None: ``ema_decay`` from the first step"""
     goal: bool = False
     """the task gives ``goal_position``, an input of every observation step (set by bvcf.train)"""
     white_balance: bool = WHITE_BALANCE
     """the wrist RGB goes in white-balanced (:func:`bvcf.model.perception.gray_world`)"""
 
-    added_fields: ClassVar[dict] = dict(white_balance=False)
+    added_fields: ClassVar[dict] = dict(white_balance=False, encoder="small", ema_power=None)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
 
@@ -137,24 +151,43 @@ class ConditionalUnet1D(nn.Module):
         return self.final(x).transpose(1, 2)
 
 
+IMAGE_ENCODERS = ("resnet18", "small")
+RESNET_FEATURES = 64
+"""the ResNet-18 encoder's features per step (the reference's robomimic ``feature_dimension``)"""
+RESNET_REDUCTION = 32
+"""how many times smaller the ResNet-18's last feature map is than its image, per side"""
+
+
 class ObservationEncoder(nn.Module):
     """(B, obs_horizon) observations -> (B, cond_dim): per step, image features and the robot's state
     (:func:`bvcf.layers.robot_state`, the goal included where the task gives one); ``white_balance``: the
     RGB goes in through :func:`bvcf.model.perception.gray_world`."""
 
-    def __init__(self, channels: int, obs_horizon: int, goal: bool = False, white_balance: bool = False):
+    def __init__(self, config: "DiffusionPolicyConfig"):
         super().__init__()
-        self.goal = goal
-        self.white_balance = white_balance
-        self.image = conv_encoder(channels)
+        c = config
+        self.goal = c.goal
+        self.white_balance = c.white_balance
+        self.config_encoder = c.encoder
+        if c.encoder == "resnet18":
+            self.image, image_dim = resnet18_encoder(c.encoder_width, feature_dim=RESNET_FEATURES), RESNET_FEATURES
+        elif c.encoder == "small":
+            self.image, image_dim = conv_encoder(c.channels), 2 * c.channels
+        else:
+            raise ValueError(f"encoder must be one of {', '.join(IMAGE_ENCODERS)}, got {c.encoder!r}")
         self.normalizer = ObservationNormalizer(ROBOT_STATE_KEYS)
-        self.step_dim = 2 * channels + robot_state_size(goal)
-        self.dim = obs_horizon * self.step_dim
+        self.step_dim = image_dim + robot_state_size(c.goal)
+        self.dim = c.obs_horizon * self.step_dim
 
     def steps(self, obs: TensorDict) -> torch.Tensor:
         """(B, T) observations -> (B, T, step_dim) features of each step."""
         b, t = obs.batch_size[:2]
         flat = obs.reshape(b * t)
+        if self.config_encoder == "resnet18" and min(flat["rgb"].shape[-3:-1]) <= RESNET_REDUCTION:
+            raise ValueError(f"Diffusion Policy's ResNet-18 encoder reduces the picture {RESNET_REDUCTION}-fold: a "
+                             f"{flat['rgb'].shape[-3]} x {flat['rgb'].shape[-2]} image leaves it one cell, where the "
+                             f"spatial soft-argmax sees nothing; give a camera of more than {RESNET_REDUCTION} px "
+                             f"(--camera-size 64) or --image-encoder small")
         features = self.image(VisualPerception.image_tensor(flat["rgb"], flat["depth"], self.white_balance))
         return torch.cat([features, robot_state(self.normalizer, flat, self.goal)], -1).reshape(b, t, -1)
 
@@ -165,6 +198,8 @@ class ObservationEncoder(nn.Module):
 @register_policy("diffusion_policy", DiffusionPolicyConfig)
 class DiffusionPolicy(Policy):
     averages_own_weights = True  # its EMA, with the denoiser's own schedule
+    supervised_steps = 1  # a window is one sample: the chunk of its current step
+    training_defaults = dict(lr=1e-4, batch_size=64)
 
     def __init__(self, config: Optional[DiffusionPolicyConfig] = None):
         super().__init__()
@@ -174,7 +209,7 @@ class DiffusionPolicy(Policy):
         if not 1 <= c.action_horizon <= c.pred_horizon - c.obs_horizon + 1:
             raise ValueError(f"action_horizon must be in 1..pred_horizon - obs_horizon + 1, got {c.action_horizon}")
         self.required_keys = policy_inputs(c.goal)
-        self.encoder = ObservationEncoder(c.channels, c.obs_horizon, c.goal, c.white_balance)
+        self.encoder = ObservationEncoder(c)
         self.target_head = TargetLabelHead(self.encoder.step_dim)
         self.denoiser = ConditionalUnet1D(ACTION_DIM, self.encoder.dim, c.down_dims, c.kernel_size, c.step_embed_dim)
         # the acting copy, an EMA of the trained weights; not trained itself
@@ -252,9 +287,22 @@ class DiffusionPolicy(Policy):
             terms["loss_target"] = target.detach()
         return TensorDict(loss=loss, **terms, batch_size=[])
 
+    def optimizer(self, lr: float) -> torch.optim.Optimizer:
+        """The reference's AdamW (betas 0.95 / 0.999, weight decay 1e-6)."""
+        return torch.optim.AdamW([p for p in self.parameters() if p.requires_grad], lr=lr, betas=(0.95, 0.999),
+                                 weight_decay=1e-6, fused=True)
+
+    def ema_decay_after(self, step: int) -> float:
+        """The EMA's decay at optimizer step ``step`` (0 the first): the reference's warm-up (``EMAModel`` with
+        inv_gamma 1), so that the early, still random weights leave the average quickly."""
+        c = self.config
+        if c.ema_power is None:
+            return c.ema_decay
+        return min(c.ema_decay, 1.0 - (1.0 + step) ** -c.ema_power)
+
     @torch.no_grad()
-    def after_optimizer_step(self) -> None:
-        decay = self.config.ema_decay
+    def after_optimizer_step(self, step: int) -> None:
+        decay = self.ema_decay_after(step)
         for name, module in (("encoder", self.encoder), ("denoiser", self.denoiser)):
             for ema, live in zip(self.ema[name].parameters(), module.parameters()):
                 ema.lerp_(live, 1 - decay)

@@ -8,7 +8,7 @@ from tensordict import TensorDict
 from bvcf.envs import PROPRIO_SIZES, state_size
 from bvcf.data.dataset import augment
 from bvcf.model.policy import BVCFPolicy
-from bvcf.train import WeightAverage, training_optimizer
+from bvcf.train import DEFAULT_RECIPE, WeightAverage
 
 from .timing import compiled_copy, median_seconds, observation_batch
 
@@ -45,7 +45,7 @@ def bench_policy(resolution: int = 64, repeats: int = 50) -> dict[str, float]:
               f"x{results['act_ms_batch1'] / (seconds * 1e3):.2f} eager")
 
     policy.train()
-    optimizer, average = training_optimizer(policy, 3e-4), WeightAverage(policy, 0.999)
+    optimizer, average = policy.optimizer(DEFAULT_RECIPE["lr"]), WeightAverage(policy, 0.999)
     windows, steps = 16, 8
     obs = observation_batch(windows * steps, resolution).reshape(windows, steps)
     batch = TensorDict(observation=obs, action=torch.rand(windows, steps, 7) * 2 - 1, batch_size=[windows, steps])
