@@ -52,6 +52,7 @@ class ScaffoldedPolicy(Policy):
         self.scaffold = scaffold
         self.required_keys = policy.required_keys
         self.window, self.padding, self.replan_every = policy.window, policy.padding, policy.replan_every
+        self.supervised_steps = policy.supervised_steps
         self._latched: Optional[torch.Tensor] = None  # (B,) bool
         self._latch_point: Optional[torch.Tensor] = None  # (B, 3) m
         self._latch_steps: Optional[torch.Tensor] = None  # (B,) steps latched so far

@@ -44,6 +44,7 @@ from bvcf.data.dataset import augment, check_lighting, load_demonstrations, pad_
 from bvcf.model.perception import WHITE_BALANCE
 from bvcf.model.policy import BVCFConfig
 from bvcf.baselines.diffusion_policy import IMAGE_ENCODERS, DiffusionPolicyConfig
+from bvcf.baselines.vla_fusion import VLAFusionConfig
 from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, clean_run_folder,  # noqa: F401
                              plain_config, resume_checkpoint)
 from bvcf.cli import run_command
@@ -142,6 +143,10 @@ class TrainConfig:
     state_token: bool = True
     """VLA fusion: a robot-state token beside the image and instruction tokens, the inputs every learned method
     gets (off: OpenVLA's own, image and instruction)"""
+    action_chunk: int = VLAFusionConfig.chunk
+    """VLA fusion: actions predicted at once and executed before the next prediction (1: one action a step)"""
+    state_dropout: float = VLAFusionConfig.state_dropout
+    """VLA fusion: the share of training samples whose state token is hidden, in [0, 1)"""
     augment_shift: int = 3
     """pixels of random shift of the wrist RGB-D"""
     augment_gain: float = 0.2
@@ -242,7 +247,7 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "joint_dropout": "joint_dropout", "relative_arm": "relative_arm",
                   "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
                   "white_balance": "white_balance", "image_encoder": "encoder",
-                  "image_encoder_width": "encoder_width"}
+                  "image_encoder_width": "encoder_width", "action_chunk": "chunk", "state_dropout": "state_dropout"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",
@@ -496,6 +501,10 @@ def check_config(config: TrainConfig) -> None:
         raise ValueError(f"--image-encoder must be one of {', '.join(IMAGE_ENCODERS)}, got {config.image_encoder!r}")
     if config.image_encoder_width < 16 or config.image_encoder_width % 16:
         raise ValueError(f"--image-encoder-width must be a multiple of 16, got {config.image_encoder_width}")
+    if config.action_chunk < 1:
+        raise ValueError(f"--action-chunk must be >= 1, got {config.action_chunk}")
+    if not 0 <= config.state_dropout < 1:
+        raise ValueError(f"--state-dropout must be in [0, 1), got {config.state_dropout}")
     if config.lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {config.lr_schedule!r}")
     if not 0 <= config.weight_average < 1:

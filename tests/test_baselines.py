@@ -297,6 +297,67 @@ def test_the_shared_image_encoder_keeps_where_a_feature_is():
     assert features.shape == (2, 16) and not torch.allclose(features[0], features[1], atol=1e-3)
 
 
+def test_vla_executes_its_chunk_then_predicts_again_and_learns_it_from_the_window():
+    torch.manual_seed(0)
+    policy = build_policy("vla_fusion", method_config("vla_fusion", chunk=4))
+    assert (policy.window, policy.supervised_steps, policy.replan_every, policy.padding) == (4, 1, 4, (0, 3))
+    calls = []
+    original = policy.logits
+    policy.logits = lambda obs, **kw: calls.append(obs.batch_size[0]) or original(obs, **kw)
+    obs = fake_batch(b=3, t=1)["observation"][:, 0]
+    policy.reset()
+    first = [policy.act(obs) for _ in range(5)]
+    assert calls == [3, 3]  # one prediction serves 4 steps
+    policy.reset(torch.tensor([1]))  # one env starts over: only it predicts at its next step
+    policy.act(obs)
+    assert calls == [3, 3, 1]
+    executed = torch.stack([out["action"] for out in first[:4]], 1)  # (3, 4, 7)
+    with torch.no_grad():
+        predicted = policy.tokenizer.decode(original(obs).argmax(-1).view(3, 4, 7)).clamp(-1, 1)
+    torch.testing.assert_close(executed, predicted)  # the steps execute the one prediction's chunk in order
+    # the chunk's tokens are the window's actions from its first step on
+    batch = fake_batch(b=2, t=4)
+    target = policy.tokenizer.encode(batch["action"]).flatten(1)
+    loss = policy.loss(batch)
+    logits = original(batch["observation"][:, 0])
+    assert logits.shape == (2, 4 * 7, policy.config.bins) and target.shape == (2, 28)
+    assert torch.isfinite(loss["loss"])
+
+
+def test_vla_state_dropout_hides_the_state_from_a_share_of_the_samples_and_learns_the_absent_token():
+    obs = fake_batch(b=2, t=1)["observation"][:, 0]
+    moved = obs.clone()
+    moved["qpos"] = moved["qpos"] + 1.0
+    torch.manual_seed(0)
+    policy = build_policy("vla_fusion", method_config("vla_fusion"))
+    hidden = torch.ones(2, dtype=torch.bool)
+    torch.testing.assert_close(policy.logits(moved, drop_state=hidden), policy.logits(obs, drop_state=hidden))
+    assert not torch.allclose(policy.logits(moved), policy.logits(obs))
+    policy.loss(fake_batch(b=8, t=policy.window))["loss"].backward()
+    assert float(policy.absent_state.grad.abs().sum()) > 0  # some of the 8 samples went without their state
+    with pytest.raises(ValueError, match="state_dropout"):
+        build_policy("vla_fusion", method_config("vla_fusion", state_dropout=1.0))
+
+
+def test_a_vla_checkpoint_from_before_the_chunks_acts_one_action_a_step():
+    import dataclasses
+
+    from bvcf.baselines.vla_fusion import VLAFusionConfig
+    from bvcf.checkpoint import saved_policy_fields
+
+    torch.manual_seed(0)
+    written = build_policy("vla_fusion", method_config("vla_fusion", chunk=1, state_dropout=0.0))
+    before = dataclasses.asdict(VLAFusionConfig())
+    for name in ("chunk", "state_dropout", "white_balance"):  # the fields it did not have
+        before.pop(name)
+    loaded = build_policy("vla_fusion", method_config(
+        "vla_fusion", **saved_policy_fields(dict(method="vla_fusion", policy=before))))
+    loaded.load_state_dict(written.state_dict())
+    assert (loaded.window, loaded.supervised_steps, loaded.replan_every) == (None, None, 1)
+    obs = fake_batch(b=2, t=1)["observation"][:, 0]
+    torch.testing.assert_close(loaded.act(obs)["action"], written.act(obs)["action"])
+
+
 def test_vla_reads_the_robot_state_by_default_and_not_without_the_state_token():
     obs = fake_batch(b=2, t=1)["observation"][:, 0]
     moved = obs.clone()

@@ -134,7 +134,7 @@ def test_baselines_train_and_checkpoint_through_the_same_loop(demos, tmp_path, m
     assert identity["method"] == method and result["steps"] > 0
     assert type(policy) is type(result["policy"])
     # an epoch passes every step once as a supervised one: all of a window's, one of a chunk's
-    supervised = 1 if method == "diffusion_policy" else 4
+    supervised = 1 if method in ("diffusion_policy", "vla_fusion") else 4  # the chunk methods, the window's steps
     assert result["steps"] == result["demo_steps"] // (2 * supervised)
 
 
@@ -256,6 +256,12 @@ def test_each_task_trains_by_default_with_the_budget_it_was_measured_with():
         check_config(TrainConfig(demos=0))
     with pytest.raises(ValueError, match=r"--augment-color must be in \[0, 1\)"):
         check_config(TrainConfig(demos=150, augment_color=1.5))
+    for changes, message in ((dict(action_chunk=0), "--action-chunk must be >= 1, got 0"),
+                             (dict(state_dropout=1.0), r"--state-dropout must be in \[0, 1\)"),
+                             (dict(method="diffusion_policy", image_encoder="vit"), "--image-encoder must be one of"),
+                             (dict(method="diffusion_policy", image_encoder_width=40), "multiple of 16, got 40")):
+        with pytest.raises(ValueError, match=message):
+            check_config(TrainConfig(**{"method": "vla_fusion", **changes}))
 
 
 def test_no_method_on_any_task_evaluates_on_a_test_seed_while_training(demos, tmp_path, monkeypatch):

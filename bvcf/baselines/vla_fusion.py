@@ -11,7 +11,10 @@ What is kept from OpenVLA:
 - discretized actions: each of the 7 action dimensions is split into 256
   uniform bins between the 1st and 99th percentile of the training actions
   (:class:`ActionTokenizer`), predicted with a cross-entropy loss, and decoded
-  to the bin centres.
+  to the bin centres;
+- action chunks, as OpenVLA-OFT fine-tunes it: ``chunk`` steps of actions
+  decoded in parallel from ``chunk`` x 7 query tokens and executed before the
+  next prediction (``chunk`` = 1 is OpenVLA's one action a step).
 
 What is not: the 7B Llama 2 backbone and DINOv2/SigLIP encoders pretrained
 on 970k episodes. The instruction encoder is a real pretrained sentence
@@ -23,7 +26,10 @@ query tokens at once, not autoregressively.
 A state token invites causal confusion (de Haan et al., NeurIPS 2019): every
 task starts the arm from one pose, so the pose alone says where the expert is
 heading; ``python -m bvcf.probe`` measures whether a trained policy reads the
-image (docs/experiments.md has what was measured with and without it).
+image (docs/experiments.md has what was measured with and without it). In
+training the state token is replaced by a learned "absent" token in a
+``state_dropout`` share of the samples, so that the image has to carry what
+the state alone cannot.
 """
 
 from __future__ import annotations
@@ -112,8 +118,12 @@ class VLAFusionConfig:
     """the task gives ``goal_position`` (set by bvcf.train)"""
     white_balance: bool = WHITE_BALANCE
     """the wrist RGB goes in white-balanced (:func:`bvcf.model.perception.gray_world`)"""
+    chunk: int = 8
+    """actions predicted at once and executed before the next prediction (>= 1; 1: one action a step)"""
+    state_dropout: float = 0.5
+    """the share of training samples whose state token is replaced by the learned absent token, in [0, 1)"""
 
-    added_fields: ClassVar[dict] = dict(white_balance=False)
+    added_fields: ClassVar[dict] = dict(white_balance=False, chunk=1, state_dropout=0.0)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
 
@@ -128,6 +138,10 @@ class VLAFusionPolicy(Policy):
     def __init__(self, config: Optional[VLAFusionConfig] = None):
         super().__init__()
         self.config = c = config or VLAFusionConfig()
+        if c.chunk < 1:
+            raise ValueError(f"chunk must be >= 1, got {c.chunk}")
+        if not 0 <= c.state_dropout < 1:
+            raise ValueError(f"state_dropout must be in [0, 1), got {c.state_dropout}")
         self.register_buffer("instruction_embedding", encode_instruction(c.instruction))
         self.patches = nn.Conv2d(4, c.dim, c.patch, stride=c.patch)
         self.patch_position = nn.Parameter(torch.randn((c.image_size // c.patch) ** 2, c.dim) * 0.02)
@@ -137,12 +151,35 @@ class VLAFusionPolicy(Policy):
         if c.state_token:
             self.normalizer = ObservationNormalizer(ROBOT_STATE_KEYS)
             self.proprio = nn.Linear(robot_state_size(c.goal), c.dim)
+            if c.state_dropout > 0:
+                self.absent_state = nn.Parameter(torch.randn(c.dim) * 0.02)
         self.target_head = TargetLabelHead(c.dim)
-        self.action_queries = nn.Parameter(torch.randn(ACTION_DIM, c.dim) * 0.02)
+        self.action_queries = nn.Parameter(torch.randn(c.chunk * ACTION_DIM, c.dim) * 0.02)
         self.type_embedding = nn.Parameter(torch.randn(4, c.dim) * 0.02)  # vision, language, state, action
         self.fusion = _encoder(c.dim, c.heads, c.fusion_layers)
         self.readout = nn.Sequential(nn.LayerNorm(c.dim), nn.Linear(c.dim, c.bins))
         self.tokenizer = ActionTokenizer(ACTION_DIM, c.bins)
+        self._queue: Optional[torch.Tensor] = None  # (B, chunk, 7) the chunk being executed
+        self._queue_index: Optional[torch.Tensor] = None  # (B,) its next action; chunk = empty
+
+    @property
+    def window(self) -> Optional[int]:
+        """A chunk's steps: the window's first observation and the chunk of actions from it (the trainer's
+        ``--window`` of single steps without chunks)."""
+        return self.config.chunk if self.config.chunk > 1 else None
+
+    @property
+    def supervised_steps(self) -> Optional[int]:
+        return 1 if self.config.chunk > 1 else None
+
+    @property
+    def replan_every(self) -> int:
+        return self.config.chunk
+
+    @property
+    def padding(self) -> tuple[int, int]:
+        """The last step repeated after each episode, so that the chunks of its last steps exist."""
+        return 0, self.config.chunk - 1
 
     def fit_to_data(self, steps: TensorDict) -> None:
         """The action bins and the observation statistics of the demonstrations."""
@@ -150,8 +187,9 @@ class VLAFusionPolicy(Policy):
         if self.config.state_token:
             self.normalizer.fit(steps["observation"])
 
-    def logits(self, obs: TensorDict, with_tokens: bool = False):
-        """(B,) observations -> (B, 7, bins) (and, ``with_tokens``, the fused tokens (B, N, dim))."""
+    def logits(self, obs: TensorDict, with_tokens: bool = False, drop_state: Optional[torch.Tensor] = None):
+        """(B,) observations -> (B, chunk * 7, bins), step by step (and, ``with_tokens``, the fused tokens
+        (B, N, dim)); ``drop_state`` (B,) bool: those samples get the absent token in place of their state's."""
         c = self.config
         image = VisualPerception.image_tensor(obs["rgb"], obs["depth"], self.config.white_balance)
         if image.shape[-1] != c.image_size or image.shape[-2] != c.image_size:
@@ -162,31 +200,58 @@ class VLAFusionPolicy(Policy):
         queries = self.action_queries.expand(b, -1, -1)
         parts = [vision + self.type_embedding[0], language + self.type_embedding[1]]
         if c.state_token:
-            state = robot_state(self.normalizer, obs, c.goal)
-            parts.append(self.proprio(state)[:, None] + self.type_embedding[2])
+            state = self.proprio(robot_state(self.normalizer, obs, c.goal))
+            if drop_state is not None:
+                state = torch.where(drop_state[:, None], self.absent_state.expand_as(state), state)
+            parts.append(state[:, None] + self.type_embedding[2])
         tokens = self.fusion(torch.cat(parts + [queries + self.type_embedding[3]], 1))
-        logits = self.readout(tokens[:, -ACTION_DIM:])
+        logits = self.readout(tokens[:, -queries.shape[1]:])
         return (logits, tokens) if with_tokens else logits
 
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
-        """Nothing to forget: one step in, one action out."""
+        """Drop the chunk being executed (of the given envs, all if None): they predict at their next step."""
+        if self._queue_index is None or env_ids is None:
+            self._queue = self._queue_index = None
+            return
+        self._queue_index[env_ids] = self.config.chunk
 
     @torch.no_grad()
     def act(self, obs: TensorDict) -> TensorDict:
-        tokens = self.logits(obs).argmax(-1)
-        action = self.tokenizer.decode(tokens).clamp(-1, 1)
+        c = self.config
+        b = obs.batch_size[0]
+        if self._queue is None or self._queue.shape[0] != b:
+            self._queue = torch.zeros(b, c.chunk, ACTION_DIM, device=obs.device)
+            self._tokens = torch.zeros(b, c.chunk, ACTION_DIM, dtype=torch.long, device=obs.device)
+            self._queue_index = torch.full((b,), c.chunk, dtype=torch.long, device=obs.device)
+        need = (self._queue_index >= c.chunk).nonzero()[:, 0]
+        if len(need):
+            tokens = self.logits(obs[need]).argmax(-1).view(len(need), c.chunk, ACTION_DIM)
+            self._tokens[need] = tokens
+            self._queue[need] = self.tokenizer.decode(tokens).clamp(-1, 1)
+            self._queue_index[need] = 0
+        rows = torch.arange(b, device=obs.device)
+        action, tokens = self._queue[rows, self._queue_index], self._tokens[rows, self._queue_index]
+        self._queue_index += 1
         return TensorDict(action=action, action_tokens=tokens, batch_size=obs.batch_size)
 
     def loss(self, batch: TensorDict) -> TensorDict:
-        obs = batch["observation"].reshape(-1)
-        target = self.tokenizer.encode(batch["action"].reshape(-1, ACTION_DIM))
-        logits, tokens = self.logits(obs, with_tokens=True)
-        loss = F.cross_entropy(logits.reshape(-1, self.config.bins), target.reshape(-1))
+        c = self.config
+        if c.chunk > 1:  # a window is one sample: its first observation and the chunk of actions from it
+            obs, actions = batch["observation"][:, 0], batch["action"][:, : c.chunk]
+            label = batch["target_position"][:, 0] if "target_position" in batch.keys() else None
+        else:
+            obs, actions = batch["observation"].reshape(-1), batch["action"].reshape(-1, 1, ACTION_DIM)
+            label = batch["target_position"].reshape(-1, 3) if "target_position" in batch.keys() else None
+        target = self.tokenizer.encode(actions).flatten(1)  # (N, chunk * 7)
+        drop = None
+        if c.state_token and c.state_dropout > 0:
+            drop = torch.rand(obs.batch_size[0], device=target.device) < c.state_dropout
+        logits, tokens = self.logits(obs, with_tokens=True, drop_state=drop)
+        loss = F.cross_entropy(logits.reshape(-1, c.bins), target.reshape(-1))
         accuracy = (logits.argmax(-1) == target).float().mean()
         terms = dict(loss_task=loss.detach(), token_accuracy=accuracy.detach())
-        if "target_position" in batch.keys():  # the scaffold's label, from the mean of the fused tokens
-            target_loss = self.target_head.loss(tokens.mean(1), obs["tcp_pose"][:, :3],
-                                                batch["target_position"].reshape(-1, 3))
+        if label is not None:  # the scaffold's label, from the mean of the fused tokens
+            target_loss = self.target_head.loss(tokens.mean(1), obs["tcp_pose"][:, :3], label)
             loss = loss + target_loss
             terms["loss_target"] = target_loss.detach()
         return TensorDict(loss=loss, **terms, batch_size=[])
