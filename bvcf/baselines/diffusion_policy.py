@@ -23,7 +23,7 @@ CNN-based variant):
   updates it after every optimizer step with the reference's warm-up,
   decay 1 - (1 + step)^-``ema_power`` up to ``ema_decay``;
 - AdamW (lr 1e-4, betas 0.95 / 0.999, weight decay 1e-6) over batches of 64
-  chunks, each chunk one sample of an epoch (:attr:`DiffusionPolicy.recipe`).
+  chunks, each chunk one sample of an epoch (``DiffusionPolicy.training_defaults``).
 """
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ class DiffusionPolicyConfig:
     """the image encoder: ``resnet18`` (Chi et al.'s, :func:`bvcf.layers.resnet18_encoder`) or ``small`` (four
     convolutions, :func:`bvcf.layers.conv_encoder`)"""
     encoder_width: int = 64
-    """``resnet18``: its first stage's channels (64 is ResNet-18's; 32 costs this CPU about a third as much)"""
+    """``resnet18``: its first stage's channels, a multiple of 16 (64 is ResNet-18's)"""
     channels: int = 32
     """``small``: its width (features: 2 x channels per step)"""
     down_dims: tuple[int, ...] = (64, 128, 256)
@@ -168,7 +168,7 @@ class ObservationEncoder(nn.Module):
         c = config
         self.goal = c.goal
         self.white_balance = c.white_balance
-        self.config_encoder = c.encoder
+        self.encoder_kind = c.encoder
         if c.encoder == "resnet18":
             self.image, image_dim = resnet18_encoder(c.encoder_width, feature_dim=RESNET_FEATURES), RESNET_FEATURES
         elif c.encoder == "small":
@@ -183,7 +183,7 @@ class ObservationEncoder(nn.Module):
         """(B, T) observations -> (B, T, step_dim) features of each step."""
         b, t = obs.batch_size[:2]
         flat = obs.reshape(b * t)
-        if self.config_encoder == "resnet18" and min(flat["rgb"].shape[-3:-1]) <= RESNET_REDUCTION:
+        if self.encoder_kind == "resnet18" and min(flat["rgb"].shape[-3:-1]) <= RESNET_REDUCTION:
             raise ValueError(f"Diffusion Policy's ResNet-18 encoder reduces the picture {RESNET_REDUCTION}-fold: a "
                              f"{flat['rgb'].shape[-3]} x {flat['rgb'].shape[-2]} image leaves it one cell, where the "
                              f"spatial soft-argmax sees nothing; give a camera of more than {RESNET_REDUCTION} px "
