@@ -161,6 +161,7 @@ class VLAFusionPolicy(Policy):
         self.tokenizer = ActionTokenizer(ACTION_DIM, c.bins)
         self._queue: Optional[torch.Tensor] = None  # (B, chunk, 7) the chunk being executed
         self._queue_index: Optional[torch.Tensor] = None  # (B,) its next action; chunk = empty
+        self._tokens: Optional[torch.Tensor] = None  # (B, chunk, 7) the chunk's action tokens
 
     @property
     def window(self) -> Optional[int]:
@@ -188,7 +189,7 @@ class VLAFusionPolicy(Policy):
             self.normalizer.fit(steps["observation"])
 
     def logits(self, obs: TensorDict, with_tokens: bool = False, drop_state: Optional[torch.Tensor] = None):
-        """(B,) observations -> (B, chunk * 7, bins), step by step (and, ``with_tokens``, the fused tokens
+        """(B,) observations -> (B, chunk * 7, bins), the chunk's steps in order (and, ``with_tokens``, the fused tokens
         (B, N, dim)); ``drop_state`` (B,) bool: those samples get the absent token in place of their state's."""
         c = self.config
         image = VisualPerception.image_tensor(obs["rgb"], obs["depth"], self.config.white_balance)
