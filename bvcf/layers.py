@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Optional
+
 import torch
 from torch import nn
 
@@ -76,6 +78,49 @@ def resnet18_encoder(width: int = 64, keypoints: int = 32, feature_dim: int = 64
         nn.Conv2d(4, width, 7, stride=2, padding=3, bias=False), nn.GroupNorm(width // 16, width), nn.ReLU(),
         nn.MaxPool2d(3, stride=2, padding=1), *stages,
         nn.Conv2d(widths[-1], keypoints, 1), SpatialSoftArgmax(), nn.Linear(2 * keypoints, feature_dim))
+
+
+class ChunkQueue:
+    """The action chunk each env is executing, one row per env, for a method that plans ``horizon`` steps at once:
+    :meth:`spent` names the envs that need a new chunk (theirs is used up, or they were reset), :meth:`fill` hands
+    them one, :meth:`pop` gives every env its next item."""
+
+    def __init__(self, horizon: int):
+        self.horizon = horizon
+        self.items: Optional[torch.Tensor] = None  # (B, horizon, ...), made by the first fill
+        self.index: Optional[torch.Tensor] = None  # (B,) each env's next item; horizon: spent
+
+    def fits(self, envs: int) -> bool:
+        """Whether it is running for a batch of ``envs``."""
+        return self.index is not None and len(self.index) == envs
+
+    def start(self, envs: int, device) -> None:
+        """``envs`` envs, every chunk spent."""
+        self.items = None
+        self.index = torch.full((envs,), self.horizon, dtype=torch.long, device=device)
+
+    def clear(self, env_ids: Optional[torch.Tensor] = None) -> None:
+        """Spend the chunks of ``env_ids``; with None, forget the batch (the next act starts it again)."""
+        if self.index is None or env_ids is None:
+            self.items = self.index = None
+            return
+        self.index[env_ids] = self.horizon
+
+    def spent(self) -> torch.Tensor:
+        return (self.index >= self.horizon).nonzero()[:, 0]
+
+    def fill(self, env_ids: torch.Tensor, chunk: torch.Tensor) -> None:
+        """(len(env_ids), horizon, ...) new chunks for ``env_ids``, executed from their first item."""
+        if self.items is None:
+            self.items = chunk.new_zeros((len(self.index), *chunk.shape[1:]))
+        self.items[env_ids] = chunk
+        self.index[env_ids] = 0
+
+    def pop(self) -> torch.Tensor:
+        """(B, ...) every env's next item."""
+        item = self.items[torch.arange(len(self.index), device=self.index.device), self.index]
+        self.index += 1
+        return item
 
 
 ROBOT_STATE_KEYS = ("qpos", "qvel", "tcp_pose", "ft_wrench")

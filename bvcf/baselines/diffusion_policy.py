@@ -43,8 +43,8 @@ from bvcf.model.perception import WHITE_BALANCE, VisualPerception
 from bvcf.envs import ACTION_DIM, policy_inputs
 from bvcf.policy_interface import Policy, register_policy
 
-from bvcf.layers import (ROBOT_STATE_KEYS, TargetLabelHead, conv_encoder, resnet18_encoder, robot_state,
-                         robot_state_size)
+from bvcf.layers import (ROBOT_STATE_KEYS, ChunkQueue, TargetLabelHead, conv_encoder, resnet18_encoder,
+                         robot_state, robot_state_size)
 
 
 @dataclass
@@ -221,8 +221,7 @@ class DiffusionPolicy(Policy):
         self.sample_scheduler = DDIMScheduler(**schedule)
         self.register_buffer("action_low", -torch.ones(ACTION_DIM))
         self.register_buffer("action_high", torch.ones(ACTION_DIM))
-        self._queue: Optional[torch.Tensor] = None  # (B, action_horizon, 7)
-        self._queue_index: Optional[torch.Tensor] = None  # (B,) next action of the queue; horizon = empty
+        self._chunks = ChunkQueue(c.action_horizon)  # (B, action_horizon, 7) actions
         self._obs_history: Optional[TensorDict] = None
 
     @property
@@ -325,10 +324,11 @@ class DiffusionPolicy(Policy):
         return self.unnormalize(x)
 
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
-        if self._queue_index is None or env_ids is None:
-            self._queue = self._queue_index = self._obs_history = None
+        if self._chunks.index is None or env_ids is None:
+            self._chunks.clear()
+            self._obs_history = None
             return
-        self._queue_index[env_ids] = self.config.action_horizon
+        self._chunks.clear(env_ids)
         self._fresh[env_ids] = True
 
     @torch.no_grad()
@@ -336,10 +336,9 @@ class DiffusionPolicy(Policy):
         c = self.config
         b = obs.batch_size[0]
         current = obs.select(*self.required_keys)[:, None]
-        if self._queue is None or self._queue.shape[0] != b:
+        if not self._chunks.fits(b):
             self._obs_history = current.expand(b, c.obs_horizon).clone()  # the first step, repeated
-            self._queue = torch.zeros(b, c.action_horizon, ACTION_DIM, device=obs.device)
-            self._queue_index = torch.full((b,), c.action_horizon, dtype=torch.long, device=obs.device)
+            self._chunks.start(b, obs.device)
             self._fresh = torch.zeros(b, dtype=torch.bool, device=obs.device)
         else:
             rolled = torch.cat([self._obs_history[:, 1:], current], 1)
@@ -349,11 +348,8 @@ class DiffusionPolicy(Policy):
                 rolled[fresh] = current[fresh].expand(-1, c.obs_horizon).clone()
                 self._fresh[:] = False
             self._obs_history = rolled
-        need = (self._queue_index >= c.action_horizon).nonzero()[:, 0]
+        need = self._chunks.spent()
         if len(need):
             chunk = self.sample(self._obs_history[need])
-            self._queue[need] = chunk[:, c.obs_horizon - 1 : c.obs_horizon - 1 + c.action_horizon]
-            self._queue_index[need] = 0
-        action = self._queue[torch.arange(b), self._queue_index]
-        self._queue_index += 1
-        return TensorDict(action=action, batch_size=obs.batch_size)
+            self._chunks.fill(need, chunk[:, c.obs_horizon - 1 : c.obs_horizon - 1 + c.action_horizon])
+        return TensorDict(action=self._chunks.pop(), batch_size=obs.batch_size)

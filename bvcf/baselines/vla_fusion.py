@@ -46,7 +46,7 @@ from torch import nn
 from bvcf.data.normalization import ObservationNormalizer
 from bvcf.model.perception import WHITE_BALANCE, VisualPerception
 from bvcf.envs import ACTION_DIM, policy_inputs
-from bvcf.layers import ROBOT_STATE_KEYS, TargetLabelHead, robot_state, robot_state_size
+from bvcf.layers import ROBOT_STATE_KEYS, ChunkQueue, TargetLabelHead, robot_state, robot_state_size
 from bvcf.policy_interface import Policy, register_policy
 
 SENTENCE_DIM = 384  # all-MiniLM-L6-v2
@@ -159,9 +159,7 @@ class VLAFusionPolicy(Policy):
         self.fusion = _encoder(c.dim, c.heads, c.fusion_layers)
         self.readout = nn.Sequential(nn.LayerNorm(c.dim), nn.Linear(c.dim, c.bins))
         self.tokenizer = ActionTokenizer(ACTION_DIM, c.bins)
-        self._queue: Optional[torch.Tensor] = None  # (B, chunk, 7) the chunk being executed
-        self._queue_index: Optional[torch.Tensor] = None  # (B,) its next action; chunk = empty
-        self._tokens: Optional[torch.Tensor] = None  # (B, chunk, 7) the chunk's action tokens
+        self._chunks = ChunkQueue(c.chunk)  # (B, chunk, 7) action tokens
 
     @property
     def window(self) -> Optional[int]:
@@ -211,29 +209,20 @@ class VLAFusionPolicy(Policy):
 
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
         """Drop the chunk being executed (of the given envs, all if None): they predict at their next step."""
-        if self._queue_index is None or env_ids is None:
-            self._queue = self._queue_index = None
-            return
-        self._queue_index[env_ids] = self.config.chunk
+        self._chunks.clear(env_ids)
 
     @torch.no_grad()
     def act(self, obs: TensorDict) -> TensorDict:
         c = self.config
         b = obs.batch_size[0]
-        if self._queue is None or self._queue.shape[0] != b:
-            self._queue = torch.zeros(b, c.chunk, ACTION_DIM, device=obs.device)
-            self._tokens = torch.zeros(b, c.chunk, ACTION_DIM, dtype=torch.long, device=obs.device)
-            self._queue_index = torch.full((b,), c.chunk, dtype=torch.long, device=obs.device)
-        need = (self._queue_index >= c.chunk).nonzero()[:, 0]
+        if not self._chunks.fits(b):
+            self._chunks.start(b, obs.device)
+        need = self._chunks.spent()
         if len(need):
-            tokens = self.logits(obs[need]).argmax(-1).view(len(need), c.chunk, ACTION_DIM)
-            self._tokens[need] = tokens
-            self._queue[need] = self.tokenizer.decode(tokens).clamp(-1, 1)
-            self._queue_index[need] = 0
-        rows = torch.arange(b, device=obs.device)
-        action, tokens = self._queue[rows, self._queue_index], self._tokens[rows, self._queue_index]
-        self._queue_index += 1
-        return TensorDict(action=action, action_tokens=tokens, batch_size=obs.batch_size)
+            self._chunks.fill(need, self.logits(obs[need]).argmax(-1).view(len(need), c.chunk, ACTION_DIM))
+        tokens = self._chunks.pop()
+        return TensorDict(action=self.tokenizer.decode(tokens).clamp(-1, 1), action_tokens=tokens,
+                          batch_size=obs.batch_size)
 
     def loss(self, batch: TensorDict) -> TensorDict:
         c = self.config
