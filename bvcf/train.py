@@ -181,6 +181,9 @@ class TrainConfig:
     """rl_ppo: steps collected per PPO update"""
     rl_num_envs: int = 2
     """rl_ppo: envs collecting side by side, one process each"""
+    rl_eval_every: int = 0
+    """rl_ppo: evaluate during training after the update that passes each multiple of this many frames, on a
+    quarter of --eval-episodes (the learning curve's points; 0: only at the end)"""
     dagger_rounds: Optional[int] = None
     """DAgger: after training, this many rounds of rolling the policy out, labelling the states it visits with
     the privileged expert's commands (bvcf.data.dagger), and training on everything so far; default: the task's
@@ -254,8 +257,10 @@ DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "d
                          "epochs", "batch_size", "window", "augment_shift", "augment_gain",
                          "augment_color", "augment_shading", "dagger_rounds", "dagger_episodes",
                          "dagger_epochs", "dagger_level", "no_scaffold", "scaffold_parts", "lr_schedule",
-                         "weight_average")
+                         "weight_average", "eval_every")
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
+SIMULATOR_OPTIONS = {"epochs": "rl_frames", "eval_every": "rl_eval_every"}
+"""options of learning from demonstrations -> their counterpart for a method that learns in the simulator"""
 
 
 def options_not_for(method: str) -> dict[str, list[str]]:
@@ -270,6 +275,9 @@ def options_not_for(method: str) -> dict[str, list[str]]:
         hidden.update({name: ["bvcf"] for name in (*ABLATIONS, NO_SCAFFOLD)})
     if learns_online(method):
         hidden.update({name: [] for name in DEMONSTRATION_OPTIONS})
+    else:
+        hidden.update({counterpart: [m for m in METHODS if learns_online(m)]
+                       for counterpart in SIMULATOR_OPTIONS.values() if counterpart not in METHOD_OPTIONS})
     return hidden
 
 
@@ -281,9 +289,11 @@ def check_options_apply(config: TrainConfig) -> None:
         if getattr(config, name) == getattr(defaults, name):
             continue
         if not users:
+            counterpart = SIMULATOR_OPTIONS.get(name)
+            hint = f" (its counterpart for {config.method}: --{counterpart.replace('_', '-')})" if counterpart else ""
             raise ValueError(f"--{name.replace('_', '-')}: {config.method} learns in the simulator from rewards, "
                              f"not from demonstrations; the option is for "
-                             f"{', '.join(m for m in METHODS if METHODS[m][1].learns == 'offline')}")
+                             f"{', '.join(m for m in METHODS if METHODS[m][1].learns == 'offline')}{hint}")
         raise ValueError(f"--{name.replace('_', '-')} does not apply to --method {config.method}; it is an "
                          f"option of {', '.join(users)}")
 
@@ -519,8 +529,8 @@ def check_config(config: TrainConfig) -> None:
     for name in ("dagger_episodes", "dagger_epochs", "workers"):
         if getattr(config, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(config, name)}")
-    for name in ("eval_episodes", "eval_every", "augment_shift", "seed", "lambda_1", "lambda_2", "beta",
-                 "dagger_rounds"):
+    for name in ("eval_episodes", "eval_every", "rl_eval_every", "augment_shift", "seed", "lambda_1", "lambda_2",
+                 "beta", "dagger_rounds"):
         if not getattr(config, name) >= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(config, name)}")
     check_lighting({f"--augment-{name}": value for name, value in lighting_augmentation(config).items()})
@@ -568,7 +578,7 @@ def train(config: TrainConfig) -> dict:
         if config.dagger_level is not None:
             identity["dagger"]["level"] = config.dagger_level
     if learns_online(config.method):  # from the simulator, not from demonstrations
-        return train_ppo(config, run_dir, identity, policy_config)
+        return train_ppo(config, run_dir, identity, policy_config, setting)
     scaffold = run_scaffold(config)
     identity["scaffold"] = scaffold is not None
     if scaffold is not None and config.scaffold_parts is not None:

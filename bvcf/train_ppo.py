@@ -23,19 +23,24 @@ from bvcf.files import atomic_write_json
 from bvcf.rollout import evaluate_policy
 
 
-def rl_env(task: str, seed: int, seed_stride: int) -> ManiSkillTorchRLEnv:
-    """One training env: the state, no rendering."""
-    return ManiSkillTorchRLEnv(task, obs_mode="state", seed=seed, seed_stride=seed_stride)
+def rl_env(task: str, seed: int, seed_stride: int, task_options: dict | None = None) -> ManiSkillTorchRLEnv:
+    """One training env: the state, no rendering; ``task_options``: gym.make kwargs of a narrowed setting."""
+    return ManiSkillTorchRLEnv(task, obs_mode="state", seed=seed, seed_stride=seed_stride, **(task_options or {}))
 
 
-def training_envs(task: str, num_envs: int, first_seed: int):
+def training_envs(task: str, num_envs: int, first_seed: int, task_options: dict | None = None):
     """``num_envs`` training envs, one process each (torchrl ``ParallelEnv``), or one here."""
     if num_envs == 1:
-        return rl_env(task, first_seed, 1)
+        return rl_env(task, first_seed, 1, task_options)
     from torchrl.envs import EnvCreator, ParallelEnv
 
-    return ParallelEnv(num_envs, [EnvCreator(partial(rl_env, task, first_seed + i, num_envs)) for i in range(num_envs)],
-                       mp_start_method="spawn")
+    return ParallelEnv(num_envs, [EnvCreator(partial(rl_env, task, first_seed + i, num_envs, task_options))
+                                  for i in range(num_envs)], mp_start_method="spawn")
+
+
+def crossed_multiple(before: int, after: int, every: int) -> bool:
+    """Whether going from ``before`` to ``after`` frames passes a multiple of ``every`` (0: never)."""
+    return every > 0 and after // every > before // every
 
 
 class ReturnScale:
@@ -72,8 +77,11 @@ class ReturnScale:
         return dict(count=self.count, mean=self.mean, var=self.var)
 
 
-def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig) -> dict:
-    """PPO on ``config.task`` (a :class:`bvcf.train.TrainConfig`); returns what ``bvcf.train.train`` does."""
+def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig, task_options: dict | None = None) -> dict:
+    """PPO on ``config.task`` (a :class:`bvcf.train.TrainConfig`), in the narrowed setting ``task_options`` where
+    one is given; returns what ``bvcf.train.train`` does. With ``config.rl_eval_every``, the policy is evaluated
+    on a quarter of ``config.eval_episodes`` validation seeds after the update that passes each multiple of
+    that many frames, the points of its learning curve (``eval/success_rate`` against frames)."""
     from torch.utils.tensorboard import SummaryWriter
     from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, ReplayBuffer
@@ -100,7 +108,7 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
         resumed = checkpoint
     clock = TrainingClock(resumed)
     return_scale = ReturnScale(c.gamma, scale_state) if c.normalize_rewards else None
-    env = training_envs(config.task, c.num_envs, rl_training_seed(config.seed, frames))
+    env = training_envs(config.task, c.num_envs, rl_training_seed(config.seed, frames), task_options)
     remaining = c.total_frames - frames
     if config.stop_after_steps is not None:
         remaining = min(remaining, config.stop_after_steps - frames)
@@ -127,7 +135,7 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
                     nn.utils.clip_grad_norm_(loss_module.parameters(), 1.0)
                     optimizer.step()
             policy.update_normalization(data)  # after the update: a batch is learnt with the statistics it met
-            frames += data.numel()
+            before, frames = frames, frames + data.numel()
             done = data["next", "done"]
             episodes = int(done.sum())
             successes = int((data["next", "success"] & done).sum())
@@ -145,6 +153,12 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
                              return_scale=return_scale.state() if return_scale is not None else None,
                              train_wall_s=clock.seconds(),
                              train_config=plain_config(config)), checkpoint_path)
+            if crossed_multiple(before, frames, config.rl_eval_every) and frames < c.total_frames:
+                point = evaluate_policy(policy, config.task, max(1, config.eval_episodes // 4),
+                                        config.eval_seed_start, config.camera_size, config.device, progress=False,
+                                        task_options=task_options, workers=config.workers)
+                writer.add_scalar("eval/success_rate", point["success_rate"], frames)
+                progress.write(f"frame {frames}: validation success {point['successes']}/{point['episodes']}")
             if frames >= c.total_frames or (config.stop_after_steps is not None and frames >= config.stop_after_steps):
                 break
         collector.shutdown()
@@ -155,7 +169,8 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig)
     if config.eval_episodes > 0 and frames >= c.total_frames:
         evaluation = evaluate_policy(policy, config.task, config.eval_episodes, config.eval_seed_start,
                                      config.camera_size, config.device, record_dir=run_dir / "recordings",
-                                     meta=dict(method="rl_ppo", checkpoint=str(checkpoint_path)))
+                                     meta=dict(method="rl_ppo", checkpoint=str(checkpoint_path)),
+                                     task_options=task_options, workers=config.workers)
         writer.add_scalar("eval/success_rate", evaluation["success_rate"], frames)
         result.update(evaluation)
         print(f"rl_ppo on {config.task}: success {evaluation['successes']}/{evaluation['episodes']} "

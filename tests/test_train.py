@@ -172,6 +172,33 @@ def test_rl_ppo_trains_in_the_simulator_checkpoints_resumes_and_acts_without_ima
     assert action.shape == (1, 7) and bool((action.abs() <= 1).all())
 
 
+def test_ppo_trains_and_evaluates_in_its_narrowed_setting_and_logs_its_curve_against_frames(tmp_path, monkeypatch):
+    import bvcf.train_ppo as training_ppo
+    from bvcf.curves import success_points
+    from bvcf.tasks import setting_options
+
+    setting = setting_options("UR5eGrasp-v1", ("cube_small",), 0.0)
+    made, evaluated = [], []
+    real_env = training_ppo.rl_env
+
+    def env(task, seed, stride, task_options=None):
+        made.append(task_options)
+        return real_env(task, seed, stride, task_options)
+
+    def record(policy, task, episodes, seed_start, *args, task_options=None, **kwargs):
+        evaluated.append((episodes, task_options))
+        return dict(success_rate=len(evaluated) / 10, successes=0, episodes=episodes,
+                    mean_steps_to_success=float("nan"))
+
+    monkeypatch.setattr(training_ppo, "rl_env", env)
+    monkeypatch.setattr(training_ppo, "evaluate_policy", record)
+    train(TrainConfig(method="rl_ppo", rl_frames=60, rl_frames_per_batch=20, rl_num_envs=1, rl_eval_every=40,
+                      eval_episodes=8, objects=("cube_small",), pose_scale=0.0, run_dir=tmp_path))
+    assert made == [setting]
+    assert evaluated == [(2, setting), (8, setting)]  # a quarter of the episodes at frame 40, all at the end
+    assert success_points(tmp_path / "tb") == [(40, pytest.approx(0.1)), (60, pytest.approx(0.2))]
+
+
 def test_an_option_of_another_method_is_refused_naming_who_uses_it():
     from bvcf.train import TrainConfig, check_config
 
@@ -179,6 +206,8 @@ def test_an_option_of_another_method_is_refused_naming_who_uses_it():
                              (dict(method="diffusion_policy", no_gat_tf=True), "--no-gat-tf does not apply"),
                              (dict(method="bvcf", rl_frames=5), "--rl-frames does not apply.*rl_ppo"),
                              (dict(method="rl_ppo", epochs=3), "--epochs: rl_ppo learns in the simulator"),
+                             (dict(method="rl_ppo", eval_every=2), "--eval-every: rl_ppo learns.*--rl-eval-every"),
+                             (dict(method="bvcf", rl_eval_every=100), "--rl-eval-every does not apply.*rl_ppo"),
                              (dict(method="bvcf", state_token=False), "--state-token does not apply.*vla_fusion")):
         with pytest.raises(ValueError, match=message):
             check_config(TrainConfig(**changes))
