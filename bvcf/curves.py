@@ -36,9 +36,9 @@ class CurvesConfig:
     """a curve is flat at the end when its last two points differ by at most this much (0.05: 5 points)"""
 
 
-def success_points(tb_dir: Path) -> list[tuple[int, float]]:
-    """(step, success rate) of every ``eval/success_rate`` point in a TensorBoard folder, by step; a step logged
-    twice (a resumed run) keeps its last value."""
+def scalar_points(tb_dir: Path, tag: str) -> list[tuple[int, float]]:
+    """(step, value) of every point of the scalar ``tag`` in a TensorBoard folder, by step; a step logged twice
+    (a resumed run) keeps its last value."""
     from tensorboard.backend.event_processing.event_file_loader import EventFileLoader
 
     points: dict[int, float] = {}
@@ -47,11 +47,16 @@ def success_points(tb_dir: Path) -> list[tuple[int, float]]:
             if not event.HasField("summary"):
                 continue
             for value in event.summary.value:
-                if value.tag == SUCCESS_TAG:
+                if value.tag == tag:
                     scalar = value.simple_value if value.HasField("simple_value") else \
                         float(value.tensor.float_val[0])
                     points[int(event.step)] = float(scalar)
     return sorted(points.items())
+
+
+def success_points(tb_dir: Path) -> list[tuple[int, float]]:
+    """The learning curve's points in a TensorBoard folder: :func:`scalar_points` of ``eval/success_rate``."""
+    return scalar_points(tb_dir, SUCCESS_TAG)
 
 
 def run_curve(run_dir: Path) -> dict:

@@ -199,6 +199,19 @@ def test_ppo_trains_and_evaluates_in_its_narrowed_setting_and_logs_its_curve_aga
     assert success_points(tmp_path / "tb") == [(40, pytest.approx(0.1)), (60, pytest.approx(0.2))]
 
 
+def test_ppo_on_two_envs_learns_a_reward_above_what_its_random_initial_policy_collects(tmp_path):
+    """A tiny run in the narrowed grasp setting (the cube at the centre): the dense reward per step of the last
+    two batches is well above that of the first two, which the untrained, random policy collected."""
+    from bvcf.curves import scalar_points
+
+    train(TrainConfig(method="rl_ppo", rl_frames=8000, rl_frames_per_batch=1000, rl_num_envs=2, eval_episodes=0,
+                      objects=("cube_small",), pose_scale=0.0, run_dir=tmp_path))
+    rewards = [reward for _, reward in scalar_points(tmp_path / "tb", "train/reward")]
+    assert len(rewards) == 8
+    first, last = sum(rewards[:2]) / 2, sum(rewards[-2:]) / 2
+    assert last > 1.5 * first > 0, rewards
+
+
 def test_an_option_of_another_method_is_refused_naming_who_uses_it():
     from bvcf.train import TrainConfig, check_config
 
