@@ -21,7 +21,7 @@ first-run: $(STAMP)
 	$(PY) -m bvcf.first_run --run-dir runs/first_run
 
 test: $(STAMP)
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=15 tests
 
 bench: $(STAMP)
 	$(PY) -m bvcf.bench
