@@ -77,7 +77,8 @@ class ReturnScale:
         return dict(count=self.count, mean=self.mean, var=self.var)
 
 
-def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig, task_options: dict | None = None) -> dict:
+def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig,
+              task_options: dict | None = None) -> dict:
     """PPO on ``config.task`` (a :class:`bvcf.train.TrainConfig`), in the narrowed setting ``task_options`` where
     one is given; returns what ``bvcf.train.train`` does. With ``config.rl_eval_every``, the policy is evaluated
     on a quarter of ``config.eval_episodes`` validation seeds after the update that passes each multiple of
