@@ -7,7 +7,8 @@ against frames. This reads every run's points and writes, under ``--out``:
 - ``curves.csv``: one row per point (run, method, task, step, success rate);
 - ``curves.png``: a panel per task, a line per run;
 - ``README.md``: per run its points, its last two and whether the curve is flat at the end (the last two points
-  within ``--flat-within`` of each other; with fewer than two points it cannot say).
+  within ``--flat-within`` of each other; if not, by how much over how many steps; with fewer than two points it
+  cannot say).
 """
 
 from __future__ import annotations
@@ -74,11 +75,14 @@ def run_curve(run_dir: Path) -> dict:
 
 
 def flatness(points: list[tuple[int, float]], within: float) -> str:
-    """``flat``, ``not flat (+x points)`` or ``too few points``, from the last two points."""
+    """``flat``, ``not flat (+x points over the last n steps)`` (the slope a reader extrapolates from) or ``too
+    few points``, from the last two points."""
     if len(points) < 2:
         return "too few points"
-    change = points[-1][1] - points[-2][1]
-    return "flat" if abs(change) <= within else f"not flat ({100 * change:+.0f} points)"
+    (step_before, before), (step, now) = points[-2:]
+    change, gap = now - before, step - step_before
+    return "flat" if abs(change) <= within else \
+        f"not flat ({100 * change:+.0f} points over the last {gap:,} step{'s' if gap != 1 else ''})"
 
 
 def write_outputs(config: CurvesConfig, curves: list[dict]) -> tuple[Path, Path, Path]:

@@ -30,13 +30,14 @@ def test_the_curves_of_two_runs_are_read_written_and_judged_flat_or_not(tmp_path
         rows = list(csv.DictReader(f))
     assert len(rows) == 9 and rows[0]["method"] == "rising" and float(rows[-1]["success_rate"]) == pytest.approx(0.76)
     readme = (tmp_path / "out" / "README.md").read_text()
-    assert "| rising | rising | ? | 4 | 60 -> 80 | not flat (+20 points) |" in readme
+    assert "| rising | rising | ? | 4 | 60 -> 80 | not flat (+20 points over the last 100 steps) |" in readme
     assert "| flat | flat | ? | 5 | 74 -> 76 | flat |" in readme
     assert (tmp_path / "out" / "curves.png").stat().st_size > 10_000
 
 
 def test_a_curve_needs_two_points_to_be_judged_and_a_run_needs_its_log():
     assert flatness([(1, 0.5)], 0.05) == "too few points"
-    assert flatness([(1, 0.5), (2, 0.56)], 0.05) == "not flat (+6 points)"
+    assert flatness([(1, 0.5), (2, 0.56)], 0.05) == "not flat (+6 points over the last 1 step)"
+    assert flatness([(1000, 0.5), (2300, 0.4)], 0.05) == "not flat (-10 points over the last 1,300 steps)"
     with pytest.raises(FileNotFoundError, match="--eval-every"):
         main(CurvesConfig(runs=("/nonexistent-run",)))
