@@ -551,6 +551,14 @@ def write_report(out: Path, results: dict) -> Path:
             f"![{path.stem}](sweep/{path.name})" for path in sweeps) + "\n\n"
             "Each knob alone, every other one off, from 0 to twice its `strong` value (`python -m bvcf.sweep`); "
             "the table, its command and the 95% Wilson intervals: [sweep/README.md](sweep/README.md).\n")
+    curves = out / "curves" / "README.md"
+    if curves.is_file():  # python -m bvcf.curves --out <folder>/curves
+        table = [line for line in curves.read_text().splitlines() if line.startswith("|")]
+        sections.append("## Learning curves\n\n![learning curves](curves/curves.png)\n\n" + "\n".join(table) +
+                        "\n\nValidation success against training steps (PPO: frames) of the runs behind the "
+                        "cells, each point on a quarter of the validation episodes during training and the last "
+                        "on all of them (`python -m bvcf.curves`; flat: the last two points within its `--flat-within`). "
+                        "The command and the points: [curves/README.md](curves/README.md).\n")
     if results.get("missing"):
         sections.append("## Not evaluated\n\n" + "\n".join(f"- {m['message']}" for m in results["missing"]) + "\n")
     sections.append("## Versions and checkpoints\n\n" + "\n".join(

@@ -121,6 +121,13 @@ def test_the_report_renders_fixed_trials_byte_for_byte(tmp_path):
     (tmp_path / "sweep" / "UR5eGrasp-v1.png").write_bytes(b"")
     write_report(tmp_path, results)  # beside a sweep, the report shows it
     assert "![UR5eGrasp-v1](sweep/UR5eGrasp-v1.png)" in (tmp_path / "report.md").read_text()
+    assert "Learning curves" not in (tmp_path / "report.md").read_text()
+    (tmp_path / "curves").mkdir()
+    (tmp_path / "curves" / "README.md").write_text("Command: `python -m bvcf.curves runs/a`\n\n| run | method |\n"
+                                                    "|---|---|\n| a | bvcf |\n")
+    write_report(tmp_path, results)  # beside the learning curves, the report shows their figure and table
+    report = (tmp_path / "report.md").read_text()
+    assert "![learning curves](curves/curves.png)" in report and "| a | bvcf |" in report
 
 
 @pytest.mark.parametrize("task", ["UR5eGrasp-v1", "UR5ePegInsertion-v1", "UR5eDynamicOps-v1"])
