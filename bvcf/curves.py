@@ -28,6 +28,12 @@ MIN_POINTS = 5
 """points a curve needs before it can show convergence"""
 
 
+def point_episodes(eval_episodes: int) -> int:
+    """Validation episodes of a learning-curve point during training: a quarter of the end-of-training
+    evaluation's ``eval_episodes`` (at least one), so that the points cost little beside the training."""
+    return max(1, eval_episodes // 4)
+
+
 @dataclass
 class CurvesConfig:
     runs: tyro.conf.Positional[tuple[Path, ...]]

@@ -557,7 +557,8 @@ def write_report(out: Path, results: dict) -> Path:
         sections.append("## Learning curves\n\n![learning curves](curves/curves.png)\n\n" + "\n".join(table) +
                         "\n\nValidation success against training steps (PPO: frames) of the runs behind the "
                         "cells, each point on a quarter of the validation episodes during training and the last "
-                        "on all of them (`python -m bvcf.curves`; flat: the last two points within its `--flat-within`). "
+                        "on all of them (`python -m bvcf.curves`; flat: the last two points within its "
+                        "`--flat-within`). "
                         "The command and the points: [curves/README.md](curves/README.md).\n")
     if results.get("missing"):
         sections.append("## Not evaluated\n\n" + "\n".join(f"- {m['message']}" for m in results["missing"]) + "\n")

@@ -49,6 +49,7 @@ from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic
                              plain_config, resume_checkpoint)
 from bvcf.cli import run_command
 from bvcf.envs import POLICY_CAMERA_SIZE
+from bvcf.curves import point_episodes
 from bvcf.rollout import evaluate_policy
 from bvcf.scaffold import scaffold_batch, task_scaffold, with_scaffold
 from bvcf.seeds import DEMO_LEVEL_SEED_START, VALIDATION_SEEDS, check_not_test_seeds
@@ -704,7 +705,7 @@ def train(config: TrainConfig) -> dict:
             if main_rank and config.eval_every and step % (config.eval_every * steps_per_epoch) == 0 \
                     and step < phase_end:
                 with acting_with(average):
-                    result = evaluate_policy(actor, config.task, max(1, config.eval_episodes // 4),
+                    result = evaluate_policy(actor, config.task, point_episodes(config.eval_episodes),
                                              config.eval_seed_start, config.camera_size, config.device,
                                              task_options=setting, workers=config.workers)
                 writer.add_scalar("eval/success_rate", result["success_rate"], step)

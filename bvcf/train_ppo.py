@@ -20,6 +20,7 @@ from bvcf.baselines.rl_ppo import RLPPOConfig, RLPPOPolicy, rl_training_seed
 from bvcf.checkpoint import CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, plain_config, resume_checkpoint
 from bvcf.envs import ManiSkillTorchRLEnv
 from bvcf.files import atomic_write_json
+from bvcf.curves import point_episodes
 from bvcf.rollout import evaluate_policy
 
 
@@ -155,7 +156,7 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig,
                              train_wall_s=clock.seconds(),
                              train_config=plain_config(config)), checkpoint_path)
             if crossed_multiple(before, frames, config.rl_eval_every) and frames < c.total_frames:
-                point = evaluate_policy(policy, config.task, max(1, config.eval_episodes // 4),
+                point = evaluate_policy(policy, config.task, point_episodes(config.eval_episodes),
                                         config.eval_seed_start, config.camera_size, config.device, progress=False,
                                         task_options=task_options, workers=config.workers)
                 writer.add_scalar("eval/success_rate", point["success_rate"], frames)
