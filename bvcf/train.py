@@ -48,8 +48,8 @@ from bvcf.baselines.vla_fusion import VLAFusionConfig
 from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, clean_run_folder,  # noqa: F401
                              plain_config, resume_checkpoint)
 from bvcf.cli import run_command
-from bvcf.envs import POLICY_CAMERA_SIZE
 from bvcf.curves import point_episodes
+from bvcf.envs import POLICY_CAMERA_SIZE
 from bvcf.rollout import evaluate_policy
 from bvcf.scaffold import scaffold_batch, task_scaffold, with_scaffold
 from bvcf.seeds import DEMO_LEVEL_SEED_START, VALIDATION_SEEDS, check_not_test_seeds

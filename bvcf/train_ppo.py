@@ -18,9 +18,9 @@ from tqdm import tqdm
 
 from bvcf.baselines.rl_ppo import RLPPOConfig, RLPPOPolicy, rl_training_seed
 from bvcf.checkpoint import CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, plain_config, resume_checkpoint
+from bvcf.curves import point_episodes
 from bvcf.envs import ManiSkillTorchRLEnv
 from bvcf.files import atomic_write_json
-from bvcf.curves import point_episodes
 from bvcf.rollout import evaluate_policy
 
 
@@ -82,8 +82,8 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig,
               task_options: dict | None = None) -> dict:
     """PPO on ``config.task`` (a :class:`bvcf.train.TrainConfig`), in the narrowed setting ``task_options`` where
     one is given; returns what ``bvcf.train.train`` does. With ``config.rl_eval_every``, the policy is evaluated
-    on a quarter of ``config.eval_episodes`` validation seeds after the update that passes each multiple of
-    that many frames, the points of its learning curve (``eval/success_rate`` against frames)."""
+    on :func:`bvcf.curves.point_episodes` validation seeds after the update that passes each multiple of that
+    many frames, the points of its learning curve (``eval/success_rate`` against frames)."""
     from torch.utils.tensorboard import SummaryWriter
     from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, ReplayBuffer
