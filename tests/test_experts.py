@@ -240,6 +240,49 @@ def test_the_peg_labeller_that_follows_the_state_descends_where_the_learner_line
     assert success == follow_state
 
 
+def test_the_peg_labeller_that_follows_the_state_lifts_a_peg_off_the_rim_and_centres_it_before_descending():
+    """The learner lowers the peg straight down 1.5 mm beside the hole's axis (inside the descent funnel, outside
+    the 1 mm clearance) until the peg sits on the rim: the labeller that follows the state labels a lift and a
+    move towards the axis there, not a push on the rim, and its labels then insert the peg."""
+    from bvcf.tasks.experts.peg_insertion import RIM_HOVER
+    from bvcf.tasks.peg_insertion import HOLE_DEPTH
+
+    env = gym.make("UR5ePegInsertion-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose", disturbance="none")
+    env.reset(seed=1)
+    u = env.unwrapped
+    expert = EXPERTS["UR5ePegInsertion-v1"](env)
+    expert.reset()
+    for _ in range(100):  # the expert's own line-up above the hole
+        env.step(expert.act())
+        if int(expert.phase[0]) == 1:
+            break
+    pose = u.fixture.pose.raw_pose.clone()
+    pose[0, 0] += 0.0015
+    u.fixture.set_pose(pose)
+    down = torch.zeros(1, 7)
+    down[0, 2], down[0, 6] = -0.004 / expert.pos_scale, -1.0
+    for _ in range(20):  # down to the rim, where the peg stops
+        env.step(down)
+        if float(u.peg_tip()[0, 2]) < HOLE_DEPTH + 0.001:
+            break
+    tip = u.peg_tip()[0]
+    assert HOLE_DEPTH - 0.001 < float(tip[2]) < HOLE_DEPTH + 0.001  # on the rim, not in the hole
+    labeller = EXPERTS["UR5ePegInsertion-v1"](env, follow_state=True)
+    labeller.reset()
+    label = labeller.act()[0] * labeller.pos_scale
+    towards_axis = u.fixture.pose.p[0, :2] - tip[:2]
+    assert float(label[2]) > 0 and float(label[:2] @ towards_axis) > 0
+    assert float(label[2]) <= RIM_HOVER + 0.002  # a lift off the rim, not the climb back to the approach height
+    success = False
+    for _ in range(60):
+        *_, info = env.step(labeller.act())
+        success = bool(info["success"][0])
+        if success:
+            break
+    env.close()
+    assert success
+
+
 def test_a_labeller_that_follows_the_state_centres_low_jaws_beside_the_object_and_lifts_far_ones():
     """The learner brings the jaws 2 cm above the object's centre but 12 mm beside it: the labeller that follows
     the state labels a move across towards it at that height, jaws open, not a climb back to the approach height

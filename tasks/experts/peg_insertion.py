@@ -7,10 +7,14 @@ each step commands the tip's remaining error, clipped. Under an action delay
 it acts on the tip pose its command will meet (:mod:`.in_flight`). Batched.
 
 As a DAgger labeller (``follow_state=True``) the phase is read from the state
-at every step: descend where the tip is lined up over the hole (within
-FOLLOW_ALIGN and FOLLOW_YAW) or already in it, line up otherwise; the
+at every step: descend where the tip is in the descent funnel over the hole
+(within FOLLOW_ALIGN and FOLLOW_YAW) or already in it, line up otherwise; the
 expert's own timeline would never leave lining up unless the learner lined
-the peg up to its own tight tolerance.
+the peg up to its own tight tolerance. The funnel is wider than the hole's
+clearance, so within RIM_BAND of the rim it descends only where the peg fits
+(:func:`fits_hole`) and otherwise hovers RIM_HOVER above the rim while it
+centres: a peg pressed on the rim is labelled to lift off and centre, not to
+push on.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import math
 
 import torch
 
-from ..peg_insertion import APPROACH_CLEARANCE, HOLE_DEPTH, INSERT_DEPTH
+from ..peg_insertion import APPROACH_CLEARANCE, CLEARANCE, HOLE_DEPTH, INSERT_DEPTH, PEG_HALF_WIDTH
 from .in_flight import InFlight
 from .pick_place import FEEDBACK_GAIN, object_yaw, wrap_angle
 
@@ -31,6 +35,17 @@ EXTRA_DEPTH = 0.006  # m below the success depth the descent aims for
 FOLLOW_ALIGN = 0.002  # m, a labeller that follows the state descends within this tip-to-axis error ...
 FOLLOW_YAW = 0.04  # rad ... and this yaw error
 IN_HOLE = 0.003  # m of tip-to-axis error below the rim: the tip is in the hole
+RIM_BAND = 0.01  # m above the rim within which a following labeller descends only where the peg fits
+RIM_HOVER = 0.005  # m above the rim where it centres a peg that does not fit yet
+
+
+def fits_hole(across: torch.Tensor, yaw_error: torch.Tensor) -> torch.Tensor:
+    """Whether a peg whose tip is ``across`` (m) from the hole's axis and turned ``yaw_error`` (rad) from a fitting
+    yaw enters the hole: the offset and the turned square's growth (half width x yaw, to first order) within the
+    clearance on a side."""
+    return across + PEG_HALF_WIDTH * yaw_error.abs() < CLEARANCE / 2
+
+
 
 
 class PegInsertionExpert:
@@ -62,14 +77,17 @@ class PegInsertionExpert:
         unset = torch.isnan(self.target_yaw)
         self.target_yaw[unset] = (peg_yaw + wrap_angle(object_yaw(hole.q) - peg_yaw, math.pi / 2))[unset]
         yaw_error = wrap_angle(self.target_yaw - peg_yaw)
+        approach_height = torch.full_like(tip[:, 2], HOLE_DEPTH + APPROACH_CLEARANCE)
         if self.follow_state:
             across = torch.linalg.norm(tip[:, :2] - hole.p[:, :2], dim=1)
-            lined_up = (across < FOLLOW_ALIGN) & (yaw_error.abs() < FOLLOW_YAW) \
-                & (tip[:, 2] < HOLE_DEPTH + APPROACH_CLEARANCE + 0.01)
-            in_hole = (across < IN_HOLE) & (tip[:, 2] < HOLE_DEPTH)
-            self.phase = (lined_up | in_hole).long()
+            height = tip[:, 2] - HOLE_DEPTH  # above the rim
+            funnel = (across < FOLLOW_ALIGN) & (yaw_error.abs() < FOLLOW_YAW) & (height < APPROACH_CLEARANCE + 0.01)
+            in_hole = (across < IN_HOLE) & (height < 0)
+            near_rim = height < RIM_BAND
+            self.phase = (in_hole | (funnel & (~near_rim | fits_hole(across, yaw_error)))).long()
+            approach_height = torch.where(funnel & near_rim, HOLE_DEPTH + RIM_HOVER, approach_height)
         target = hole.p.clone()
-        target[:, 2] = torch.where(self.phase == 0, HOLE_DEPTH + APPROACH_CLEARANCE,
+        target[:, 2] = torch.where(self.phase == 0, approach_height,
                                    torch.full_like(target[:, 2], HOLE_DEPTH - INSERT_DEPTH - EXTRA_DEPTH))
         error = target - tip
         lined_up = (torch.linalg.norm(error[:, :2], dim=1) < ALIGN_TOLERANCE) & (yaw_error.abs() < YAW_TOLERANCE) \
