@@ -40,7 +40,7 @@ from tqdm import tqdm
 
 from bvcf.data.demonstrations import CollectConfig, collect, task_options, trajectory_stem
 from bvcf.data.dagger import check_labellable, collect_round, round_file
-from bvcf.data.dataset import augment, check_lighting, load_demonstrations, pad_episodes, window_buffer
+from bvcf.data.dataset import augment, check_lighting, load_demonstrations, window_buffer
 from bvcf.model.perception import WHITE_BALANCE
 from bvcf.model.policy import BVCFConfig
 from bvcf.baselines.diffusion_policy import IMAGE_ENCODERS, DiffusionPolicyConfig
@@ -652,10 +652,10 @@ def train(config: TrainConfig) -> dict:
             # episode ids are per file; make them unique over the aggregate, as windows and padding go by them
             labelled["episode"] += int(datasets[-1]["episode"].max()) + 1
             datasets.append(labelled)
-        aggregated = torch.cat(datasets) if len(datasets) > 1 else steps
-        buffer = window_buffer(pad_episodes(aggregated, *policy.padding), window,
-                               config.batch_size)
-        steps_per_epoch = max(1, len(aggregated) // (config.batch_size * (policy.supervised_steps or window)))
+        buffer = None  # the previous phase's storage goes before this phase's is filled
+        buffer = window_buffer(datasets, window, config.batch_size, policy.padding)
+        aggregated_steps = sum(len(part) for part in datasets)
+        steps_per_epoch = max(1, aggregated_steps // (config.batch_size * (policy.supervised_steps or window)))
         phase_steps = (config.epochs if phase == 0 else config.dagger_epochs) * steps_per_epoch
         phase_end = phase_start + phase_steps
         total_steps = phase_end

@@ -36,6 +36,26 @@ def fixed_batch_loss(policy, demos):
         return float(policy.loss(batch)["loss"])
 
 
+@pytest.mark.parametrize("padding", [(0, 0), (1, 7)])
+def test_a_buffer_over_several_parts_stores_and_samples_what_their_concatenation_gives(demos, padding):
+    """DAgger's aggregate is stored part by part, never concatenated: the storage and the windows it samples
+    are those of the padded concatenation."""
+    from bvcf.data.dataset import pad_episodes
+
+    first = load_demonstrations(demos)
+    second = first.clone()
+    second["episode"] += int(first["episode"].max()) + 1
+    batches = []
+    for parts in ([first, second], pad_episodes(torch.cat([first, second]), *padding)):
+        buffer = window_buffer(parts, 4, 4, padding if isinstance(parts, list) else (0, 0))
+        torch.manual_seed(5)
+        batches.append((buffer.storage[:], buffer.sample()))
+    (stored_parts, sampled_parts), (stored_whole, sampled_whole) = batches
+    assert len(stored_parts) == len(stored_whole)
+    assert (stored_parts == stored_whole).all()
+    assert (sampled_parts == sampled_whole).all()
+
+
 def test_a_tiny_run_lowers_the_loss(demos, tmp_path):
     config = tiny(demos, tmp_path, epochs=30, lr=1e-3)
     torch.manual_seed(config.seed)

@@ -18,12 +18,12 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Sequence
 
 import h5py
 import numpy as np
 import torch
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 
 from bvcf.envs import COMMAND_HISTORY, flatten_observation
@@ -149,13 +149,22 @@ def pad_episodes(steps: TensorDict, before: int, after: int) -> TensorDict:
     return torch.cat(episodes)
 
 
-def window_buffer(steps: TensorDict, window: int, batch_windows: int) -> TensorDictReplayBuffer:
-    """Replay buffer sampling ``batch_windows`` windows of ``window`` consecutive steps (flat, B * window)."""
+def window_buffer(steps: TensorDict | Sequence[TensorDict], window: int, batch_windows: int,
+                  padding: tuple[int, int] = (0, 0)) -> TensorDictReplayBuffer:
+    """Replay buffer sampling ``batch_windows`` windows of ``window`` consecutive steps (flat, B * window).
+    ``steps``: one set of episodes or several with distinct episode ids (DAgger's aggregate), each padded
+    (:func:`pad_episodes`, ``padding`` = before, after) and stored in turn, so that no concatenated copy of
+    them is held beside the storage: the insertion budget's demonstrations alone fill a third of this machine's
+    memory."""
+    parts = [steps] if isinstance(steps, TensorDictBase) else list(steps)
+    before, after = padding
+    size = sum(len(part) + (before + after) * part["episode"].unique().numel() for part in parts)
     buffer = TensorDictReplayBuffer(
-        storage=LazyTensorStorage(len(steps)),
+        storage=LazyTensorStorage(size),
         sampler=SliceSampler(slice_len=window, traj_key="episode", strict_length=True),
         batch_size=batch_windows * window)
-    buffer.extend(steps)
+    for part in parts:
+        buffer.extend(pad_episodes(part, before, after))
     return buffer
 
 
