@@ -265,6 +265,7 @@ def test_the_peg_labeller_that_follows_the_state_lifts_a_peg_off_the_rim_and_cen
         env.step(down)
         if float(u.peg_tip()[0, 2]) < HOLE_DEPTH + 0.001:
             break
+    env.step(down)  # one more: the rim holds the peg up
     tip = u.peg_tip()[0]
     assert HOLE_DEPTH - 0.001 < float(tip[2]) < HOLE_DEPTH + 0.001  # on the rim, not in the hole
     labeller = EXPERTS["UR5ePegInsertion-v1"](env, follow_state=True)

@@ -54,6 +54,9 @@ def test_a_buffer_over_several_parts_stores_and_samples_what_their_concatenation
     assert len(stored_parts) == len(stored_whole)
     assert (stored_parts == stored_whole).all()
     assert (sampled_parts == sampled_whole).all()
+    without = second.exclude(("observation", "rgb"))
+    with pytest.raises(ValueError, match="rgb"):
+        window_buffer([first, without], 4, 4)
 
 
 def test_a_tiny_run_lowers_the_loss(demos, tmp_path):

@@ -157,6 +157,13 @@ def window_buffer(steps: TensorDict | Sequence[TensorDict], window: int, batch_w
     them is held beside the storage: the insertion budget's demonstrations alone fill a third of this machine's
     memory."""
     parts = [steps] if isinstance(steps, TensorDictBase) else list(steps)
+    keys = set(parts[0].keys(True, True))
+    for part in parts[1:]:
+        differing = keys ^ set(part.keys(True, True))
+        if differing:  # the storage takes its entries from the first part and would fill a missing one with zeros
+            names = ", ".join(sorted(map(str, differing)))
+            raise ValueError(f"window_buffer: the parts hold different entries ({names}); every part of an "
+                             "aggregate must come with the same ones")
     before, after = padding
     size = sum(len(part) + (before + after) * part["episode"].unique().numel() for part in parts)
     buffer = TensorDictReplayBuffer(

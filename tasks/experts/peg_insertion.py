@@ -34,7 +34,8 @@ DESCENT_STEP = 0.004  # m per control step once lined up
 EXTRA_DEPTH = 0.006  # m below the success depth the descent aims for
 FOLLOW_ALIGN = 0.002  # m, a labeller that follows the state descends within this tip-to-axis error ...
 FOLLOW_YAW = 0.04  # rad ... and this yaw error
-IN_HOLE = 0.003  # m of tip-to-axis error below the rim: the tip is in the hole
+IN_HOLE = 0.003  # m of tip-to-axis error ...
+IN_HOLE_DEPTH = 0.002  # ... and m below the rim within which the tip is in the hole (a pressed peg's face dips less)
 RIM_BAND = 0.01  # m above the rim within which a following labeller descends only where the peg fits
 RIM_HOVER = 0.005  # m above the rim where it centres a peg that does not fit yet
 
@@ -44,8 +45,6 @@ def fits_hole(across: torch.Tensor, yaw_error: torch.Tensor) -> torch.Tensor:
     yaw enters the hole: the offset and the turned square's growth (half width x yaw, to first order) within the
     clearance on a side."""
     return across + PEG_HALF_WIDTH * yaw_error.abs() < CLEARANCE / 2
-
-
 
 
 class PegInsertionExpert:
@@ -78,20 +77,22 @@ class PegInsertionExpert:
         self.target_yaw[unset] = (peg_yaw + wrap_angle(object_yaw(hole.q) - peg_yaw, math.pi / 2))[unset]
         yaw_error = wrap_angle(self.target_yaw - peg_yaw)
         approach_height = torch.full_like(tip[:, 2], HOLE_DEPTH + APPROACH_CLEARANCE)
+        may_descend = torch.ones_like(yaw_error, dtype=torch.bool)
         if self.follow_state:
             across = torch.linalg.norm(tip[:, :2] - hole.p[:, :2], dim=1)
             height = tip[:, 2] - HOLE_DEPTH  # above the rim
             funnel = (across < FOLLOW_ALIGN) & (yaw_error.abs() < FOLLOW_YAW) & (height < APPROACH_CLEARANCE + 0.01)
-            in_hole = (across < IN_HOLE) & (height < 0)
+            in_hole = (across < IN_HOLE) & (height < -IN_HOLE_DEPTH)
             near_rim = height < RIM_BAND
-            self.phase = (in_hole | (funnel & (~near_rim | fits_hole(across, yaw_error)))).long()
+            may_descend = in_hole | ~near_rim | fits_hole(across, yaw_error)
+            self.phase = (funnel & may_descend | in_hole).long()
             approach_height = torch.where(funnel & near_rim, HOLE_DEPTH + RIM_HOVER, approach_height)
         target = hole.p.clone()
         target[:, 2] = torch.where(self.phase == 0, approach_height,
                                    torch.full_like(target[:, 2], HOLE_DEPTH - INSERT_DEPTH - EXTRA_DEPTH))
         error = target - tip
         lined_up = (torch.linalg.norm(error[:, :2], dim=1) < ALIGN_TOLERANCE) & (yaw_error.abs() < YAW_TOLERANCE) \
-            & (error[:, 2].abs() < 0.004)
+            & (error[:, 2].abs() < 0.004) & may_descend
         self.phase = torch.where((self.phase == 0) & lined_up, torch.ones_like(self.phase), self.phase)
 
         step = (FEEDBACK_GAIN * error).clamp(-MAX_STEP, MAX_STEP)
