@@ -18,13 +18,20 @@ says where the expert is heading, and a policy can match the expert on the exper
 (causal confusion, de Haan et al., NeurIPS 2019); in closed loop it then goes wherever its first guess took
 it. Each query starts from a fresh memory (``reset``) and the same random seed, so a stochastic policy
 (Diffusion Policy) draws the same noise for the observed and the swapped input.
+
+``--true-target-episodes N`` (a BVCF policy) also runs N closed-loop validation episodes twice: as trained,
+and with its visual estimate of the servo target (and the arm state relative to it) replaced at every step by
+the true one, the scaffold's ``target_position`` read from the simulator (:meth:`bvcf.tasks.base.
+UR5eTableEnv.servo_target`). What the true target gains is what a perfect picture would; what it leaves is
+the learned control's.
 """
 
 from __future__ import annotations
 
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Iterator, Optional
 
 import torch
 from tensordict import TensorDict
@@ -56,6 +63,14 @@ class ProbeConfig:
     """the steps of each expert episode whose observations are probed"""
     out: Optional[Path] = None
     """also write the figures as JSON here"""
+    true_target_episodes: int = 0
+    """BVCF: also this many closed-loop validation episodes as trained and with the true servo target in place
+    of the visual estimate (0: none)"""
+
+
+def seeds_from(count: int) -> list[int]:
+    """The first ``count`` validation seeds (bvcf.seeds): a probe informs choices."""
+    return list(range(VALIDATION_SEEDS.start, VALIDATION_SEEDS.start + count))
 
 
 def partner_index(seeds: int, steps: int) -> torch.Tensor:
@@ -117,12 +132,60 @@ def expert_states(task: str, seeds: list[int], steps: tuple[int, ...], camera_si
     return torch.cat([p[0] for p in pairs]), torch.cat([p[1] for p in pairs]).float()
 
 
+@contextmanager
+def true_visual_target(policy, truth: Callable[[], torch.Tensor]) -> Iterator[None]:
+    """Within it, the BVCF policy inside ``policy`` (a scaffold's wrapping included) takes ``truth()`` (N, 3) for
+    its visual estimate of the servo target at every step, and the arm state relative to it; ValueError for a
+    policy without that estimate."""
+    from bvcf.model.policy import BVCFPolicy
+
+    inner = policy
+    while not isinstance(inner, BVCFPolicy):
+        if not hasattr(inner, "policy"):
+            raise ValueError(f"--true-target-episodes replaces BVCF's visual estimate; {type(policy).__name__} "
+                             f"has none")
+        inner = inner.policy
+    perceive = inner._perceive
+
+    def perceive_true(obs: TensorDict) -> dict:
+        seen = perceive(obs)
+        seen["estimate"] = truth().to(seen["estimate"])
+        seen["arm"] = inner._arm_state(obs, seen["estimate"])
+        return seen
+
+    inner._perceive = perceive_true
+    try:
+        yield
+    finally:
+        del inner._perceive  # the class's own again
+
+
+def true_target_successes(policy, task: str, seeds: list[int], camera_size: int) -> dict[str, int]:
+    """Closed-loop successes on ``seeds``: as trained, and with the true servo target for the estimate."""
+    from bvcf.envs import ManiSkillTorchRLEnv
+    from bvcf.rollout import run_episode
+
+    env = ManiSkillTorchRLEnv(task, camera_size=camera_size, seed=seeds[0])
+    base = env.maniskill_env.unwrapped
+    counts = {}
+    try:
+        for name in ("as trained", "true target"):
+            with true_visual_target(policy, base.servo_target) if name == "true target" else nullcontext():
+                counts[name] = sum(bool(run_episode(env, policy, seed)[0])
+                                   for seed in tqdm(seeds, desc=f"{name} on {task}", unit="ep", leave=False))
+    finally:
+        env.close()
+    return counts
+
+
 def probe(config: ProbeConfig) -> dict:
+    if config.true_target_episodes < 0:
+        raise ValueError(f"--true-target-episodes must be 0 or more, got {config.true_target_episodes}")
     policy, identity = load_policy(config.checkpoint)
     task = config.task or identity["task"]
     steps = tuple(sorted(set(config.steps)))
     partner = partner_index(config.seeds, len(steps))
-    seeds = list(range(VALIDATION_SEEDS.start, VALIDATION_SEEDS.start + config.seeds))
+    seeds = seeds_from(config.seeds)
     obs, expert_actions = expert_states(task, seeds, steps, int(identity.get("camera_size", POLICY_CAMERA_SIZE)))
     figures = swap_sensitivities(policy, obs, expert_actions, partner)
     result = dict(checkpoint=str(config.checkpoint), method=identity["method"], task=task, seeds=seeds,
@@ -131,6 +194,12 @@ def probe(config: ProbeConfig) -> dict:
           f"episodes; mean |difference| over the translation actions (controller units):")
     for name, value in figures.items():
         print(f"  {name:<22} {value:.3f}")
+    if config.true_target_episodes > 0:
+        episodes = seeds_from(config.true_target_episodes)
+        counts = true_target_successes(policy, task, episodes, int(identity.get("camera_size", POLICY_CAMERA_SIZE)))
+        result["true target successes"] = counts
+        print(f"  closed loop on {len(episodes)} validation seeds: {counts['as trained']} successes as trained, "
+              f"{counts['true target']} with the true servo target for its visual estimate")
     if config.out is not None:
         atomic_write_json(config.out, result)
     return result

@@ -315,6 +315,16 @@ class UR5eTableEnv(BaseEnv):
     visual_target_attribute = "obj"
     """the attribute holding the ``visual_target_actor``"""
 
+    def servo_target(self) -> torch.Tensor:
+        """(N, 3) m, world: the task scaffold's ``target_position`` label in the current state, the position of
+        the ``visual_target_actor``, or where a ``visual_held_actor`` is named, the TCP position that puts its
+        working point there (what :func:`bvcf.data.dataset.load_demonstrations` labels from recorded states)."""
+        target = self.target_pose()[:, :3]
+        if self.visual_held_actor is None:
+            return target
+        held = self.scene.actors[self.visual_held_actor].pose.raw_pose
+        return target + self.agent.tcp_pose.p - self.held_point(held)
+
     def _evaluate_task(self, fresh: torch.Tensor) -> dict[str, torch.Tensor]:
         """The task's own info; ``fresh`` marks the envs whose state is new since the last call."""
         return {}

@@ -6,7 +6,8 @@ from tensordict import TensorDict
 from test_model import fake_batch
 
 from bvcf.policy_interface import Policy
-from bvcf.probe import partner_index, swap_sensitivities
+from bvcf.model.policy import BVCFPolicy
+from bvcf.probe import partner_index, swap_sensitivities, true_visual_target
 
 
 class _Reads(Policy):
@@ -52,3 +53,37 @@ def test_a_policy_that_reads_only_the_image_has_no_state_sensitivity():
     assert figures["arm state sensitivity"] == 0.0
     assert figures["image sensitivity"] > 0.0
     assert figures["imitation error"] > 0.0
+
+
+def test_the_true_target_stands_in_for_bvcfs_estimate_only_within_and_only_for_bvcf():
+    torch.manual_seed(0)
+    policy = BVCFPolicy().eval()
+    obs = _states(seeds=2, steps=1)
+    own = policy.act(obs)["visual_target"]
+    truth = torch.tensor([[0.1, -0.2, 0.03], [-0.05, 0.1, 0.04]])
+    policy.reset()
+    with true_visual_target(policy, lambda: truth):
+        replaced = policy.act(obs)
+    torch.testing.assert_close(replaced["visual_target"], truth)
+    policy.reset()
+    torch.testing.assert_close(policy.act(obs)["visual_target"], own)  # the policy's own again outside
+    with pytest.raises(ValueError, match="BVCF's visual estimate"):
+        with true_visual_target(_Reads("rgb"), lambda: truth):
+            pass
+
+
+def test_the_live_servo_target_is_the_label_the_demonstrations_carry(tmp_path):
+    """The probe's true target and the scaffold's training label are one quantity: on insertion, the TCP
+    position that puts the peg's tip on the hole, from the live state and from the recorded one alike."""
+    from bvcf.data.dataset import load_demonstrations
+    from bvcf.data.demonstrations import CollectConfig, collect
+    from bvcf.envs import ManiSkillTorchRLEnv
+
+    demos = collect(CollectConfig(task="UR5ePegInsertion-v1", episodes=1, obs_mode="rgbd", camera_size=32,
+                                  out=tmp_path)).trajectory_path
+    label = load_demonstrations(demos)["target_position"][0]
+    env = ManiSkillTorchRLEnv("UR5ePegInsertion-v1", camera_size=32, seed=0)
+    env.reset()
+    live = env.maniskill_env.unwrapped.servo_target()[0]
+    env.close()
+    torch.testing.assert_close(live, label, atol=1e-5, rtol=0)
