@@ -169,8 +169,9 @@ def true_target_successes(policy, task: str, seeds: list[int], camera_size: int)
     base = env.maniskill_env.unwrapped
     counts = {}
     try:
-        for name in ("as trained", "true target"):
-            with true_visual_target(policy, base.servo_target) if name == "true target" else nullcontext():
+        for name, replacement in (("as trained", nullcontext()),
+                                  ("true target", true_visual_target(policy, base.servo_target))):
+            with replacement:
                 counts[name] = sum(bool(run_episode(env, policy, seed)[0])
                                    for seed in tqdm(seeds, desc=f"{name} on {task}", unit="ep", leave=False))
     finally:
@@ -186,7 +187,8 @@ def probe(config: ProbeConfig) -> dict:
     steps = tuple(sorted(set(config.steps)))
     partner = partner_index(config.seeds, len(steps))
     seeds = seeds_from(config.seeds)
-    obs, expert_actions = expert_states(task, seeds, steps, int(identity.get("camera_size", POLICY_CAMERA_SIZE)))
+    camera_size = int(identity.get("camera_size", POLICY_CAMERA_SIZE))
+    obs, expert_actions = expert_states(task, seeds, steps, camera_size)
     figures = swap_sensitivities(policy, obs, expert_actions, partner)
     result = dict(checkpoint=str(config.checkpoint), method=identity["method"], task=task, seeds=seeds,
                   steps=list(steps), **figures)
@@ -196,7 +198,7 @@ def probe(config: ProbeConfig) -> dict:
         print(f"  {name:<22} {value:.3f}")
     if config.true_target_episodes > 0:
         episodes = seeds_from(config.true_target_episodes)
-        counts = true_target_successes(policy, task, episodes, int(identity.get("camera_size", POLICY_CAMERA_SIZE)))
+        counts = true_target_successes(policy, task, episodes, camera_size)
         result["true target successes"] = counts
         print(f"  closed loop on {len(episodes)} validation seeds: {counts['as trained']} successes as trained, "
               f"{counts['true target']} with the true servo target for its visual estimate")

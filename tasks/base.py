@@ -315,15 +315,21 @@ class UR5eTableEnv(BaseEnv):
     visual_target_attribute = "obj"
     """the attribute holding the ``visual_target_actor``"""
 
+    @classmethod
+    def servo_target_from(cls, target_position: torch.Tensor, tcp_position: torch.Tensor,
+                          held_pose: Optional[torch.Tensor] = None) -> torch.Tensor:
+        """(N, 3) m, world: the task scaffold's ``target_position`` label, from the ``visual_target_actor``'s
+        position, the TCP's and the ``visual_held_actor``'s (N, 7) pose: the target itself, or where a held actor
+        is named, the TCP position that puts its working point there. One definition for the live state
+        (:meth:`servo_target`) and the recorded one (:func:`bvcf.data.dataset.load_demonstrations`)."""
+        if cls.visual_held_actor is None:
+            return target_position
+        return target_position + tcp_position - cls.held_point(held_pose)
+
     def servo_target(self) -> torch.Tensor:
-        """(N, 3) m, world: the task scaffold's ``target_position`` label in the current state, the position of
-        the ``visual_target_actor``, or where a ``visual_held_actor`` is named, the TCP position that puts its
-        working point there (what :func:`bvcf.data.dataset.load_demonstrations` labels from recorded states)."""
-        target = self.target_pose()[:, :3]
-        if self.visual_held_actor is None:
-            return target
-        held = self.scene.actors[self.visual_held_actor].pose.raw_pose
-        return target + self.agent.tcp_pose.p - self.held_point(held)
+        """(N, 3) m, world: :meth:`servo_target_from` in the current state."""
+        held = None if self.visual_held_actor is None else self.scene.actors[self.visual_held_actor].pose.raw_pose
+        return self.servo_target_from(self.target_pose()[:, :3], self.agent.tcp_pose.p, held)
 
     def _evaluate_task(self, fresh: torch.Tensor) -> dict[str, torch.Tensor]:
         """The task's own info; ``fresh`` marks the envs whose state is new since the last call."""

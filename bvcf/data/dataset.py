@@ -77,7 +77,7 @@ def load_demonstrations(path: Path, task: str = "<task>", first: Optional[int] =
         yaw_actors = _task_attribute(meta["env_info"]["env_id"], "visual_yaw_actors")
         yaw_period = _task_attribute(meta["env_info"]["env_id"], "visual_yaw_period")
         held_actor = _task_attribute(meta["env_info"]["env_id"], "visual_held_actor")
-        held_point = _task_attribute(meta["env_info"]["env_id"], "held_point")
+        servo_target_from = _task_attribute(meta["env_info"]["env_id"], "servo_target_from")
         with h5py.File(path, "r") as h5:
             unsafe = hdf5_external_reference(h5)
             if unsafe is not None:
@@ -103,10 +103,9 @@ def load_demonstrations(path: Path, task: str = "<task>", first: Optional[int] =
                                         step=torch.arange(steps), batch_size=[steps])
                 if target_actor is not None:
                     target = torch.from_numpy(group["env_states"]["actors"][target_actor][:steps, :3]).float()
-                    if held_actor is not None:
-                        held = torch.from_numpy(group["env_states"]["actors"][held_actor][:steps, :7]).float()
-                        target = target + td["tcp_pose"][:, :3].float() - held_point(held)
-                    episode_td["target_position"] = target
+                    held = None if held_actor is None else \
+                        torch.from_numpy(group["env_states"]["actors"][held_actor][:steps, :7]).float()
+                    episode_td["target_position"] = servo_target_from(target, td["tcp_pose"][:, :3].float(), held)
                 if yaw_actors is not None:
                     target, held = (torch.from_numpy(group["env_states"]["actors"][name][:steps, 3:7]).double()
                                     for name in yaw_actors)
