@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Optional
 
 import torch
@@ -165,3 +166,44 @@ class TargetLabelHead(nn.Module):
         :data:`TARGET_LABEL_WEIGHT`."""
         miss = (self(features, tcp_position) - label.float()) * 10.0
         return TARGET_LABEL_WEIGHT * (miss ** 2).sum(-1).mean()
+
+
+class YawLabelHead(nn.Module):
+    """An auxiliary head on a method's features: the task scaffold's ``target_yaw_error`` label, the turn (rad)
+    the held body needs about the vertical, modulo the task's ``period``. It predicts the unit vector of the
+    turn times 2 pi / period, which stays continuous where the symmetry wraps the angle. Every method that learns
+    from demonstrations has one where the scaffold offers the label; BVCF's yaw servo acts on its estimate."""
+
+    def __init__(self, dim: int, period: float, hidden: int = 64):
+        super().__init__()
+        if not 0 < period <= 2 * math.pi:
+            raise ValueError(f"the yaw label's period must be in (0, 2 pi] rad, got {period}")
+        self.period = float(period)
+        self.net = nn.Sequential(nn.Linear(dim, hidden), nn.ReLU(), nn.Linear(hidden, 2))
+
+    def vector(self, features: torch.Tensor) -> torch.Tensor:
+        """(B, dim) -> (B, 2): the estimated (cos, sin) of the turn times 2 pi / period."""
+        return self.net(features)
+
+    def turn(self, vector: torch.Tensor) -> torch.Tensor:
+        """(B, 2) :meth:`vector` -> (B,) rad, in [-period / 2, period / 2)."""
+        return torch.atan2(vector[:, 1], vector[:, 0]) * self.period / (2 * math.pi)
+
+    def loss(self, vector: torch.Tensor, label: torch.Tensor, weight: float = TARGET_LABEL_WEIGHT) -> torch.Tensor:
+        """``weight`` times the squared error of :meth:`vector` against the label's unit vector (a quarter of the
+        period off costs 2)."""
+        angle = label.float().reshape(-1) * (2 * math.pi / self.period)
+        return weight * ((vector - torch.stack([angle.cos(), angle.sin()], -1)) ** 2).sum(-1).mean()
+
+
+def label_losses(target_head: TargetLabelHead, yaw_head: Optional[YawLabelHead], features: torch.Tensor,
+                 tcp_position: torch.Tensor, labels: dict) -> dict:
+    """A baseline's auxiliary terms, by name (``loss_target``, ``loss_yaw``), for the scaffold's labels in
+    ``labels`` (name -> (B, ...) tensor, one per row of ``features``); a label the scaffold does not offer is not
+    in ``labels`` and gives no term."""
+    terms = {}
+    if "target_position" in labels:
+        terms["loss_target"] = target_head.loss(features, tcp_position, labels["target_position"])
+    if yaw_head is not None and "target_yaw_error" in labels:
+        terms["loss_yaw"] = yaw_head.loss(yaw_head.vector(features), labels["target_yaw_error"])
+    return terms

@@ -237,8 +237,10 @@ def policy_fields(config: TrainConfig) -> dict:
     task = task_class(config.task)
     # each method keeps the fields it has: the task's sentence (VLA), its goal input, image size, ...
     fields = {field: getattr(config, option) for option, field in METHOD_OPTIONS.items()}
+    scaffold = run_scaffold(config)
     fields.update(memory=config.window, instruction=task.instruction, image_size=config.camera_size,
                   task=config.task, goal=task_scaffold(config.task).goal,
+                  yaw_period=0.0 if scaffold is None else scaffold.yaw_period,
                   minibatch=min(250, config.rl_frames_per_batch))
     for switch, changes in ABLATIONS.items():
         if getattr(config, switch):

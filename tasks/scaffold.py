@@ -17,6 +17,7 @@ to :meth:`TaskScaffold.hold_target`, and holds the rotation still; the gripper s
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 from typing import Optional
 
@@ -52,6 +53,8 @@ class TaskScaffold:
         goal: the task gives ``goal_position`` (m, world), an input of every policy, and the hold carries there.
         hold_lift: m the hold point rises above the latch point after the wait (and the carry's height).
         labels: the privileged training labels of :data:`LABELS` that the task's demonstrations provide.
+        yaw_period: rad, the held body's symmetry about the vertical: it fits the target at every turn of this
+            period, and ``target_yaw_error`` is modulo it (0 where the scaffold offers no yaw label).
     """
 
     task: str
@@ -59,6 +62,7 @@ class TaskScaffold:
     goal: bool = False
     hold_lift: float = 0.0
     labels: tuple[str, ...] = ()
+    yaw_period: float = 0.0
 
     def __post_init__(self):
         unknown = set(self.labels) - set(LABELS)
@@ -66,6 +70,9 @@ class TaskScaffold:
             raise ValueError(f"unknown scaffold labels {sorted(unknown)}; valid: {', '.join(LABELS)}")
         if not 0.0 <= self.hold_lift <= 0.3:
             raise ValueError(f"hold_lift must be in [0, 0.3] m, got {self.hold_lift}")
+        if ("target_yaw_error" in self.labels) != (self.yaw_period > 0) or not 0 <= self.yaw_period <= 2 * math.pi:
+            raise ValueError(f"yaw_period must be in (0, 2 pi] with the target_yaw_error label and 0 without it, "
+                             f"got {self.yaw_period} with labels {self.labels}")
 
     @property
     def parts(self) -> tuple[str, ...]:
@@ -84,7 +91,8 @@ class TaskScaffold:
             raise ValueError(f"{self.task}: the goal carry is part of the hold; give hold with goal")
         hold = "hold" in parts
         return replace(self, hold=hold, goal="goal" in parts, hold_lift=self.hold_lift if hold else 0.0,
-                       labels=tuple(label for label in self.labels if label in parts))
+                       labels=tuple(label for label in self.labels if label in parts),
+                       yaw_period=self.yaw_period if "target_yaw_error" in parts else 0.0)
 
     def hold_target(self, latch_point: torch.Tensor, hold_steps: torch.Tensor, tcp: torch.Tensor,
                     goal: Optional[torch.Tensor] = None) -> torch.Tensor:
@@ -122,7 +130,8 @@ def scaffold_of(task_cls: type) -> TaskScaffold:
     labels = (("target_position",) if task_cls.visual_target_actor is not None else ()) + \
         (("target_yaw_error",) if task_cls.visual_yaw_actors is not None else ())
     return TaskScaffold(task=task, hold=hold, goal=goal, hold_lift=float(getattr(task_cls, "hold_lift", 0.0)) if hold
-                        else 0.0, labels=labels)
+                        else 0.0, labels=labels,
+                        yaw_period=float(task_cls.visual_yaw_period) if "target_yaw_error" in labels else 0.0)
 
 
 def step_latch(latched: torch.Tensor, points: torch.Tensor, counts: torch.Tensor, previous_gripper: torch.Tensor,

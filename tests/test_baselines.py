@@ -394,3 +394,28 @@ def test_with_white_balance_every_learned_method_sees_past_a_coloured_light(meth
                 losses.append(float(policy.loss(seen)["loss"]))
         misses[white_balance] = abs(losses[0] - losses[1]) / abs(losses[0])
     assert misses[True] < 5e-5 and misses[False] > 3 * misses[True], misses
+
+
+@pytest.mark.parametrize("method", ["bvcf", *LEARNED])
+def test_every_learned_method_learns_the_scaffolds_yaw_label_where_the_task_gives_one(method):
+    """The scaffold's ``target_yaw_error`` supervises a yaw head of each method alike (its term falls as the head
+    trains); without the label's period there is no head and no term."""
+    import math
+
+    torch.manual_seed(0)
+    small = dict(encoder="small") if method == "diffusion_policy" else {}  # the head's wiring, fast
+    policy = build_policy(method, method_config(method, yaw_period=math.pi / 2, **small))
+    batch = fake_batch(b=4, t=policy.window or 3, size=32)
+    batch["target_yaw_error"] = torch.tensor([-0.6, -0.2, 0.3, 0.7]).unsqueeze(1).expand(batch.batch_size).clone()
+    for sample in range(4):  # pictures that tell the samples apart, as a turned hole does
+        batch["observation", "rgb"][sample] = 30 + 60 * sample
+    before = float(policy.loss(batch)["loss_yaw"])
+    optimizer = torch.optim.Adam(policy.yaw_head.parameters(), lr=1e-2)
+    for _ in range(100):
+        loss = policy.loss(batch)["loss"]
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    assert float(policy.loss(batch)["loss_yaw"]) < 0.5 * before
+    bare = build_policy(method, method_config(method, **small))
+    assert bare.yaw_head is None and "loss_yaw" not in bare.loss(batch).keys()

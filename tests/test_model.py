@@ -498,3 +498,33 @@ def test_a_white_balanced_perception_sees_the_same_under_a_coloured_light_and_a_
                     for rgb in (obs["rgb"], cast)]
         misses[white_balance] = float((seen[0] - seen[1]).abs().max() / seen[0].abs().max())
     assert misses[False] > 0.02 and misses[True] < 0.01, misses
+
+
+def test_the_yaw_servo_turns_by_its_visual_estimate_at_a_gain_within_the_delays_bound():
+    """With the scaffold's yaw label (``yaw_period``) the rotation about the vertical is a servo on the visual
+    estimate of the turn: the same sign as the expert's law (the TCP's z axis points down), a per-step gain below
+    the bound of the delay the branch is designed for, and the same in ``act`` as over a training window."""
+    from bvcf.model.control import max_servo_gain
+    from bvcf.tasks.experts.pick_place import FEEDBACK_GAIN
+
+    torch.manual_seed(0)
+    period, turn = math.pi / 2, 0.3
+    policy = BVCFPolicy(BVCFConfig(yaw_period=period)).eval()
+    with torch.no_grad():
+        for layer in (policy.head[-1], policy.yaw_head.net[-1]):
+            layer.weight.zero_()
+        policy.head[-1].bias.zero_()
+        angle = torch.tensor(turn * 2 * math.pi / period)
+        policy.yaw_head.net[-1].bias.copy_(torch.stack([angle.cos(), angle.sin()]))
+    gain = float(policy.yaw_gain)
+    assert 0 < gain < max_servo_gain(policy.config.delay_steps)
+    window = fake_batch(b=2, t=4)["observation"]
+    with torch.no_grad():
+        stepped = torch.stack([policy.act(window[:, k])["action"] for k in range(4)], 1)
+        expected, *_ = policy.forward(window)
+    torch.testing.assert_close(stepped, expected, atol=1e-5, rtol=1e-5)
+    command = stepped[..., 5]
+    torch.testing.assert_close(command, torch.full_like(command, -gain * turn / policy.config.rot_scale))
+    assert float(command[0, 0]) * (-FEEDBACK_GAIN * turn) > 0  # the expert turns the same way
+    torch.testing.assert_close(stepped[..., 3:5], torch.zeros_like(stepped[..., 3:5]))
+    assert BVCFPolicy(BVCFConfig()).yaw_head is None

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import math
 from pathlib import Path
 
 import pytest
@@ -110,6 +111,9 @@ def test_each_task_states_its_scaffold_and_a_part_it_does_not_provide_is_refused
     with pytest.raises(ValueError, match=r"UR5eGrasp-v1 provides no goal .*offers: hold, target_position"):
         check_config(TrainConfig(scaffold_parts=("hold", "goal")))
     assert run_scaffold(TrainConfig(scaffold_parts=("hold",))).labels == ()
+    assert task_scaffold("UR5ePegInsertion-v1").yaw_period == pytest.approx(math.pi / 2)  # the square's symmetry
+    without_yaw = TrainConfig(task="UR5ePegInsertion-v1", scaffold_parts=("target_position",))
+    assert run_scaffold(without_yaw).yaw_period == 0.0 and policy_fields(without_yaw)["yaw_period"] == 0.0
     assert run_scaffold(TrainConfig(no_scaffold=True)) is None
 
 
@@ -135,6 +139,8 @@ def test_every_learned_method_gets_the_same_scaffold_and_the_same_inputs(task):
         policy, actor = build_actor(config, policy_config, run_scaffold(config))
         assert isinstance(actor, ScaffoldedPolicy) and actor.policy is policy
         inputs[method], scaffolds[method] = set(policy.required_keys), actor.scaffold
+        # the yaw label, where the task gives it, supervises a head of every method
+        assert (policy.yaw_head is not None) == (task == "UR5ePegInsertion-v1"), method
     assert len({frozenset(keys) for keys in inputs.values()}) == 1, inputs
     assert len(set(scaffolds.values())) == 1
     assert ("goal_position" in next(iter(inputs.values()))) == (task == "UR5eDynamicOps-v1")

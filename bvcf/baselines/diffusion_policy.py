@@ -43,8 +43,9 @@ from bvcf.model.perception import WHITE_BALANCE, VisualPerception
 from bvcf.envs import ACTION_DIM, policy_inputs
 from bvcf.policy_interface import Policy, register_policy
 
-from bvcf.layers import (ROBOT_STATE_KEYS, ChunkQueue, TargetLabelHead, conv_encoder, resnet18_encoder,
-                         robot_state, robot_state_size)
+from bvcf.layers import (ROBOT_STATE_KEYS, ChunkQueue, TargetLabelHead, YawLabelHead, conv_encoder, label_losses,
+                         resnet18_encoder, robot_state, robot_state_size)
+from bvcf.tasks.scaffold import LABELS
 
 
 @dataclass
@@ -73,6 +74,9 @@ class DiffusionPolicyConfig:
     ``ema_decay`` (the reference's inv_gamma 1, power 0.75); None: ``ema_decay`` from the first step"""
     goal: bool = False
     """the task gives ``goal_position``, an input of every observation step (set by bvcf.train)"""
+    yaw_period: float = 0.0
+    """rad, the period of the scaffold's ``target_yaw_error`` label, learned by an auxiliary head (set by
+    bvcf.train; 0: none)"""
     white_balance: bool = WHITE_BALANCE
     """the wrist RGB goes in white-balanced (:func:`bvcf.model.perception.gray_world`)"""
 
@@ -211,6 +215,7 @@ class DiffusionPolicy(Policy):
         self.required_keys = policy_inputs(c.goal)
         self.encoder = ObservationEncoder(c)
         self.target_head = TargetLabelHead(self.encoder.step_dim)
+        self.yaw_head = YawLabelHead(self.encoder.step_dim, c.yaw_period) if c.yaw_period > 0 else None
         self.denoiser = ConditionalUnet1D(ACTION_DIM, self.encoder.dim, c.down_dims, c.kernel_size, c.step_embed_dim)
         # the acting copy, an EMA of the trained weights; not trained itself
         self.ema = nn.ModuleDict(dict(encoder=copy.deepcopy(self.encoder), denoiser=copy.deepcopy(self.denoiser)))
@@ -277,13 +282,12 @@ class DiffusionPolicy(Policy):
         steps = torch.randint(0, c.train_steps, (actions.shape[0],), device=actions.device)
         noisy = self.train_scheduler.add_noise(actions, noise, steps)
         loss = F.mse_loss(self.denoiser(noisy, steps, cond), noise)
-        terms = dict(loss_task=loss.detach())
-        if "target_position" in batch.keys():  # the scaffold's label at the current (last observed) step
-            now = c.obs_horizon - 1
-            target = self.target_head.loss(features[:, now], obs["tcp_pose"][:, now, :3],
-                                           batch["target_position"][:, now])
-            loss = loss + target
-            terms["loss_target"] = target.detach()
+        now = c.obs_horizon - 1  # the scaffold's labels at the current (last observed) step
+        labels = {name: batch[name][:, now] for name in LABELS if name in batch.keys()}
+        auxiliary = label_losses(self.target_head, self.yaw_head, features[:, now], obs["tcp_pose"][:, now, :3],
+                                 labels)
+        terms = dict(loss_task=loss.detach(), **{name: term.detach() for name, term in auxiliary.items()})
+        loss = loss + sum(auxiliary.values())
         return TensorDict(loss=loss, **terms, batch_size=[])
 
     def optimizer(self, lr: float) -> torch.optim.Optimizer:

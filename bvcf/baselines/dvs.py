@@ -23,9 +23,10 @@ from torch import nn
 from bvcf.data.normalization import ObservationNormalizer
 from bvcf.envs import ACTION_DIM, policy_inputs
 from bvcf.model.perception import WHITE_BALANCE, VisualPerception
-from bvcf.layers import (ROBOT_STATE_KEYS, TargetLabelHead, conv_encoder, robot_state, robot_state_size,
-                         weighted_action_error)
+from bvcf.layers import (ROBOT_STATE_KEYS, TargetLabelHead, YawLabelHead, conv_encoder, label_losses, robot_state,
+                         robot_state_size, weighted_action_error)
 from bvcf.policy_interface import Policy, register_policy
+from bvcf.tasks.scaffold import LABELS
 
 
 @dataclass
@@ -35,6 +36,8 @@ class DVSConfig:
         hidden: MLP width.
         translation_weight: weight of the translation dimensions in the action error.
         goal: the task gives ``goal_position``, an input (set by bvcf.train).
+        yaw_period: rad, the period of the scaffold's ``target_yaw_error`` label, learned by an auxiliary head
+            (set by bvcf.train; 0: none).
         white_balance: the wrist RGB goes in white-balanced (:func:`bvcf.model.perception.gray_world`).
     """
 
@@ -42,6 +45,7 @@ class DVSConfig:
     hidden: int = 256
     translation_weight: float = 10.0
     goal: bool = False
+    yaw_period: float = 0.0
     white_balance: bool = WHITE_BALANCE
 
     added_fields: ClassVar[dict] = dict(white_balance=False)
@@ -61,6 +65,7 @@ class DVSPolicy(Policy):
         self.head = nn.Sequential(nn.Linear(features, c.hidden), nn.ReLU(),
                                   nn.Linear(c.hidden, c.hidden), nn.ReLU(), nn.Linear(c.hidden, ACTION_DIM))
         self.target_head = TargetLabelHead(features)
+        self.yaw_head = YawLabelHead(features, c.yaw_period) if c.yaw_period > 0 else None
 
     def features(self, obs: TensorDict) -> torch.Tensor:
         """(B,) observations -> (B, F): image features and the robot's state."""
@@ -88,10 +93,8 @@ class DVSPolicy(Policy):
         action = torch.tanh(self.head(features))
         loss = weighted_action_error(action, batch["action"].reshape(-1, ACTION_DIM).float(),
                                      self.config.translation_weight)
-        terms = dict(loss_task=loss.detach())
-        if "target_position" in batch.keys():
-            terms["loss_target"] = self.target_head.loss(features, flat["tcp_pose"][:, :3],
-                                                         batch["target_position"].reshape(-1, 3))
-            loss = loss + terms["loss_target"]
-            terms["loss_target"] = terms["loss_target"].detach()
+        labels = {name: batch[name].flatten(0, 1) for name in LABELS if name in batch.keys()}
+        auxiliary = label_losses(self.target_head, self.yaw_head, features, flat["tcp_pose"][:, :3], labels)
+        terms = dict(loss_task=loss.detach(), **{name: term.detach() for name, term in auxiliary.items()})
+        loss = loss + sum(auxiliary.values())
         return TensorDict(loss=loss, **terms, batch_size=[])

@@ -46,8 +46,10 @@ from torch import nn
 from bvcf.data.normalization import ObservationNormalizer
 from bvcf.model.perception import WHITE_BALANCE, VisualPerception
 from bvcf.envs import ACTION_DIM, policy_inputs
-from bvcf.layers import ROBOT_STATE_KEYS, ChunkQueue, TargetLabelHead, robot_state, robot_state_size
+from bvcf.layers import (ROBOT_STATE_KEYS, ChunkQueue, TargetLabelHead, YawLabelHead, label_losses, robot_state,
+                         robot_state_size)
 from bvcf.policy_interface import Policy, register_policy
+from bvcf.tasks.scaffold import LABELS
 
 SENTENCE_DIM = 384  # all-MiniLM-L6-v2
 
@@ -116,6 +118,9 @@ class VLAFusionConfig:
     every learned method gets) beside the image and instruction tokens"""
     goal: bool = False
     """the task gives ``goal_position`` (set by bvcf.train)"""
+    yaw_period: float = 0.0
+    """rad, the period of the scaffold's ``target_yaw_error`` label, learned by an auxiliary head (set by
+    bvcf.train; 0: none)"""
     white_balance: bool = WHITE_BALANCE
     """the wrist RGB goes in white-balanced (:func:`bvcf.model.perception.gray_world`)"""
     chunk: int = 8
@@ -154,6 +159,7 @@ class VLAFusionPolicy(Policy):
             if c.state_dropout > 0:
                 self.absent_state = nn.Parameter(torch.randn(c.dim) * 0.02)
         self.target_head = TargetLabelHead(c.dim)
+        self.yaw_head = YawLabelHead(c.dim, c.yaw_period) if c.yaw_period > 0 else None
         self.action_queries = nn.Parameter(torch.randn(c.chunk * ACTION_DIM, c.dim) * 0.02)
         self.type_embedding = nn.Parameter(torch.randn(4, c.dim) * 0.02)  # vision, language, state, action
         self.fusion = _encoder(c.dim, c.heads, c.fusion_layers)
@@ -228,10 +234,10 @@ class VLAFusionPolicy(Policy):
         c = self.config
         if c.chunk > 1:  # a window is one sample: its first observation and the chunk of actions from it
             obs, actions = batch["observation"][:, 0], batch["action"][:, : c.chunk]
-            label = batch["target_position"][:, 0] if "target_position" in batch.keys() else None
+            labels = {name: batch[name][:, 0] for name in LABELS if name in batch.keys()}
         else:
             obs, actions = batch["observation"].reshape(-1), batch["action"].reshape(-1, 1, ACTION_DIM)
-            label = batch["target_position"].reshape(-1, 3) if "target_position" in batch.keys() else None
+            labels = {name: batch[name].flatten(0, 1) for name in LABELS if name in batch.keys()}
         target = self.tokenizer.encode(actions).flatten(1)  # (N, chunk * 7)
         drop = None
         if c.state_token and c.state_dropout > 0:
@@ -239,9 +245,9 @@ class VLAFusionPolicy(Policy):
         logits, tokens = self.logits(obs, with_tokens=True, drop_state=drop)
         loss = F.cross_entropy(logits.reshape(-1, c.bins), target.reshape(-1))
         accuracy = (logits.argmax(-1) == target).float().mean()
-        terms = dict(loss_task=loss.detach(), token_accuracy=accuracy.detach())
-        if label is not None:  # the scaffold's label, from the mean of the fused tokens
-            target_loss = self.target_head.loss(tokens.mean(1), obs["tcp_pose"][:, :3], label)
-            loss = loss + target_loss
-            terms["loss_target"] = target_loss.detach()
+        # the scaffold's labels, from the mean of the fused tokens
+        auxiliary = label_losses(self.target_head, self.yaw_head, tokens.mean(1), obs["tcp_pose"][:, :3], labels)
+        terms = dict(loss_task=loss.detach(), token_accuracy=accuracy.detach(),
+                     **{name: term.detach() for name, term in auxiliary.items()})
+        loss = loss + sum(auxiliary.values())
         return TensorDict(loss=loss, **terms, batch_size=[])

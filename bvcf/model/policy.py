@@ -7,7 +7,9 @@ the task controller's normalised ``pd_ee_delta_pose`` command (3 translation,
 3 rotation, gripper): the translation is the control branch's velocity
 command ``v_cmd`` (servoing to the visual target) over one control step, plus
 the head's correction from the fused GAT-TF state; rotation and gripper come
-from the head. The policy knows no task: what a task tells every method alike
+from the head, and where the task scaffold labels the turn a held body needs
+(``target_yaw_error``) the rotation about the vertical is a servo on its
+visual estimate plus the head's correction. The policy knows no task: what a task tells every method alike
 (the hold, the goal carry, privileged training labels) is the task scaffold's
 (:mod:`bvcf.scaffold`), which wraps this policy as it wraps every baseline.
 Proprioceptive and F/T inputs of the encoders are normalised with the
@@ -38,6 +40,7 @@ exists).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import ClassVar, Optional
 
@@ -50,10 +53,11 @@ from bvcf.agents.ur5e.kinematics import position_jacobian
 
 from bvcf.data.normalization import ObservationNormalizer
 from bvcf.envs import ACTION_DIM, COMMAND_HISTORY, GOAL_SIZE, policy_inputs, state_size
-from bvcf.layers import weighted_action_error
+from bvcf.layers import YawLabelHead, weighted_action_error
 from bvcf.policy_interface import Policy, register_policy
 
-from .control import SlidingModeImpedance, lyapunov, lyapunov_hinge, visual_error_correction, wrench_to_world
+from .control import (SlidingModeImpedance, lyapunov, lyapunov_hinge, max_servo_gain, visual_error_correction,
+                      wrench_to_world)
 from .fusion import FUSION_MODES, UAAF
 from .gat_tf import GATTemporalFusion
 from .perception import WHITE_BALANCE, VisualPerception, normalize_pixels
@@ -88,6 +92,11 @@ class BVCFConfig:
             fitted by its Gaussian negative log-likelihood against the scaffold's ``target_position`` label; off,
             the keypoints' spatial spread, which nothing ties to the estimate's error.
         goal: the task gives ``goal_position`` (m, world), an input of the joint node relative to the TCP.
+        yaw_period: rad, the period of the task scaffold's ``target_yaw_error`` label (set by bvcf.train where
+            the scaffold offers it; 0: none). With it, perception's features give a visual estimate of the turn
+            the held body needs (:class:`bvcf.layers.YawLabelHead`, learned against the label in L_task), and
+            the rotation about the vertical is a servo on that estimate plus the head's correction, as the
+            translation is a servo on the target estimate plus the head's.
     Loss:
         lambda_1: weight of L_stab (eq. 18).
         lambda_2: weight of L_recon (eq. 18).
@@ -98,6 +107,7 @@ class BVCFConfig:
         beta: UAAF temperature (eq. 13).
         control_dt: s per control step.
         pos_scale: m per unit of the normalised translation action.
+        rot_scale: rad per unit of the normalised rotation action.
         impedance_yield: m, the most a contact force (beyond 5 N) may move the impedance target (eq. 8); 0 off.
         lateral_offset: m, the most the learned target offset moves x_d across (x, y) from the visual target.
         joint_dropout: the probability that a training step's joint node (arm state: joint positions and
@@ -137,6 +147,7 @@ class BVCFConfig:
     target_filter: bool = False
     calibrated_uncertainty: bool = True
     goal: bool = False
+    yaw_period: float = 0.0
     # loss
     lambda_1: float = 0.1
     lambda_2: float = 0.1
@@ -146,6 +157,7 @@ class BVCFConfig:
     beta: float = 1.0
     control_dt: float = 0.05
     pos_scale: float = 0.1
+    rot_scale: float = 0.1
     impedance_yield: float = 0.0
     lateral_offset: float = 0.2
     delay_steps: int = 1
@@ -173,7 +185,9 @@ class BVCFConfig:
                 raise ValueError(f"BVCFConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         if not (isinstance(self.delay_steps, int) and 0 <= self.delay_steps <= 10):
             raise ValueError(f"BVCFConfig.delay_steps must be an integer in [0, 10], got {self.delay_steps!r}")
-        for name in ("control_dt", "pos_scale"):
+        if not 0 <= self.yaw_period <= 2 * math.pi:
+            raise ValueError(f"BVCFConfig.yaw_period must be in [0, 2 pi] rad, got {self.yaw_period!r}")
+        for name in ("control_dt", "pos_scale", "rot_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"BVCFConfig.{name} must be > 0, got {getattr(self, name)!r}")
 
@@ -207,6 +221,9 @@ class BVCFPolicy(Policy):
         self.desired_features = nn.Parameter(torch.zeros(c.num_keypoints, 2))  # s_v* of eq. 11
         self.control = SlidingModeImpedance(dt=c.control_dt, feature_dim=c.feature_dim, max_yield=c.impedance_yield,
                                             delay_steps=c.delay_steps)
+        self.yaw_head = YawLabelHead(c.feature_dim, c.yaw_period) if c.yaw_period > 0 else None
+        if self.yaw_head is not None:  # the yaw servo's gain, below the delay's bound as the translation servo's
+            self.raw_yaw_servo = nn.Parameter(torch.logit(torch.tensor(0.88)))
         control_dim = 3 + 3 + 3 + 1 + (COMMAND_HISTORY * ACTION_DIM if c.inflight_commands else 0)  # u, s, e_f, V
         self.uaaf = UAAF(c.feature_dim, control_dim, c.feature_dim, c.beta, mode=c.fusion)
         joint_inputs = arm_size + state_size(("qvel",)) + (GOAL_SIZE if c.goal else 0)
@@ -259,9 +276,14 @@ class BVCFPolicy(Policy):
                                              self._to_control(per.keypoint_depth), rotation_wc)
         # the correction is a small servo term: bound it to the scale of the workspace
         correction = 0.05 * torch.tanh(correction / 0.05)
+        yaw_vector = yaw_turn = None
+        if self.yaw_head is not None:
+            yaw_vector = self.yaw_head.vector(per.features)
+            yaw_turn = self._to_control(self.yaw_head.turn(yaw_vector))
         return dict(per=per, estimate=estimate, estimate_log_var=estimate_log_var, arm=arm,
                     sigma_v=self._to_control(sigma_v), features=features, offset=offset, x=tcp[:, :3],
-                    x_dot=x_dot, force_world=force_world, correction=correction)
+                    x_dot=x_dot, force_world=force_world, correction=correction, yaw_vector=yaw_vector,
+                    yaw_turn=yaw_turn)
 
     def _arm_state(self, obs: TensorDict, estimate: torch.Tensor) -> torch.Tensor:
         """The arm's state the joint node and the target offset read: normalised joint positions and TCP pose,
@@ -330,7 +352,7 @@ class BVCFPolicy(Policy):
         return dict(per=seen["per"], ctrl=ctrl, x_f=x_f, w_v=w_v, w_c=w_c, nodes=nodes, x_dot=seen["x_dot"],
                     target=target, estimate=seen["estimate"], estimate_log_var=seen["estimate_log_var"],
                     fused_estimate=fused, force_world=seen["force_world"], correction=seen["correction"],
-                    x=seen["x"])
+                    x=seen["x"], yaw_vector=seen["yaw_vector"], yaw_turn=seen["yaw_turn"])
 
     def _act_graph(self, obs: TensorDict, history: torch.Tensor, counts: torch.Tensor, prior: torch.Tensor,
                    first: torch.Tensor) -> dict:
@@ -347,7 +369,7 @@ class BVCFPolicy(Policy):
         updated, attention = self.temporal.attend(step["nodes"])
         history = torch.cat([history[:, 1:], self.temporal.step_input(updated)[:, None]], 1)
         out = self.temporal.window_output(history, counts)
-        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd)
+        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["yaw_turn"])
         per, ctrl = step["per"], step["ctrl"]
         return dict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=seen["sigma_v"], sigma_c=ctrl.sigma_c,
                     V=ctrl.V, keypoints=per.keypoints_pixel, visual_target=step["estimate"],
@@ -375,14 +397,29 @@ class BVCFPolicy(Policy):
         step = self._step_features(flat, window=(b, t))
         out, attention, state = self.temporal(step["nodes"].view(b, t, *step["nodes"].shape[1:]), state)
         raw = self.head(torch.cat([out, step["x_f"].view(b, t, -1)], -1))
-        return self._action(raw, step["ctrl"].v_cmd.view(b, t, 3)), step, attention, state
+        yaw_turn = None if step["yaw_turn"] is None else step["yaw_turn"].view(b, t)
+        return self._action(raw, step["ctrl"].v_cmd.view(b, t, 3), yaw_turn), step, attention, state
 
-    def _action(self, head: torch.Tensor, v_cmd: torch.Tensor) -> torch.Tensor:
+    @property
+    def yaw_gain(self) -> torch.Tensor:
+        """The yaw servo's per-step gain: the fraction of the estimated turn commanded per control step, below
+        :func:`.control.max_servo_gain` of ``delay_steps`` (the rotation about the vertical is the same delayed
+        integrator as each translation axis)."""
+        return max_servo_gain(self.config.delay_steps) * torch.sigmoid(self.raw_yaw_servo)
+
+    def _action(self, head: torch.Tensor, v_cmd: torch.Tensor, yaw_turn: Optional[torch.Tensor] = None
+                ) -> torch.Tensor:
         """The control branch's velocity command as the translation step, plus the head's correction;
-        rotation and gripper from the head. Normalised to the controller's [-1, 1]."""
+        rotation and gripper from the head, and with the yaw servo (``yaw_turn``, rad) its step added to the
+        rotation about the vertical (the TCP's z axis points down, so a positive turn is a negative command).
+        Normalised to the controller's [-1, 1]."""
         c = self.config
         translation = v_cmd * c.control_dt / c.pos_scale + torch.tanh(head[..., :3])
-        return torch.cat([translation.clamp(-1, 1), torch.tanh(head[..., 3:])], -1)
+        rotation = torch.tanh(head[..., 3:6])
+        if yaw_turn is not None:
+            servo = -self.yaw_gain * yaw_turn / c.rot_scale
+            rotation = torch.cat([rotation[..., :2], rotation[..., 2:] + servo[..., None]], -1)
+        return torch.cat([translation.clamp(-1, 1), rotation.clamp(-1, 1), torch.tanh(head[..., 6:])], -1)
 
     # the policy interface -------------------------------------------------------
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
@@ -448,6 +485,10 @@ class BVCFPolicy(Policy):
             if c.calibrated_uncertainty:  # Sigma_v: the Gaussian likelihood of the estimate's actual miss
                 loss_task = loss_task + F.gaussian_nll_loss(step["estimate"].detach() * 10.0, label * 10.0,
                                                             step["estimate_log_var"].exp())
+        terms = {}
+        if self.yaw_head is not None and "target_yaw_error" in batch.keys():  # eq. 19 on the yaw estimate
+            terms["loss_yaw"] = self.yaw_head.loss(step["yaw_vector"], batch["target_yaw_error"], weight=1.0)
+            loss_task = loss_task + terms["loss_yaw"]
         loss_stab = self.stability_hinge(step, action.reshape(b * t, -1)).mean()
         image = self.perception.seen_image(obs["rgb"].reshape(b * t, *obs["rgb"].shape[2:]),
                                            obs["depth"].reshape(b * t, *obs["depth"].shape[2:]))
@@ -455,7 +496,8 @@ class BVCFPolicy(Policy):
         loss_recon = F.mse_loss(reconstruction, F.adaptive_avg_pool2d(image, reconstruction.shape[-2:]))
         total = loss_task + c.lambda_1 * loss_stab + c.lambda_2 * loss_recon
         return TensorDict(loss=total, loss_task=loss_task, loss_stab=loss_stab, loss_recon=loss_recon,
-                          w_v=step["w_v"].mean().detach(), batch_size=[])
+                          w_v=step["w_v"].mean().detach(), **{name: term.detach() for name, term in terms.items()},
+                          batch_size=[])
 
     def stability_hinge(self, step: dict, action: torch.Tensor) -> torch.Tensor:
         """Eq. 20 per sample, in discrete form: the surface s of the step with its target detached, and
