@@ -24,6 +24,11 @@ and with its visual estimate of the servo target (and the arm state relative to 
 the true one, the scaffold's ``target_position`` read from the simulator (:meth:`bvcf.tasks.base.
 UR5eTableEnv.servo_target`). What the true target gains is what a perfect picture would; what it leaves is
 the learned control's.
+
+``--expert-part-episodes N`` (any learned policy) runs N closed-loop validation episodes as trained and, for
+each part of ``--expert-parts`` (``translation``, ``rotation``), with that part of every command replaced by
+the task's privileged expert's (the state-following one DAgger labels with). A part whose replacement turns
+failures into successes is the one the policy has not learned.
 """
 
 from __future__ import annotations
@@ -49,6 +54,8 @@ from bvcf.tasks.experts import EXPERTS, run_expert_episode
 INPUT_GROUPS = {"image": ("rgb", "depth"), "arm state": ("qpos", "qvel", "tcp_pose")}
 """the observation keys swapped together, by the name the report gives them"""
 TRANSLATION = slice(0, 3)
+ACTION_PARTS = {"translation": TRANSLATION, "rotation": slice(3, 6)}
+"""the parts of a command ``--expert-parts`` can take from the expert, by name"""
 
 
 @dataclass
@@ -66,6 +73,12 @@ class ProbeConfig:
     true_target_episodes: int = 0
     """BVCF: also this many closed-loop validation episodes as trained and with the true servo target in place
     of the visual estimate (0: none)"""
+    expert_part_episodes: int = 0
+    """also this many closed-loop validation episodes as trained and with each of --expert-parts taken from the
+    expert (0: none)"""
+    expert_parts: tuple[str, ...] = tuple(ACTION_PARTS)
+    """the parts of the command (translation, rotation) that --expert-part-episodes takes from the expert, one
+    at a time"""
 
 
 def seeds_from(count: int) -> list[int]:
@@ -160,19 +173,49 @@ def true_visual_target(policy, truth: Callable[[], torch.Tensor]) -> Iterator[No
         del inner._perceive  # the class's own again
 
 
-def true_target_successes(policy, task: str, seeds: list[int], camera_size: int) -> dict[str, int]:
-    """Closed-loop successes on ``seeds``: as trained, and with the true servo target for the estimate."""
+class WithExpertPart:
+    """``policy`` acting with the ``part`` (:data:`ACTION_PARTS`) of each command replaced by ``expert``'s, a
+    task expert that reads the state at every step (``follow_state``)."""
+
+    def __init__(self, policy, expert, part: str):
+        self.policy, self.expert, self.part = policy, expert, ACTION_PARTS[part]
+
+    def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
+        self.policy.reset(env_ids)
+        self.expert.reset()
+
+    def act(self, obs: TensorDict) -> TensorDict:
+        out = self.policy.act(obs)
+        action = out["action"].clone()
+        action[:, self.part] = self.expert.act()[:, self.part].to(action)
+        out["action"] = action
+        self.policy.executed(action)
+        return out
+
+
+def closed_loop_successes(policy, task: str, seeds: list[int], camera_size: int, true_target: bool = False,
+                          expert_parts: tuple[str, ...] = ()) -> dict[str, int]:
+    """Closed-loop successes on ``seeds``: as trained, with ``true_target`` also with the true servo target for
+    the estimate (:func:`true_visual_target`), and with each of ``expert_parts`` taken from the expert."""
     from bvcf.envs import ManiSkillTorchRLEnv
     from bvcf.rollout import run_episode
 
+    unknown = [part for part in expert_parts if part not in ACTION_PARTS]
+    if unknown:
+        raise ValueError(f"unknown --expert-parts {unknown}; valid: {', '.join(ACTION_PARTS)}")
     env = ManiSkillTorchRLEnv(task, camera_size=camera_size, seed=seeds[0])
     base = env.maniskill_env.unwrapped
+    variants = [("as trained", nullcontext(), policy)]
+    if true_target:
+        variants.append(("true target", true_visual_target(policy, base.servo_target), policy))
+    for part in expert_parts:
+        expert = EXPERTS[task](env.maniskill_env, follow_state=True)
+        variants.append((f"expert {part}", nullcontext(), WithExpertPart(policy, expert, part)))
     counts = {}
     try:
-        for name, replacement in (("as trained", nullcontext()),
-                                  ("true target", true_visual_target(policy, base.servo_target))):
+        for name, replacement, actor in variants:
             with replacement:
-                counts[name] = sum(bool(run_episode(env, policy, seed)[0])
+                counts[name] = sum(bool(run_episode(env, actor, seed)[0])
                                    for seed in tqdm(seeds, desc=f"{name} on {task}", unit="ep", leave=False))
     finally:
         env.close()
@@ -180,8 +223,12 @@ def true_target_successes(policy, task: str, seeds: list[int], camera_size: int)
 
 
 def probe(config: ProbeConfig) -> dict:
-    if config.true_target_episodes < 0:
-        raise ValueError(f"--true-target-episodes must be 0 or more, got {config.true_target_episodes}")
+    for name in ("true_target_episodes", "expert_part_episodes"):
+        if getattr(config, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(config, name)}")
+    unknown = [part for part in config.expert_parts if part not in ACTION_PARTS]
+    if unknown:
+        raise ValueError(f"unknown --expert-parts {unknown}; valid: {', '.join(ACTION_PARTS)}")
     policy, identity = load_policy(config.checkpoint)
     task = config.task or identity["task"]
     steps = tuple(sorted(set(config.steps)))
@@ -198,10 +245,17 @@ def probe(config: ProbeConfig) -> dict:
         print(f"  {name:<22} {value:.3f}")
     if config.true_target_episodes > 0:
         episodes = seeds_from(config.true_target_episodes)
-        counts = true_target_successes(policy, task, episodes, camera_size)
+        counts = closed_loop_successes(policy, task, episodes, camera_size, true_target=True)
         result["true target successes"] = counts
         print(f"  closed loop on {len(episodes)} validation seeds: {counts['as trained']} successes as trained, "
               f"{counts['true target']} with the true servo target for its visual estimate")
+    if config.expert_part_episodes > 0:
+        episodes = seeds_from(config.expert_part_episodes)
+        counts = closed_loop_successes(policy, task, episodes, camera_size, expert_parts=config.expert_parts)
+        result["expert part successes"] = counts
+        taken = ", ".join(f"{counts[f'expert {part}']} with the expert's {part}" for part in config.expert_parts)
+        print(f"  closed loop on {len(episodes)} validation seeds: {counts['as trained']} successes as trained, "
+              f"{taken}")
     if config.out is not None:
         atomic_write_json(config.out, result)
     return result

@@ -7,7 +7,7 @@ from test_model import fake_batch
 
 from bvcf.policy_interface import Policy
 from bvcf.model.policy import BVCFPolicy
-from bvcf.probe import partner_index, swap_sensitivities, true_visual_target
+from bvcf.probe import WithExpertPart, partner_index, probe, swap_sensitivities, true_visual_target
 
 
 class _Reads(Policy):
@@ -87,3 +87,51 @@ def test_the_live_servo_target_is_the_label_the_demonstrations_carry(tmp_path):
     live = env.maniskill_env.unwrapped.servo_target()[0]
     env.close()
     torch.testing.assert_close(live, label, atol=1e-5, rtol=0)
+
+
+class _Fixed(Policy):
+    """The same command at every step; remembers what it was told was executed."""
+
+    def __init__(self, action):
+        super().__init__()
+        self.action, self.told = action, None
+
+    def reset(self, env_ids=None):
+        self.told = None
+
+    def act(self, obs):
+        return TensorDict(action=self.action.expand(obs.batch_size[0], 7).clone(), batch_size=obs.batch_size)
+
+    def executed(self, action):
+        self.told = action.clone()
+
+
+class _Expert:
+    def __init__(self, action):
+        self.action, self.resets = action, 0
+
+    def reset(self):
+        self.resets += 1
+
+    def act(self):
+        return self.action.clone()
+
+
+@pytest.mark.parametrize("part, taken", [("translation", slice(0, 3)), ("rotation", slice(3, 6))])
+def test_an_expert_part_replaces_that_part_of_each_command_and_the_policy_hears_what_ran(part, taken):
+    own, expert = torch.full((1, 7), 0.5), _Expert(torch.full((1, 7), -0.25))
+    actor = WithExpertPart(_Fixed(own), expert, part)
+    actor.reset()
+    action = actor.act(TensorDict(batch_size=[1]))["action"]
+    expected = own.clone()
+    expected[:, taken] = -0.25
+    torch.testing.assert_close(action, expected)
+    torch.testing.assert_close(actor.policy.told, expected)
+    assert expert.resets == 1
+
+
+def test_the_probe_refuses_an_unknown_expert_part_before_it_runs_anything(tmp_path):
+    from bvcf.probe import ProbeConfig
+
+    with pytest.raises(ValueError, match="unknown --expert-parts.*valid: translation, rotation"):
+        probe(ProbeConfig(checkpoint=tmp_path / "none.pt", expert_parts=("gripper",)))
