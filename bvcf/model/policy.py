@@ -9,8 +9,9 @@ command ``v_cmd`` (servoing to the visual target) over one control step, plus
 the head's correction from the fused GAT-TF state; rotation and gripper come
 from the head, and where the task scaffold labels the turn a held body needs
 (``target_yaw_error``) the rotation about the vertical is a servo on its
-visual estimate plus the head's correction. The policy knows no task: what a task tells every method alike
-(the hold, the goal carry, privileged training labels) is the task scaffold's
+visual estimate plus the head's correction. The policy knows no task: what a
+task tells every method alike (the hold, the goal carry, privileged training
+labels, the held body's symmetry) is the task scaffold's
 (:mod:`bvcf.scaffold`), which wraps this policy as it wraps every baseline.
 Proprioceptive and F/T inputs of the encoders are normalised with the
 demonstrations' statistics (``fit_to_data``).
