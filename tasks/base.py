@@ -339,6 +339,12 @@ class UR5eTableEnv(BaseEnv):
         """(N,) the contact force whose peak the task reports, N."""
         return torch.zeros(self.num_envs, device=self.device)
 
+    def can_still_succeed(self) -> torch.Tensor:
+        """(N,) bool: whether the episode can still end in success. False once the task has lost what nothing
+        gives back (the peg out of the hand on insertion, where no expert regrasps): a state past it has no
+        label worth learning, so DAgger stops labelling there. True throughout by default."""
+        return torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+
     def finger_contact_force(self) -> torch.Tensor:
         """(N,) the larger net contact force on the two fingers."""
         return torch.linalg.norm(self.agent.pad_contact_forces(), dim=-1).max(1).values

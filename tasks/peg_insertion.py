@@ -28,6 +28,7 @@ HOLE_REGION_CENTER = (-0.1, 0.0)
 HOLE_REGION_HALF = (0.08, 0.12)
 HOLE_YAW_RANGE = math.pi / 4  # a square hole repeats every quarter turn
 APPROACH_CLEARANCE = 0.03  # m above the rim, the reference path's pre-insertion point
+HELD_RADIUS = 0.06  # m from the TCP to the peg's centre within which the peg is in the hand
 
 
 @register_env("UR5ePegInsertion-v1", max_episode_steps=150)
@@ -146,6 +147,11 @@ class UR5ePegInsertionEnv(UR5eTableEnv):
 
     def _task_contact_force(self) -> torch.Tensor:
         return torch.linalg.norm(self.scene.get_pairwise_contact_forces(self.peg, self.fixture), dim=1)
+
+    def can_still_succeed(self) -> torch.Tensor:
+        """The peg is still in the hand: its centre within ``HELD_RADIUS`` of the TCP (a held peg's is 2-3 cm
+        below it, less where it has slipped up the jaws). A dropped peg is never picked up again."""
+        return torch.linalg.norm(self.peg.pose.p - self.agent.tcp_pose.p, dim=1) < HELD_RADIUS
 
     def _get_obs_extra(self, info: dict):
         obs = super()._get_obs_extra(info)

@@ -9,10 +9,12 @@ import json
 import h5py
 import pytest
 import torch
+from tensordict import TensorDict
 
 from bvcf.data.demonstrations import CollectConfig, collect
 from bvcf.data.dagger import DAGGER_SEED_BASE, dagger_seed, round_file
 from bvcf.data.dataset import LABEL_DATASET, load_demonstrations
+from bvcf.policy_interface import Policy
 from bvcf.train import TrainConfig, check_config, train
 
 
@@ -99,3 +101,34 @@ def test_dagger_rounds_roll_out_at_the_level_asked_for(noisy_demos, tmp_path):
     assert meta["env_info"]["env_kwargs"]["disturbance"] == "strong"
     with pytest.raises(ValueError, match="--dagger-level must be one of none"):
         check_config(dataclasses.replace(config, dagger_level="stormy"))
+
+
+class _Still(Policy):
+    """Keeps the arm still, the gripper open (``opens``: the peg falls out of the hand) or closed."""
+
+    def __init__(self, opens: bool):
+        super().__init__()
+        self.gripper = 1.0 if opens else -1.0
+
+    def reset(self, env_ids=None):
+        pass
+
+    def act(self, obs):
+        action = torch.zeros(obs.batch_size[0], 7)
+        action[:, 6] = self.gripper
+        return TensorDict(action=action, batch_size=obs.batch_size)
+
+
+def test_a_dagger_round_stops_labelling_where_the_peg_has_left_the_hand(tmp_path):
+    """Past a dropped peg the labeller would chase it on the table with an empty gripper; the task says the
+    episode cannot succeed any more, and the round records nothing after it. A peg kept in the hand is
+    labelled to the time limit."""
+    from bvcf.data.dagger import collect_round
+
+    lengths = {}
+    for opens in (True, False):
+        path = collect_round(_Still(opens), "UR5ePegInsertion-v1", tmp_path / str(opens), 1, episodes=1,
+                             camera_size=32)
+        with h5py.File(path, "r") as f:
+            lengths[opens] = len(f["traj_0"]["actions"])
+    assert lengths[True] < 40 and lengths[False] == 150, lengths

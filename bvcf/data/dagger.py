@@ -13,7 +13,10 @@ policy left (above the object, in the descent funnel, jaws at the grasp
 point), not from its own timeline, which waits for an alignment only its
 own motion gives; after the grasp its phases go on as in a demonstration
 (it grasps again when the policy loses the object). It compensates the
-action delay (:mod:`bvcf.tasks.experts`).
+action delay (:mod:`bvcf.tasks.experts`). An episode's labelling ends where
+the task can no longer succeed (``can_still_succeed``: the peg out of the
+hand on insertion): past it the labels would teach an empty gripper to chase
+a fallen peg.
 
 A round's folder is complete once ``round.json`` is in it (written last,
 atomically); a folder without it is a round that was interrupted and is
@@ -102,8 +105,8 @@ def collect_round(policy, task: str, run_dir: Path, round_index: int, episodes: 
                 if bool(info["success"][0]):
                     successes += 1
                     break
-                if bool(torch.as_tensor(truncated).any()):
-                    break
+                if bool(torch.as_tensor(truncated).any()) or not bool(env.unwrapped.can_still_succeed()[0]):
+                    break  # the time limit, or a state the expert's label cannot lead to success from
             env.flush_trajectory(save=True)
             store_labels(env, labels)
             env._h5_file.flush()
