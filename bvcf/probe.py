@@ -173,6 +173,13 @@ def true_visual_target(policy, truth: Callable[[], torch.Tensor]) -> Iterator[No
         del inner._perceive  # the class's own again
 
 
+def check_expert_parts(parts) -> None:
+    """ValueError naming the valid parts unless every one of ``parts`` is in :data:`ACTION_PARTS`."""
+    unknown = [part for part in parts if part not in ACTION_PARTS]
+    if unknown:
+        raise ValueError(f"unknown --expert-parts {unknown}; valid: {', '.join(ACTION_PARTS)}")
+
+
 class WithExpertPart:
     """``policy`` acting with the ``part`` (:data:`ACTION_PARTS`) of each command replaced by ``expert``'s, a
     task expert that reads the state at every step (``follow_state``)."""
@@ -200,9 +207,7 @@ def closed_loop_successes(policy, task: str, seeds: list[int], camera_size: int,
     from bvcf.envs import ManiSkillTorchRLEnv
     from bvcf.rollout import run_episode
 
-    unknown = [part for part in expert_parts if part not in ACTION_PARTS]
-    if unknown:
-        raise ValueError(f"unknown --expert-parts {unknown}; valid: {', '.join(ACTION_PARTS)}")
+    check_expert_parts(expert_parts)
     env = ManiSkillTorchRLEnv(task, camera_size=camera_size, seed=seeds[0])
     base = env.maniskill_env.unwrapped
     variants = [("as trained", nullcontext(), policy)]
@@ -226,9 +231,7 @@ def probe(config: ProbeConfig) -> dict:
     for name in ("true_target_episodes", "expert_part_episodes"):
         if getattr(config, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(config, name)}")
-    unknown = [part for part in config.expert_parts if part not in ACTION_PARTS]
-    if unknown:
-        raise ValueError(f"unknown --expert-parts {unknown}; valid: {', '.join(ACTION_PARTS)}")
+    check_expert_parts(config.expert_parts)
     policy, identity = load_policy(config.checkpoint)
     task = config.task or identity["task"]
     steps = tuple(sorted(set(config.steps)))
