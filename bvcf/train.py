@@ -46,7 +46,8 @@ from bvcf.model.policy import BVCFConfig
 from bvcf.baselines.diffusion_policy import IMAGE_ENCODERS, DiffusionPolicyConfig
 from bvcf.baselines.vla_fusion import VLAFusionConfig
 from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, clean_run_folder,  # noqa: F401
-                             plain_config, resume_checkpoint)
+                             CheckpointError, describe_difference, load_checkpoint, plain_config,
+                             resume_checkpoint)
 from bvcf.cli import run_command
 from bvcf.curves import point_episodes
 from bvcf.envs import POLICY_CAMERA_SIZE
@@ -196,6 +197,12 @@ class TrainConfig:
     dagger_level: Optional[str] = None
     """disturbance level the DAgger rounds roll out at (none, moderate, strong); default: the task's own. At
     strong the rounds label the states that pushes, delay and a bad picture lead the policy into"""
+    dagger_lr: Optional[float] = None
+    """the peak learning rate of each DAgger phase, whose cosine schedule starts again there; default: --lr. A
+    lower one fine-tunes a converged policy on the labels instead of training it afresh"""
+    dagger_from: Optional[Path] = None
+    """the checkpoint of a finished run of the same command without DAgger: the rounds start from it, and its
+    learning curve is carried over, instead of training the demonstrations' phase again"""
     stop_after_steps: Optional[int] = None
     """end this invocation (checkpointed) once this many steps are done; --resume goes on"""
 
@@ -259,7 +266,7 @@ has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",
                          "epochs", "batch_size", "window", "augment_shift", "augment_gain",
                          "augment_color", "augment_shading", "dagger_rounds", "dagger_episodes",
-                         "dagger_epochs", "dagger_level", "no_scaffold", "scaffold_parts", "lr_schedule",
+                         "dagger_epochs", "dagger_level", "dagger_lr", "dagger_from", "no_scaffold", "scaffold_parts", "lr_schedule",
                          "weight_average", "eval_every")
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
 SIMULATOR_OPTIONS = {"epochs": "rl_frames", "eval_every": "rl_eval_every"}
@@ -418,6 +425,24 @@ def prepare_run_folder(config: TrainConfig) -> Path:
     return run_dir
 
 
+def phase_zero_checkpoint(path: Path, identity: dict) -> dict:
+    """The checkpoint ``--dagger-from`` names, refused unless it is of this run's command without DAgger."""
+    checkpoint = load_checkpoint(path)
+    without_dagger = {key: value for key, value in identity.items() if key != "dagger"}
+    if checkpoint["identity"] != without_dagger:
+        raise CheckpointError(f"--dagger-from {path} is not this command without DAgger "
+                              f"({describe_difference(checkpoint['identity'], without_dagger)})")
+    return checkpoint
+
+
+def carry_learning_curve(source: Path, target: Path) -> None:
+    """The TensorBoard events of the run DAgger starts from, copied so that the new run's curve begins with them."""
+    import shutil
+
+    if source.is_dir() and not target.exists():
+        shutil.copytree(source, target)
+
+
 def run_scaffold(config: TrainConfig):
     """The task scaffold a run learns and acts in (bvcf.scaffold): what the task tells every method alike, the
     parts of ``--scaffold-parts`` only where given; None with ``--no-scaffold`` (the row that measures it)."""
@@ -529,6 +554,13 @@ def check_config(config: TrainConfig) -> None:
         check_labellable(config.task)
     if config.dagger_level is not None and config.dagger_level not in PRESETS:
         raise ValueError(f"--dagger-level must be one of {', '.join(PRESETS)}, got {config.dagger_level!r}")
+    if config.dagger_lr is not None and not (config.dagger_lr > 0 and math.isfinite(config.dagger_lr)):
+        raise ValueError(f"--dagger-lr must be a finite number > 0, got {config.dagger_lr}")
+    if config.dagger_from is not None:
+        if not config.dagger_rounds:
+            raise ValueError("--dagger-from starts DAgger rounds from a finished run: give --dagger-rounds >= 1")
+        if not Path(config.dagger_from).is_file():
+            raise FileNotFoundError(f"--dagger-from {config.dagger_from}: no such file")
     for name in ("dagger_episodes", "dagger_epochs", "workers"):
         if getattr(config, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(config, name)}")
@@ -580,6 +612,8 @@ def train(config: TrainConfig) -> dict:
                                   epochs=config.dagger_epochs)
         if config.dagger_level is not None:
             identity["dagger"]["level"] = config.dagger_level
+        if config.dagger_lr is not None:
+            identity["dagger"]["lr"] = config.dagger_lr
     if learns_online(config.method):  # from the simulator, not from demonstrations
         return train_ppo(config, run_dir, identity, policy_config, setting)
     scaffold = run_scaffold(config)
@@ -619,9 +653,16 @@ def train(config: TrainConfig) -> dict:
         if config.weight_average > 0 and not policy.averages_own_weights else None
     augment_generator = torch.Generator().manual_seed(config.seed * 1000 + rank)
     window = policy.window or config.window  # a method may need longer windows (action chunks)
-    step, resumed = 0, None
+    step, resumed, from_phase_zero = 0, None, False
+    checkpoint = None
     if config.resume and checkpoint_path.exists():
         checkpoint = resume_checkpoint(checkpoint_path, identity)
+    elif config.dagger_from is not None:
+        checkpoint = phase_zero_checkpoint(Path(config.dagger_from), identity)
+        from_phase_zero = True
+        if main_rank:
+            carry_learning_curve(Path(config.dagger_from).parent / "tb", run_dir / "tb")
+    if checkpoint is not None:
         policy.load_state_dict(checkpoint.get("live_model", checkpoint["model"]))
         if average is not None:
             average.load(checkpoint["model"], checkpoint["n_averaged"])
@@ -661,6 +702,10 @@ def train(config: TrainConfig) -> dict:
         phase_steps = (config.epochs if phase == 0 else config.dagger_epochs) * steps_per_epoch
         phase_end = phase_start + phase_steps
         total_steps = phase_end
+        if phase == 0 and from_phase_zero and step != phase_end:
+            raise ValueError(f"--dagger-from {config.dagger_from}: its training stopped at step {step}, not at the "
+                             f"end of the demonstrations' phase ({phase_end} steps); finish that run first")
+        peak_lr = config.lr if phase == 0 or config.dagger_lr is None else config.dagger_lr
         end = phase_end if config.stop_after_steps is None else min(phase_end, config.stop_after_steps)
         progress = tqdm(total=phase_steps, initial=min(max(step - phase_start, 0), phase_steps),
                         desc=f"train {config.method} {config.task}" + (f" DAgger {phase}" if phase else ""),
@@ -674,7 +719,7 @@ def train(config: TrainConfig) -> dict:
                     raise FloatingPointError(f"{name} is {float(value.detach())} at step {step}; stopped. The last "
                                              f"good checkpoint is {checkpoint_path} (step {last_good})")
             for group in optimizer.param_groups:
-                group["lr"] = config.lr * lr_factor(config.lr_schedule, step - phase_start, phase_steps)
+                group["lr"] = peak_lr * lr_factor(config.lr_schedule, step - phase_start, phase_steps)
             optimizer.zero_grad()
             terms["loss"].backward()
             optimizer.step()
@@ -686,6 +731,7 @@ def train(config: TrainConfig) -> dict:
                 scalars = {k: float(v.detach()) for k, v in terms.items()}
                 for name, value in scalars.items():
                     writer.add_scalar(f"train/{name}", value, step)
+                writer.add_scalar("train/lr", optimizer.param_groups[0]["lr"], step)
                 progress.update(1)
                 progress.set_postfix({k.replace("loss_", ""): f"{v:.3g}" for k, v in scalars.items()})
             if step % config.checkpoint_every == 0 or step == end:

@@ -103,6 +103,29 @@ def test_dagger_rounds_roll_out_at_the_level_asked_for(noisy_demos, tmp_path):
         check_config(dataclasses.replace(config, dagger_level="stormy"))
 
 
+def test_dagger_rounds_start_from_a_finished_run_at_their_own_learning_rate(noisy_demos, tmp_path):
+    from bvcf.checkpoint import CheckpointError
+    from bvcf.curves import scalar_points
+
+    base = TrainConfig(demo_path=noisy_demos, camera_size=32, epochs=1, batch_size=2, window=4, eval_episodes=0,
+                       dagger_rounds=0, lr=1e-3, run_dir=tmp_path / "phase0")
+    phase_zero = train(base)
+    source = tmp_path / "phase0" / "checkpoint.pt"
+    rounds = dataclasses.replace(base, run_dir=tmp_path / "dagger", dagger_rounds=1, dagger_episodes=1,
+                                 dagger_epochs=1, dagger_lr=1e-5, dagger_from=source)
+    result = train(rounds)
+    assert result["dagger_rounds"] == 1 and result["steps"] > phase_zero["steps"]
+    rates = dict(scalar_points(tmp_path / "dagger" / "tb", "train/lr"))
+    assert max(rate for step, rate in rates.items() if step <= phase_zero["steps"]) == pytest.approx(1e-3)
+    assert max(rate for step, rate in rates.items() if step > phase_zero["steps"]) == pytest.approx(1e-5)
+    with pytest.raises(CheckpointError, match="not this command without DAgger"):
+        train(dataclasses.replace(rounds, run_dir=tmp_path / "other", camera_size=48))
+    with pytest.raises(ValueError, match="give --dagger-rounds"):
+        check_config(dataclasses.replace(rounds, dagger_rounds=0))
+    with pytest.raises(ValueError, match="--dagger-lr must be"):
+        check_config(dataclasses.replace(rounds, dagger_lr=0.0))
+
+
 class _Still(Policy):
     """Keeps the arm still, the gripper open (``opens``: the peg falls out of the hand) or closed."""
 
