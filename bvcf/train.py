@@ -129,6 +129,9 @@ class TrainConfig:
     relative_arm: bool = BVCFConfig.relative_arm
     """BVCF and static attention: the arm's state relative to the visual target estimate, not absolute
     (BVCFConfig.relative_arm)"""
+    keypoint_cell: int = BVCFConfig.keypoint_cell
+    """BVCF and static attention: image pixels per side of a cell of the keypoint grid, 4 or 2
+    (BVCFConfig.keypoint_cell)"""
     delay_steps: int = BVCFConfig.delay_steps
     """BVCF and static attention: the action delay (control steps) the control branch's servo gain is designed for
     (BVCFConfig.delay_steps)"""
@@ -258,7 +261,7 @@ def policy_fields(config: TrainConfig) -> dict:
 METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta", "rl_frames": "total_frames",
                   "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "state_token": "state_token",
                   "joint_dropout": "joint_dropout", "relative_arm": "relative_arm",
-                  "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
+                  "keypoint_cell": "keypoint_cell", "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
                   "white_balance": "white_balance", "image_encoder": "encoder",
                   "image_encoder_width": "encoder_width", "action_chunk": "chunk", "state_dropout": "state_dropout"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config

@@ -528,3 +528,25 @@ def test_the_yaw_servo_turns_by_its_visual_estimate_at_a_gain_within_the_delays_
     assert float(command[0, 0]) * (-FEEDBACK_GAIN * turn) > 0  # the expert turns the same way
     torch.testing.assert_close(stepped[..., 3:5], torch.zeros_like(stepped[..., 3:5]))
     assert BVCFPolicy(BVCFConfig()).yaw_head is None
+
+
+def test_a_finer_keypoint_grid_has_twice_the_side_and_trains():
+    """``keypoint_cell`` 2 gives the keypoints a grid of twice the side over the same image, still centred on
+    it, and its perception learns through the policy's loss."""
+    batch = fake_batch(b=1, t=1, size=32)
+    obs = batch["observation"][:, 0]
+    for cell in (4, 2):
+        torch.manual_seed(0)
+        policy = BVCFPolicy(BVCFConfig(keypoint_cell=cell))
+        with torch.no_grad():
+            policy.perception.keypoint_logits.weight.zero_()
+            policy.perception.keypoint_logits.bias.zero_()
+            out = policy.perception(obs["rgb"], obs["depth"], obs["intrinsic"], obs["extrinsic"])
+        assert out.probabilities.shape[-1] == (32 // cell) ** 2
+        assert out.feature_maps.shape[-1] == 32 // cell
+        # uniform maps: every keypoint is the grid's centroid, the image's centre
+        torch.testing.assert_close(out.keypoints_pixel, torch.full((1, 16, 2), 16.0))
+        policy.loss(fake_batch(b=2, t=2, size=32))["loss"].backward()
+        assert policy.perception.trunk[0].weight.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="keypoint_cell must be one of"):
+        BVCFConfig(keypoint_cell=3)

@@ -87,18 +87,26 @@ class PerceptionOutput:
     feature_maps: torch.Tensor  # (B, C, h, w), input of the reconstruction decoder
 
 
+KEYPOINT_CELLS = (2, 4)
+"""the keypoint grid's cell sizes (image pixels a side) the perception CNN's strides give"""
+
+
 class VisualPerception(nn.Module):
     """Eq. 5-7 on one RGB-D camera. Input: rgb uint8 (B, H, W, 3), depth int16 mm (B, H, W, 1),
-    intrinsic (B, 3, 3), extrinsic_cv (B, 3, 4). ``white_balance``: the RGB goes in through :func:`gray_world`."""
+    intrinsic (B, 3, 3), extrinsic_cv (B, 3, 4). ``white_balance``: the RGB goes in through :func:`gray_world`.
+    ``cell``: image pixels per side of a cell of the keypoint grid (:data:`KEYPOINT_CELLS`; 4: a 16 x 16 grid at
+    64 px), the finest step in which a keypoint's pixel is back-projected."""
 
     def __init__(self, num_keypoints: int = 16, channels: int = 32, feature_dim: int = 64,
-                 white_balance: bool = False):
+                 white_balance: bool = False, cell: int = 4):
         super().__init__()
+        if cell not in KEYPOINT_CELLS:
+            raise ValueError(f"the keypoint grid's cell must be one of {KEYPOINT_CELLS} pixels, got {cell!r}")
         self.num_keypoints = num_keypoints
         self.white_balance = white_balance
         self.trunk = nn.Sequential(
             nn.Conv2d(4, channels, 5, stride=2, padding=2), nn.GroupNorm(4, channels), nn.ReLU(),
-            nn.Conv2d(channels, channels, 3, stride=2, padding=1), nn.GroupNorm(4, channels), nn.ReLU(),
+            nn.Conv2d(channels, channels, 3, stride=cell // 2, padding=1), nn.GroupNorm(4, channels), nn.ReLU(),
             nn.Conv2d(channels, channels, 3, stride=1, padding=1), nn.GroupNorm(4, channels), nn.ReLU(),
         )
         self.keypoint_logits = nn.Conv2d(channels, num_keypoints, 1)

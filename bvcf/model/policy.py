@@ -61,7 +61,7 @@ from .control import (SlidingModeImpedance, lyapunov, lyapunov_hinge, max_servo_
                       wrench_to_world)
 from .fusion import FUSION_MODES, UAAF
 from .gat_tf import GATTemporalFusion
-from .perception import WHITE_BALANCE, VisualPerception, normalize_pixels
+from .perception import KEYPOINT_CELLS, WHITE_BALANCE, VisualPerception, normalize_pixels
 
 
 RELATIVE_ARM_SIZE = 3 + 4 + 2
@@ -75,6 +75,8 @@ class BVCFConfig:
     Model:
         num_keypoints: spatial-softmax keypoints of the perception CNN (eq. 5).
         channels: feature-map channels of the perception CNN.
+        keypoint_cell: image pixels per side of a cell of the keypoints' grid, 4 or 2 (a 16 x 16 or 32 x 32
+            grid at 64 px): the finest step in which a keypoint's pixel is back-projected.
         feature_dim: width of every node of the graph (eq. 15).
         heads, head_dim: graph-attention heads and the width of each (eq. 15-16).
         hidden: LSTM width (eq. 17).
@@ -136,6 +138,7 @@ class BVCFConfig:
     # model
     num_keypoints: int = 16
     channels: int = 32
+    keypoint_cell: int = 4
     feature_dim: int = 64
     heads: int = 4
     head_dim: int = 16
@@ -169,7 +172,7 @@ class BVCFConfig:
 
     added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1,
                                         joint_dropout=0.0, relative_arm=False, inflight_commands=False,
-                                        white_balance=False)
+                                        white_balance=False, keypoint_cell=4)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
     def __post_init__(self):
@@ -184,6 +187,9 @@ class BVCFConfig:
                      "lateral_offset"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"BVCFConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        if self.keypoint_cell not in KEYPOINT_CELLS:
+            raise ValueError(f"BVCFConfig.keypoint_cell must be one of {KEYPOINT_CELLS} pixels, "
+                             f"got {self.keypoint_cell!r}")
         if not (isinstance(self.delay_steps, int) and 0 <= self.delay_steps <= 10):
             raise ValueError(f"BVCFConfig.delay_steps must be an integer in [0, 10], got {self.delay_steps!r}")
         if not 0 <= self.yaw_period <= 2 * math.pi:
@@ -210,7 +216,8 @@ class BVCFPolicy(Policy):
         super().__init__()
         self.config = c = config or BVCFConfig()
         self.required_keys = policy_inputs(c.goal)
-        self.perception = VisualPerception(c.num_keypoints, c.channels, c.feature_dim, c.white_balance)
+        self.perception = VisualPerception(c.num_keypoints, c.channels, c.feature_dim, c.white_balance,
+                                           c.keypoint_cell)
         self.target_weights = nn.Linear(c.feature_dim, c.num_keypoints)
         if c.calibrated_uncertainty:  # log diag(Sigma_v) of the target estimate, dm^2, from what perception saw
             self.estimate_log_var = nn.Sequential(nn.Linear(c.feature_dim + 2, c.feature_dim), nn.ReLU(),
