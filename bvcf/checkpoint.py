@@ -165,12 +165,23 @@ def describe_difference(saved: dict, current: dict) -> str:
                      for k in keys if saved.get(k) != current.get(k))
 
 
+def completed_identity(identity: dict) -> dict:
+    """A checkpoint's identity with its policy config completed by :func:`saved_policy_fields`, so that a config
+    field added since it was written counts at the value it was trained with: it compares equal to today's
+    identity of the same run where that value is still the default."""
+    if not identity.get("policy"):
+        return identity
+    return dict(identity, policy=saved_policy_fields(identity))
+
+
 def resume_checkpoint(path: Path, identity: dict) -> dict:
     """The checkpoint to go on from; one of another method or config is refused, saying what differs."""
     checkpoint = load_checkpoint(path)
-    if checkpoint["identity"] != identity:
-        raise CheckpointError(f"{path} is from a different run ({describe_difference(checkpoint['identity'], identity)}); "
+    saved = completed_identity(checkpoint["identity"])
+    if saved != identity:
+        raise CheckpointError(f"{path} is from a different run ({describe_difference(saved, identity)}); "
                               f"use another --run-dir or drop --resume")
+    checkpoint["identity"] = saved
     return checkpoint
 
 
