@@ -39,6 +39,9 @@ class CurvesConfig:
     runs: tyro.conf.Positional[tuple[Path, ...]]
     """run folders of bvcf.train (each with tb/ and checkpoint.pt)"""
     out: Path = Path("results/curves")
+    keep: bool = False
+    """keep the curves already in OUT/curves.csv of the runs not given (their folders may be gone: run folders
+    are not kept with the results); a run given again replaces its rows"""
     flat_within: float = 0.05
     """a curve is flat at the end when its last two points differ by at most this much (0.05: 5 points)"""
 
@@ -78,6 +81,21 @@ def run_curve(run_dir: Path) -> dict:
     except CheckpointError:
         method, task = run_dir.name, "?"
     return dict(run=str(run_dir), method=method, task=task, points=success_points(run_dir / "tb"))
+
+
+def kept_curves(table: Path, replaced: set[str]) -> list[dict]:
+    """The curves of ``table`` (a curves.csv) of every run not in ``replaced``, in the table's order."""
+    if not table.is_file():
+        return []
+    curves: dict[str, dict] = {}
+    with open(table, newline="") as f:
+        for row in csv.DictReader(f):
+            if row["run"] in replaced:
+                continue
+            curve = curves.setdefault(row["run"], dict(run=row["run"], method=row["method"], task=row["task"],
+                                                       points=[]))
+            curve["points"].append((int(row["step"]), float(row["success_rate"])))
+    return list(curves.values())
 
 
 def flatness(points: list[tuple[int, float]], within: float) -> str:
@@ -125,7 +143,10 @@ def write_outputs(config: CurvesConfig, curves: list[dict]) -> tuple[Path, Path,
     fig.savefig(image, dpi=120)
     plt.close(fig)
     command = " ".join(["python -m bvcf.curves", *sys.argv[1:]])
-    lines = [f"Command: `{command}`", "",
+    given = {str(run) for run in config.runs}
+    kept = [curve["run"] for curve in curves if curve["run"] not in given]
+    lines = [f"Command: `{command}`" + (f", keeping the curves of {', '.join(kept)} from an earlier "
+                                         f"command" if kept else ""), "",
              f"Validation success against training steps; flat: the last two points within "
              f"{100 * config.flat_within:g} points. A curve of fewer than {MIN_POINTS} points does not show "
              f"convergence.", "", "![learning curves](curves.png)", "",
@@ -146,6 +167,8 @@ def main(config: CurvesConfig) -> list[dict]:
     for curve in curves:
         if not curve["points"]:
             print(f"{curve['run']}: no {SUCCESS_TAG} points", file=sys.stderr)
+    if config.keep:
+        curves = kept_curves(Path(config.out) / "curves.csv", {curve["run"] for curve in curves}) + curves
     paths = write_outputs(config, curves)
     print("curves: " + ", ".join(map(str, paths)))
     return curves

@@ -41,3 +41,22 @@ def test_a_curve_needs_two_points_to_be_judged_and_a_run_needs_its_log():
     assert flatness([(1000, 0.5), (2300, 0.4)], 0.05) == "not flat (-10 points over the last 1,300 steps)"
     with pytest.raises(FileNotFoundError, match="--eval-every"):
         main(CurvesConfig(runs=("/nonexistent-run",)))
+
+
+def test_keep_adds_a_run_to_the_curves_already_written_whose_folders_are_gone(tmp_path):
+    import shutil
+
+    old = _run(tmp_path / "old", [(100, 0.2), (200, 0.4)])
+    again = _run(tmp_path / "again", [(100, 0.1)])
+    main(CurvesConfig(runs=(old, again), out=tmp_path / "out"))
+    shutil.rmtree(old)
+    _run(again, [(200, 0.9)])
+    new = _run(tmp_path / "new", [(50, 0.5)])
+    curves = main(CurvesConfig(runs=(again, new), out=tmp_path / "out", keep=True))
+    assert [(c["run"], c["points"]) for c in curves] == [
+        (str(old), [(100, pytest.approx(0.2)), (200, pytest.approx(0.4))]),
+        (str(again), [(100, pytest.approx(0.1)), (200, pytest.approx(0.9))]),
+        (str(new), [(50, pytest.approx(0.5))])]
+    assert f"keeping the curves of {old} from an earlier command" in (tmp_path / "out" / "README.md").read_text()
+    # without --keep the folders given are all there is
+    assert len(main(CurvesConfig(runs=(new,), out=tmp_path / "out"))) == 1

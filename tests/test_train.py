@@ -91,6 +91,26 @@ def test_a_checkpoint_of_another_config_is_refused(demos, tmp_path):
         train(tiny(demos, tmp_path, augment_color=0.25, resume=True))
 
 
+def test_a_checkpoint_from_before_a_policy_option_resumes_only_at_the_value_it_was_trained_with(demos, tmp_path):
+    """An option added to the policy config since a checkpoint was written (``added_fields``) counts at its
+    recorded value: the run goes on where today's value is that one, and is refused where it is not."""
+    from bvcf.checkpoint import atomic_save, load_checkpoint
+    from bvcf.model.policy import BVCFConfig
+
+    train(tiny(demos, tmp_path, stop_after_steps=3))
+    path = tmp_path / "checkpoint.pt"
+    old = load_checkpoint(path)
+    added = BVCFConfig.added_fields
+    old["identity"]["policy"] = {k: v for k, v in old["identity"]["policy"].items()
+                                 if k not in ("keypoint_cell", "relative_arm")}
+    atomic_save(old, path)
+    assert added["keypoint_cell"] == BVCFConfig.keypoint_cell and added["relative_arm"] != BVCFConfig.relative_arm
+    with pytest.raises(CheckpointError, match="relative_arm"):
+        train(tiny(demos, tmp_path, resume=True))
+    result = train(tiny(demos, tmp_path, resume=True, relative_arm=False))
+    assert result["finished"] and result["steps"] > 3
+
+
 def test_missing_or_corrupt_demonstrations_name_the_file_and_the_command(tmp_path):
     missing = tmp_path / "nothing.h5"
     with pytest.raises(DemonstrationError, match=r"nothing\.h5.*python -m bvcf\.collect"):
