@@ -240,10 +240,12 @@ def test_the_peg_labeller_that_follows_the_state_descends_where_the_learner_line
     assert success == follow_state
 
 
-def test_the_peg_labeller_that_follows_the_state_lifts_a_peg_off_the_rim_and_centres_it_before_descending():
-    """The learner lowers the peg straight down 1.5 mm beside the hole's axis (inside the descent funnel, outside
-    the 1 mm clearance) until the peg sits on the rim: the labeller that follows the state labels a lift and a
-    move towards the axis there, not a push on the rim, and its labels then insert the peg."""
+@pytest.mark.parametrize("beside", [0.0015, 0.004])
+def test_the_peg_labeller_that_follows_the_state_lifts_a_peg_off_the_rim_and_centres_it_before_descending(beside):
+    """The learner lowers the peg straight down beside the hole's axis, 1.5 mm (inside the descent funnel,
+    outside the 1 mm clearance) or 4 mm (outside the funnel), until the peg sits on the rim: the labeller that
+    follows the state labels a lift of a few mm and a move towards the axis there, neither a push on the rim nor
+    the climb back to the approach height, and its labels then insert the peg."""
     from bvcf.tasks.experts.peg_insertion import RIM_HOVER
     from bvcf.tasks.peg_insertion import HOLE_DEPTH
 
@@ -257,7 +259,7 @@ def test_the_peg_labeller_that_follows_the_state_lifts_a_peg_off_the_rim_and_cen
         if int(expert.phase[0]) == 1:
             break
     pose = u.fixture.pose.raw_pose.clone()
-    pose[0, 0] += 0.0015
+    pose[0, 0] += beside
     u.fixture.set_pose(pose)
     down = torch.zeros(1, 7)
     down[0, 2], down[0, 6] = -0.004 / expert.pos_scale, -1.0

@@ -8,7 +8,8 @@ it acts on the tip pose its command will meet (:mod:`.in_flight`). Batched.
 
 As a DAgger labeller (``follow_state=True``) the phase is read from the state
 at every step: descend where the tip is in the descent funnel over the hole
-(within FOLLOW_ALIGN and FOLLOW_YAW) or already in it, line up otherwise; the
+(within FOLLOW_ALIGN and FOLLOW_YAW) or already in it, line up otherwise, at the
+tip's own height between RIM_HOVER and the approach height above the rim; the
 expert's own timeline would never leave lining up unless the learner lined
 the peg up to its own tight tolerance. The funnel is wider than the hole's
 clearance, so within RIM_BAND of the rim it descends only where the peg fits
@@ -86,7 +87,11 @@ class PegInsertionExpert:
             near_rim = height < RIM_BAND
             may_descend = in_hole | ~near_rim | fits_hole(across, yaw_error)
             self.phase = (funnel & may_descend | in_hole).long()
-            approach_height = torch.where(funnel & near_rim, HOLE_DEPTH + RIM_HOVER, approach_height)
+            # outside the funnel it lines up at its own height, between the hover point and the approach height:
+            # the climb back to the approach height labelled a peg a few mm off the axis at the rim with a 2-3 cm
+            # lift, which a learner that cannot tell 2 mm from 4 learns as lifting wherever it nears the rim
+            line_up_height = HOLE_DEPTH + height.clamp(min=RIM_HOVER, max=APPROACH_CLEARANCE)
+            approach_height = torch.where(funnel & near_rim, HOLE_DEPTH + RIM_HOVER, line_up_height)
         target = hole.p.clone()
         target[:, 2] = torch.where(self.phase == 0, approach_height,
                                    torch.full_like(target[:, 2], HOLE_DEPTH - INSERT_DEPTH - EXTRA_DEPTH))
