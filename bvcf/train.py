@@ -676,6 +676,8 @@ def train(config: TrainConfig) -> dict:
         step = checkpoint["step"]
         resumed = checkpoint
     clock = TrainingClock(resumed)
+    if resumed is not None:  # the demonstrations an earlier invocation (or --dagger-from's run) collected
+        collect_wall += float(resumed.get("collect_wall_s") or 0.0)
 
     writer = None
     if main_rank:
@@ -750,7 +752,7 @@ def train(config: TrainConfig) -> dict:
                         dict(model=average.state_dict(), live_model=policy.state_dict(), n_averaged=average.n_averaged)
                     atomic_save(dict(identity=identity, **weights, optimizer=optimizer.state_dict(),
                                      step=step, phase=phase, rng=rng, augment_rng=augment_generator.get_state(),
-                                     train_wall_s=clock.seconds(),
+                                     train_wall_s=clock.seconds(), collect_wall_s=collect_wall,
                                      train_config=plain_config(config) | dict(demo_paths=list(map(str, paths)))),
                                 checkpoint_path)
                     last_good = step

@@ -71,11 +71,16 @@ def test_a_tiny_run_lowers_the_loss(demos, tmp_path):
 def test_resume_after_a_stop_reproduces_the_uninterrupted_run(demos, tmp_path):
     whole = train(tiny(demos, tmp_path / "whole"))
     first = train(tiny(demos, tmp_path / "split", stop_after_steps=4))
+    stopped = torch.load(tmp_path / "split" / "checkpoint.pt", weights_only=True)
+    assert stopped["collect_wall_s"] == pytest.approx(first["collect_wall_s"], abs=0.1)
+    stopped["collect_wall_s"] = 1000.0  # as if the first invocation had collected its demonstrations
+    torch.save(stopped, tmp_path / "split" / "checkpoint.pt")
     resumed = train(tiny(demos, tmp_path / "split", resume=True))
     assert resumed["steps"] == whole["steps"]
     assert not first["finished"] and resumed["finished"]
-    # the training time of a resumed run counts every invocation (results.json reports it per cell)
+    # the training and collecting time of a resumed run count every invocation (results.json reports them per cell)
     assert resumed["train_wall_s"] >= first["train_wall_s"] > 0
+    assert resumed["collect_wall_s"] >= 1000.0
     for (name, a), b in zip(whole["policy"].state_dict().items(), resumed["policy"].state_dict().values()):
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
     saved = [torch.load(tmp_path / run / "checkpoint.pt", weights_only=True)["optimizer"] for run in ("whole", "split")]
@@ -102,12 +107,12 @@ def test_a_checkpoint_from_before_a_policy_option_resumes_only_at_the_value_it_w
     old = load_checkpoint(path)
     added = BVCFConfig.added_fields
     old["identity"]["policy"] = {k: v for k, v in old["identity"]["policy"].items()
-                                 if k not in ("keypoint_cell", "relative_arm")}
+                                 if k not in ("keypoint_cell", "joint_dropout")}
     atomic_save(old, path)
-    assert added["keypoint_cell"] == BVCFConfig.keypoint_cell and added["relative_arm"] != BVCFConfig.relative_arm
-    with pytest.raises(CheckpointError, match="relative_arm"):
+    assert added["keypoint_cell"] == BVCFConfig.keypoint_cell and added["joint_dropout"] != BVCFConfig.joint_dropout
+    with pytest.raises(CheckpointError, match="joint_dropout"):
         train(tiny(demos, tmp_path, resume=True))
-    result = train(tiny(demos, tmp_path, resume=True, relative_arm=False))
+    result = train(tiny(demos, tmp_path, resume=True, joint_dropout=added["joint_dropout"]))
     assert result["finished"] and result["steps"] > 3
 
 
