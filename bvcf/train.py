@@ -260,8 +260,8 @@ def policy_fields(config: TrainConfig) -> dict:
 
 METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta", "rl_frames": "total_frames",
                   "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "state_token": "state_token",
-                  "joint_dropout": "joint_dropout", "relative_arm": "relative_arm",
-                  "keypoint_cell": "keypoint_cell", "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
+                  "joint_dropout": "joint_dropout", "relative_arm": "relative_arm", "keypoint_cell": "keypoint_cell",
+                  "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
                   "white_balance": "white_balance", "image_encoder": "encoder",
                   "image_encoder_width": "encoder_width", "action_chunk": "chunk", "state_dropout": "state_dropout"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
@@ -269,8 +269,8 @@ has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",
                          "epochs", "batch_size", "window", "augment_shift", "augment_gain",
                          "augment_color", "augment_shading", "dagger_rounds", "dagger_episodes",
-                         "dagger_epochs", "dagger_level", "dagger_lr", "dagger_from", "no_scaffold", "scaffold_parts", "lr_schedule",
-                         "weight_average", "eval_every")
+                         "dagger_epochs", "dagger_level", "dagger_lr", "dagger_from", "no_scaffold", "scaffold_parts",
+                         "lr_schedule", "weight_average", "eval_every")
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
 SIMULATOR_OPTIONS = {"epochs": "rl_frames", "eval_every": "rl_eval_every"}
 """options of learning from demonstrations -> their counterpart for a method that learns in the simulator"""
