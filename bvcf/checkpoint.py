@@ -17,7 +17,7 @@ import json
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import torch
 
@@ -174,15 +174,20 @@ def completed_identity(identity: dict) -> dict:
     return dict(identity, policy=saved_policy_fields(identity))
 
 
-def resume_checkpoint(path: Path, identity: dict) -> dict:
-    """The checkpoint to go on from; one of another method or config is refused, saying what differs."""
+def checkpoint_of(path: Path, identity: dict, refusal: Callable[[str], str]) -> dict:
+    """The checkpoint at ``path`` if its (completed) identity is ``identity``; otherwise a CheckpointError whose
+    message is ``refusal`` of what differs."""
     checkpoint = load_checkpoint(path)
     saved = completed_identity(checkpoint["identity"])
     if saved != identity:
-        raise CheckpointError(f"{path} is from a different run ({describe_difference(saved, identity)}); "
-                              f"use another --run-dir or drop --resume")
-    checkpoint["identity"] = saved
+        raise CheckpointError(refusal(describe_difference(saved, identity)))
     return checkpoint
+
+
+def resume_checkpoint(path: Path, identity: dict) -> dict:
+    """The checkpoint to go on from; one of another method or config is refused, saying what differs."""
+    return checkpoint_of(path, identity, lambda difference: f"{path} is from a different run ({difference}); "
+                                                            f"use another --run-dir or drop --resume")
 
 
 def saved_policy_fields(identity: dict) -> dict:

@@ -46,8 +46,7 @@ from bvcf.model.policy import BVCFConfig
 from bvcf.baselines.diffusion_policy import IMAGE_ENCODERS, DiffusionPolicyConfig
 from bvcf.baselines.vla_fusion import VLAFusionConfig
 from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, clean_run_folder,  # noqa: F401
-                             CheckpointError, completed_identity, describe_difference, load_checkpoint, plain_config,
-                             resume_checkpoint)
+                             checkpoint_of, plain_config, resume_checkpoint)
 from bvcf.cli import run_command
 from bvcf.curves import point_episodes
 from bvcf.envs import POLICY_CAMERA_SIZE
@@ -430,13 +429,9 @@ def prepare_run_folder(config: TrainConfig) -> Path:
 
 def phase_zero_checkpoint(path: Path, identity: dict) -> dict:
     """The checkpoint ``--dagger-from`` names, refused unless it is of this run's command without DAgger."""
-    checkpoint = load_checkpoint(path)
-    saved = completed_identity(checkpoint["identity"])
     without_dagger = {key: value for key, value in identity.items() if key != "dagger"}
-    if saved != without_dagger:
-        raise CheckpointError(f"--dagger-from {path} is not this command without DAgger "
-                              f"({describe_difference(saved, without_dagger)})")
-    return checkpoint
+    return checkpoint_of(path, without_dagger,
+                         lambda difference: f"--dagger-from {path} is not this command without DAgger ({difference})")
 
 
 def carry_learning_curve(source: Path, target: Path) -> None:

@@ -91,6 +91,12 @@ KEYPOINT_CELLS = (2, 4)
 """the keypoint grid's cell sizes (image pixels a side) the perception CNN's strides give"""
 
 
+def check_keypoint_cell(cell: int, name: str = "cell") -> None:
+    """A ValueError naming ``name`` unless ``cell`` is one of :data:`KEYPOINT_CELLS`."""
+    if cell not in KEYPOINT_CELLS:
+        raise ValueError(f"{name} must be one of {KEYPOINT_CELLS} pixels, got {cell!r}")
+
+
 class VisualPerception(nn.Module):
     """Eq. 5-7 on one RGB-D camera. Input: rgb uint8 (B, H, W, 3), depth int16 mm (B, H, W, 1),
     intrinsic (B, 3, 3), extrinsic_cv (B, 3, 4). ``white_balance``: the RGB goes in through :func:`gray_world`.
@@ -100,8 +106,7 @@ class VisualPerception(nn.Module):
     def __init__(self, num_keypoints: int = 16, channels: int = 32, feature_dim: int = 64,
                  white_balance: bool = False, cell: int = 4):
         super().__init__()
-        if cell not in KEYPOINT_CELLS:
-            raise ValueError(f"the keypoint grid's cell must be one of {KEYPOINT_CELLS} pixels, got {cell!r}")
+        check_keypoint_cell(cell)
         self.num_keypoints = num_keypoints
         self.white_balance = white_balance
         self.trunk = nn.Sequential(

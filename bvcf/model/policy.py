@@ -61,7 +61,7 @@ from .control import (SlidingModeImpedance, lyapunov, lyapunov_hinge, max_servo_
                       wrench_to_world)
 from .fusion import FUSION_MODES, UAAF
 from .gat_tf import GATTemporalFusion
-from .perception import KEYPOINT_CELLS, WHITE_BALANCE, VisualPerception, normalize_pixels
+from .perception import WHITE_BALANCE, VisualPerception, check_keypoint_cell, normalize_pixels
 
 
 RELATIVE_ARM_SIZE = 3 + 4 + 2
@@ -187,9 +187,7 @@ class BVCFConfig:
                      "lateral_offset"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"BVCFConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        if self.keypoint_cell not in KEYPOINT_CELLS:
-            raise ValueError(f"BVCFConfig.keypoint_cell must be one of {KEYPOINT_CELLS} pixels, "
-                             f"got {self.keypoint_cell!r}")
+        check_keypoint_cell(self.keypoint_cell, "BVCFConfig.keypoint_cell")
         if not (isinstance(self.delay_steps, int) and 0 <= self.delay_steps <= 10):
             raise ValueError(f"BVCFConfig.delay_steps must be an integer in [0, 10], got {self.delay_steps!r}")
         if not 0 <= self.yaw_period <= 2 * math.pi:
