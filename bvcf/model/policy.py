@@ -56,6 +56,7 @@ from bvcf.data.normalization import ObservationNormalizer
 from bvcf.envs import ACTION_DIM, COMMAND_HISTORY, GOAL_SIZE, policy_inputs, state_size
 from bvcf.layers import YawLabelHead, weighted_action_error
 from bvcf.policy_interface import Policy, register_policy
+from bvcf.tasks.experts.pick_place import object_yaw
 
 from .control import (SlidingModeImpedance, lyapunov, lyapunov_hinge, max_servo_gain, visual_error_correction,
                       wrench_to_world)
@@ -66,6 +67,20 @@ from .perception import WHITE_BALANCE, VisualPerception, check_keypoint_cell, no
 
 RELATIVE_ARM_SIZE = 3 + 4 + 2
 """the relative arm state: TCP position from the target estimate, TCP orientation, the gripper's joints"""
+ESTIMATE_CORRECTION_UNIT = 0.01
+"""m per unit of the estimate correction head's output"""
+ESTIMATE_HUBER_WEIGHT = 0.01
+"""weight of the target estimate's Huber term in mm (1 mm beta) beside eq. 19's squared miss in dm: a 7 mm miss
+costs 0.065 and pulls 7 times harder than the squared term, a 1 mm miss 50 times"""
+
+
+def heading_to_world(offset: torch.Tensor, quaternion: torch.Tensor) -> torch.Tensor:
+    """(B, 3) offsets in the heading frame of ``quaternion`` (its x axis' yaw about the vertical; z stays z) ->
+    world."""
+    angle = object_yaw(quaternion)
+    cos, sin = angle.cos(), angle.sin()
+    return torch.stack([cos * offset[:, 0] - sin * offset[:, 1], sin * offset[:, 0] + cos * offset[:, 1],
+                        offset[:, 2]], -1)
 
 
 @dataclass
@@ -94,6 +109,11 @@ class BVCFConfig:
         calibrated_uncertainty: Sigma_v of eq. 7 is a learned diagonal covariance of the target estimate z (dm^2),
             fitted by its Gaussian negative log-likelihood against the scaffold's ``target_position`` label; off,
             the keypoints' spatial spread, which nothing ties to the estimate's error.
+        estimate_refinement: the visual target estimate z is the keypoints' weighted mean plus a correction that a
+            head regresses, in the TCP's heading frame, from where the keypoints lie in the image (pixels, depth)
+            and perception's features; and eq. 19's term on z adds a Huber term in millimetres. The weighted mean
+            of points on surfaces cannot name a point in the air (the TCP position that puts a held body on its
+            target), and a squared miss in dm hardly pulls at the last millimetres (docs/experiments.md).
         goal: the task gives ``goal_position`` (m, world), an input of the joint node relative to the TCP.
         yaw_period: rad, the period of the task scaffold's ``target_yaw_error`` label (set by bvcf.train where
             the scaffold offers it; 0: none). With it, perception's features give a visual estimate of the turn
@@ -150,6 +170,7 @@ class BVCFConfig:
     e2e: bool = True
     target_filter: bool = False
     calibrated_uncertainty: bool = True
+    estimate_refinement: bool = False
     goal: bool = False
     yaw_period: float = 0.0
     # loss
@@ -172,7 +193,8 @@ class BVCFConfig:
 
     added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1,
                                         joint_dropout=0.0, relative_arm=False, inflight_commands=False,
-                                        white_balance=False, keypoint_cell=4)
+                                        white_balance=False, keypoint_cell=4,
+                                        estimate_refinement=False)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
     def __post_init__(self):
@@ -217,6 +239,9 @@ class BVCFPolicy(Policy):
         self.perception = VisualPerception(c.num_keypoints, c.channels, c.feature_dim, c.white_balance,
                                            c.keypoint_cell)
         self.target_weights = nn.Linear(c.feature_dim, c.num_keypoints)
+        self.estimate_correction = nn.Sequential(
+            nn.Linear(c.feature_dim + 3 * c.num_keypoints, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, 3)
+        ) if c.estimate_refinement else None
         if c.calibrated_uncertainty:  # log diag(Sigma_v) of the target estimate, dm^2, from what perception saw
             self.estimate_log_var = nn.Sequential(nn.Linear(c.feature_dim + 2, c.feature_dim), nn.ReLU(),
                                                   nn.Linear(c.feature_dim, 3))
@@ -261,6 +286,12 @@ class BVCFPolicy(Policy):
         per = self.perception(obs["rgb"], obs["depth"], obs["intrinsic"], obs["extrinsic"])
         weights = torch.softmax(self.target_weights(per.features), -1)
         estimate = (weights[..., None] * per.keypoints_world).sum(1)  # z: where vision puts the target
+        tcp = obs["tcp_pose"].float()
+        if self.estimate_correction is not None:
+            size = float(max(obs["rgb"].shape[-3:-1]))
+            cues = torch.cat([per.features, per.keypoints_pixel.flatten(1) / size, per.keypoint_depth], -1)
+            estimate = estimate + heading_to_world(self.estimate_correction(cues) * ESTIMATE_CORRECTION_UNIT,
+                                                   tcp[:, 3:7])
         estimate_log_var, sigma_v = None, per.sigma_v
         if c.calibrated_uncertainty:
             # read from what perception saw, fitted by the likelihood alone (the inputs and the covariance term
@@ -269,7 +300,6 @@ class BVCFPolicy(Policy):
             estimate_log_var = self.estimate_log_var(seen).clamp(-12, 6)
             sigma_v = per.entropy + estimate_log_var.exp().sum(-1).detach()
         features = self._to_control(per.features)
-        tcp = obs["tcp_pose"].float()
         qpos, qvel = obs["qpos"].float(), obs["qvel"].float()
         arm = self._arm_state(obs, estimate)
         reach = tcp.new_tensor([c.lateral_offset, c.lateral_offset, 0.2])
@@ -485,6 +515,9 @@ class BVCFPolicy(Policy):
             label = batch["target_position"].reshape(b * t, 3).float()
             miss = (step["estimate"] - label) * 10.0
             loss_task = loss_task + (miss**2).sum(-1).mean()
+            if c.estimate_refinement:
+                loss_task = loss_task + ESTIMATE_HUBER_WEIGHT * F.smooth_l1_loss(
+                    step["estimate"] * 1000.0, label * 1000.0, beta=1.0)
             if c.target_filter:  # the fused estimate too: how much of the picture to take is learned here
                 fused_miss = (step["fused_estimate"] - label) * 10.0
                 loss_task = loss_task + (fused_miss**2).sum(-1).mean()
