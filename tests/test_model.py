@@ -550,3 +550,41 @@ def test_a_finer_keypoint_grid_has_twice_the_side_and_trains():
         assert policy.perception.trunk[0].weight.grad.abs().sum() > 0
     with pytest.raises(ValueError, match="keypoint_cell must be one of"):
         BVCFConfig(keypoint_cell=3)
+
+
+def _fitted_estimate_miss(refinement: bool, label: torch.Tensor, steps: int = 60) -> float:
+    """m: the estimate's largest miss of ``label`` on a fixed batch after ``steps`` of Adam on the policy's loss."""
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig(estimate_refinement=refinement))
+    batch = fake_batch(b=2, t=2, size=32)
+    batch["target_position"] = label.expand(2, 2, 3).clone()
+    optimizer = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    for _ in range(steps):
+        optimizer.zero_grad()
+        policy.loss(batch)["loss"].backward()
+        optimizer.step()
+    with torch.no_grad():
+        estimate = policy._perceive(batch["observation"].reshape(4))["estimate"]
+    return float((estimate - label).norm(dim=-1).max())
+
+
+def test_the_refined_estimate_reaches_a_point_in_the_air_that_the_keypoints_mean_cannot():
+    """The TCP position that puts a held body on its target lies above every surface the camera sees: the
+    keypoints' weighted mean (a convex combination of seen points, at most 0.2 m high here) stays 15 cm below it,
+    the refined estimate fits it to a centimetre; and its correction turns with the TCP's heading."""
+    label = torch.tensor([0.0, 0.0, 0.35])
+    assert _fitted_estimate_miss(False, label) > 0.14
+    assert _fitted_estimate_miss(True, label) < 0.01
+    torch.manual_seed(0)
+    policy = BVCFPolicy(BVCFConfig(estimate_refinement=True))
+    obs = fake_batch(b=1, t=1, size=32)["observation"][:, 0]
+    with torch.no_grad():
+        policy.estimate_correction[-1].weight.zero_()
+        policy.estimate_correction[-1].bias.copy_(torch.tensor([1.0, 0.0, 0.5]))
+        ahead = policy._perceive(obs)["estimate"]
+        turned = obs.clone()
+        turned["tcp_pose"][:, 3:7] = torch.tensor([0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0])  # a quarter turn
+        left = policy._perceive(turned)["estimate"]
+    shift = left - ahead  # the 1 cm ahead now points along the other horizontal axis; the 5 mm up stays up
+    assert float(shift[0, :2].norm()) == pytest.approx(0.01 * math.sqrt(2), abs=1e-4)
+    assert float(shift[0, 2]) == pytest.approx(0.0, abs=1e-6)
