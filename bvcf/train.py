@@ -134,6 +134,9 @@ class TrainConfig:
     estimate_refinement: bool = BVCFConfig.estimate_refinement
     """BVCF and static attention: the visual target estimate plus a regressed correction, with a Huber term in mm
     (BVCFConfig.estimate_refinement)"""
+    horizontal_servo: bool = BVCFConfig.horizontal_servo
+    """BVCF and static attention: the horizontal motion is the servo to the target estimate alone
+    (BVCFConfig.horizontal_servo)"""
     delay_steps: int = BVCFConfig.delay_steps
     """BVCF and static attention: the action delay (control steps) the control branch's servo gain is designed for
     (BVCFConfig.delay_steps)"""
@@ -263,7 +266,7 @@ def policy_fields(config: TrainConfig) -> dict:
 METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta", "rl_frames": "total_frames",
                   "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "state_token": "state_token",
                   "joint_dropout": "joint_dropout", "relative_arm": "relative_arm", "keypoint_cell": "keypoint_cell",
-                  "estimate_refinement": "estimate_refinement",
+                  "estimate_refinement": "estimate_refinement", "horizontal_servo": "horizontal_servo",
                   "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
                   "white_balance": "white_balance", "image_encoder": "encoder",
                   "image_encoder_width": "encoder_width", "action_chunk": "chunk", "state_dropout": "state_dropout"}

@@ -588,3 +588,23 @@ def test_the_refined_estimate_reaches_a_point_in_the_air_that_the_keypoints_mean
     shift = left - ahead  # the 1 cm ahead now points along the other horizontal axis; the 5 mm up stays up
     assert float(shift[0, :2].norm()) == pytest.approx(0.01 * math.sqrt(2), abs=1e-4)
     assert float(shift[0, 2]) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_with_the_horizontal_servo_the_motion_across_is_the_servos_to_the_estimate_alone():
+    """``horizontal_servo``: whatever the head and the learned offset say, the step across is the control
+    branch's servo toward the target estimate; without it the head moves the arm across."""
+    obs = fake_batch(b=1, t=1, size=32)["observation"]
+    across = {}
+    for on in (True, False):
+        torch.manual_seed(0)
+        policy = BVCFPolicy(BVCFConfig(horizontal_servo=on))
+        with torch.no_grad():
+            before, step, _, _ = policy(obs)
+            policy.head[-1].bias[:3] += 0.5
+            policy.target_offset[-1].bias += 3.0
+            after, _, _, _ = policy(obs)
+        across[on] = (after - before)[..., :2].abs().max()
+        if on:
+            toward = step["estimate"][0, :2] - obs["tcp_pose"][0, 0, :2]
+            assert float((before[0, 0, :2] * toward).sum()) > 0  # the servo closes the gap across
+    assert float(across[True]) < 1e-6 < float(across[False])

@@ -114,6 +114,10 @@ class BVCFConfig:
             and perception's features; and eq. 19's term on z adds a Huber term in millimetres. The weighted mean
             of points on surfaces cannot name a point in the air (the TCP position that puts a held body on its
             target), and a squared miss in dm hardly pulls at the last millimetres (docs/experiments.md).
+        horizontal_servo: the horizontal motion is the control branch's servo to the target estimate alone: no
+            learned lateral offset (``lateral_offset`` unused), no head correction across and eq. 11's visual term
+            only vertical, so that a precise estimate is a precise motion (each of those terms moves the arm
+            across by millimetres a step where a task's clearance is one).
         goal: the task gives ``goal_position`` (m, world), an input of the joint node relative to the TCP.
         yaw_period: rad, the period of the task scaffold's ``target_yaw_error`` label (set by bvcf.train where
             the scaffold offers it; 0: none). With it, perception's features give a visual estimate of the turn
@@ -171,6 +175,7 @@ class BVCFConfig:
     target_filter: bool = False
     calibrated_uncertainty: bool = True
     estimate_refinement: bool = False
+    horizontal_servo: bool = False
     goal: bool = False
     yaw_period: float = 0.0
     # loss
@@ -194,7 +199,7 @@ class BVCFConfig:
     added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1,
                                         joint_dropout=0.0, relative_arm=False, inflight_commands=False,
                                         white_balance=False, keypoint_cell=4,
-                                        estimate_refinement=False)
+                                        estimate_refinement=False, horizontal_servo=False)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
     def __post_init__(self):
@@ -302,7 +307,8 @@ class BVCFPolicy(Policy):
         features = self._to_control(per.features)
         qpos, qvel = obs["qpos"].float(), obs["qvel"].float()
         arm = self._arm_state(obs, estimate)
-        reach = tcp.new_tensor([c.lateral_offset, c.lateral_offset, 0.2])
+        lateral = 0.0 if c.horizontal_servo else c.lateral_offset
+        reach = tcp.new_tensor([lateral, lateral, 0.2])
         offset = reach * torch.tanh(self.target_offset(torch.cat([features, arm], -1)))  # up to 20 cm above
         x_dot = (position_jacobian(qpos[:, :6]).float() @ qvel[:, :6, None])[..., 0]
         force_world = wrench_to_world(obs["ft_wrench"].float()[:, :3], tcp[:, 3:7])
@@ -312,6 +318,8 @@ class BVCFPolicy(Policy):
                                              self._to_control(per.keypoint_depth), rotation_wc)
         # the correction is a small servo term: bound it to the scale of the workspace
         correction = 0.05 * torch.tanh(correction / 0.05)
+        if c.horizontal_servo:
+            correction = correction * correction.new_tensor([0.0, 0.0, 1.0])
         yaw_vector = yaw_turn = None
         if self.yaw_head is not None:
             yaw_vector = self.yaw_head.vector(per.features)
@@ -445,12 +453,13 @@ class BVCFPolicy(Policy):
 
     def _action(self, head: torch.Tensor, v_cmd: torch.Tensor, yaw_turn: Optional[torch.Tensor] = None
                 ) -> torch.Tensor:
-        """The control branch's velocity command as the translation step, plus the head's correction;
-        rotation and gripper from the head, and with the yaw servo (``yaw_turn``, rad) its step added to the
+        """The control branch's velocity command as the translation step, plus the head's correction (its
+        vertical part alone with ``horizontal_servo``); rotation and gripper from the head, and with the yaw servo (``yaw_turn``, rad) its step added to the
         rotation about the vertical (the TCP's z axis points down, so a positive turn is a negative command).
         Normalised to the controller's [-1, 1]."""
         c = self.config
-        translation = v_cmd * c.control_dt / c.pos_scale + torch.tanh(head[..., :3])
+        across = head.new_tensor([0.0, 0.0, 1.0] if c.horizontal_servo else [1.0, 1.0, 1.0])
+        translation = v_cmd * c.control_dt / c.pos_scale + across * torch.tanh(head[..., :3])
         rotation = torch.tanh(head[..., 3:6])
         if yaw_turn is not None:
             servo = -self.yaw_gain * yaw_turn / c.rot_scale
