@@ -29,6 +29,13 @@ the learned control's.
 each part of ``--expert-parts`` (``translation``, ``rotation``), with that part of every command replaced by
 the task's privileged expert's (the state-following one DAgger labels with). A part whose replacement turns
 failures into successes is the one the policy has not learned.
+
+``--estimate-miss FILE ...`` (a BVCF policy) reads the first ``--estimate-miss-episodes`` episodes of each
+recorded trajectory file (demonstrations, or a DAgger round's own rollouts) and prints the horizontal miss of
+the visual target estimate, and of the servo target (the estimate plus the learned offset), against the
+scaffold's ``target_position`` label: the median and 90th percentile over the steps where the TCP is within
+:data:`NEAR_TARGET` above the label's height (the last approach, where a millimetre decides), and the median
+over all steps. A miss as large on the training data as on new states says the estimate underfits.
 """
 
 from __future__ import annotations
@@ -56,6 +63,8 @@ INPUT_GROUPS = {"image": ("rgb", "depth"), "arm state": ("qpos", "qvel", "tcp_po
 TRANSLATION = slice(0, 3)
 ACTION_PARTS = {"translation": TRANSLATION, "rotation": slice(3, 6)}
 """the parts of a command ``--expert-parts`` can take from the expert, by name"""
+NEAR_TARGET = 0.04
+"""m: ``--estimate-miss``'s near steps have the TCP at most this far above the label's height (and not below)"""
 
 
 @dataclass
@@ -79,6 +88,11 @@ class ProbeConfig:
     expert_parts: tuple[str, ...] = tuple(ACTION_PARTS)
     """the parts of the command (translation, rotation) that --expert-part-episodes takes from the expert, one
     at a time"""
+    estimate_miss: tuple[Path, ...] = ()
+    """BVCF: recorded trajectory files (demonstrations, DAgger rounds) on whose steps to measure the visual
+    estimate's miss of the scaffold's target label"""
+    estimate_miss_episodes: int = 60
+    """the first episodes of each --estimate-miss file that are read"""
 
 
 def seeds_from(count: int) -> list[int]:
@@ -145,19 +159,50 @@ def expert_states(task: str, seeds: list[int], steps: tuple[int, ...], camera_si
     return torch.cat([p[0] for p in pairs]), torch.cat([p[1] for p in pairs]).float()
 
 
-@contextmanager
-def true_visual_target(policy, truth: Callable[[], torch.Tensor]) -> Iterator[None]:
-    """Within it, the BVCF policy inside ``policy`` (a scaffold's wrapping included) takes ``truth()`` (N, 3) for
-    its visual estimate of the servo target at every step, and the arm state relative to it; ValueError for a
-    policy without that estimate."""
+def bvcf_inside(policy, option: str):
+    """The BVCF policy inside ``policy`` (a scaffold's wrapping included); ValueError naming ``option`` for a
+    policy without BVCF's visual estimate."""
     from bvcf.model.policy import BVCFPolicy
 
     inner = policy
     while not isinstance(inner, BVCFPolicy):
         if not hasattr(inner, "policy"):
-            raise ValueError(f"--true-target-episodes replaces BVCF's visual estimate; {type(policy).__name__} "
-                             f"has none")
+            raise ValueError(f"{option} reads BVCF's visual estimate; {type(policy).__name__} has none")
         inner = inner.policy
+    return inner
+
+
+@torch.no_grad()
+def estimate_misses(policy, steps: TensorDict, batch: int = 256) -> dict[str, float]:
+    """mm: the horizontal miss of BVCF's visual estimate and of its servo target against ``steps``'
+    ``target_position`` label (recorded steps, as :func:`bvcf.data.dataset.load_demonstrations` gives them),
+    near the target (:data:`NEAR_TARGET`) and over all steps."""
+    inner = bvcf_inside(policy, "--estimate-miss")
+    if "target_position" not in steps.keys():
+        raise ValueError("--estimate-miss needs the scaffold's target_position label; this task's files have none")
+    obs, label = steps["observation"], steps["target_position"].float()
+    estimate, servo = [], []
+    for start in range(0, steps.batch_size[0], batch):
+        seen = inner._perceive(obs[start:start + batch])
+        estimate.append(seen["estimate"])
+        servo.append(seen["estimate"] + seen["offset"])
+    miss = (torch.cat(estimate) - label)[:, :2].norm(dim=-1) * 1000.0
+    servo_miss = (torch.cat(servo) - label)[:, :2].norm(dim=-1) * 1000.0
+    height = obs["tcp_pose"][:, 2].float() - label[:, 2]
+    near = (height >= 0) & (height <= NEAR_TARGET)
+    if not bool(near.any()):
+        raise ValueError(f"no recorded step has the TCP within {NEAR_TARGET * 1000:.0f} mm above the target")
+    return {"near steps": int(near.sum()), "estimate near median": float(miss[near].median()),
+            "estimate near p90": float(miss[near].quantile(0.9)), "estimate median": float(miss.median()),
+            "servo target near median": float(servo_miss[near].median())}
+
+
+@contextmanager
+def true_visual_target(policy, truth: Callable[[], torch.Tensor]) -> Iterator[None]:
+    """Within it, the BVCF policy inside ``policy`` (a scaffold's wrapping included) takes ``truth()`` (N, 3) for
+    its visual estimate of the servo target at every step, and the arm state relative to it; ValueError for a
+    policy without that estimate."""
+    inner = bvcf_inside(policy, "--true-target-episodes")
     perceive = inner._perceive
 
     def perceive_true(obs: TensorDict) -> dict:
@@ -228,7 +273,7 @@ def closed_loop_successes(policy, task: str, seeds: list[int], camera_size: int,
 
 
 def probe(config: ProbeConfig) -> dict:
-    for name in ("true_target_episodes", "expert_part_episodes"):
+    for name in ("true_target_episodes", "expert_part_episodes", "estimate_miss_episodes"):
         if getattr(config, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(config, name)}")
     check_expert_parts(config.expert_parts)
@@ -259,6 +304,17 @@ def probe(config: ProbeConfig) -> dict:
         taken = ", ".join(f"{counts[f'expert {part}']} with the expert's {part}" for part in config.expert_parts)
         print(f"  closed loop on {len(episodes)} validation seeds: {counts['as trained']} successes as trained, "
               f"{taken}")
+    if config.estimate_miss:
+        from bvcf.data.dataset import load_demonstrations
+
+        result["estimate miss mm"] = {}
+        for path in config.estimate_miss:
+            figures = estimate_misses(policy, load_demonstrations(path, task, first=config.estimate_miss_episodes))
+            result["estimate miss mm"][str(path)] = figures
+            print(f"  {path}: the estimate misses the target label by {figures['estimate near median']:.1f} mm "
+                  f"(90th percentile {figures['estimate near p90']:.1f}) across on the {figures['near steps']} "
+                  f"steps within {NEAR_TARGET * 1000:.0f} mm above it, {figures['estimate median']:.1f} mm on all "
+                  f"steps; the servo target by {figures['servo target near median']:.1f} mm near it")
     if config.out is not None:
         atomic_write_json(config.out, result)
     return result

@@ -7,7 +7,8 @@ from test_model import fake_batch
 
 from bvcf.policy_interface import Policy
 from bvcf.model.policy import BVCFPolicy
-from bvcf.probe import WithExpertPart, partner_index, probe, swap_sensitivities, true_visual_target
+from bvcf.probe import (WithExpertPart, estimate_misses, partner_index, probe, swap_sensitivities,
+                        true_visual_target)
 
 
 class _Reads(Policy):
@@ -135,3 +136,27 @@ def test_the_probe_refuses_an_unknown_expert_part_before_it_runs_anything(tmp_pa
 
     with pytest.raises(ValueError, match="unknown --expert-parts.*valid: translation, rotation"):
         probe(ProbeConfig(checkpoint=tmp_path / "none.pt", expert_parts=("gripper",)))
+
+
+def test_the_estimate_miss_is_measured_across_near_the_target_and_is_zero_for_the_true_target():
+    """On recorded steps, the miss counts only the steps with the TCP at most 4 cm above the label, across (a
+    3-4-5 mm miss is 5 mm whatever the height), and the true target misses by nothing."""
+    torch.manual_seed(0)
+    policy = BVCFPolicy().eval()
+    obs = _states(seeds=4, steps=2)
+    label = obs["tcp_pose"][:, :3].clone()
+    label[:5, 2] -= 0.02  # the TCP 2 cm above: near
+    label[5:, 2] -= 0.3  # 30 cm above: the approach
+    steps = TensorDict(observation=obs, target_position=label, batch_size=obs.batch_size)
+    figures = estimate_misses(policy, steps)
+    assert figures["near steps"] == 5 and figures["estimate near median"] > 1.0
+    shifted = label.clone()
+    shifted[:, :2] += torch.tensor([0.003, 0.004])
+    with true_visual_target(policy, lambda: shifted):
+        true = estimate_misses(policy, steps)
+    assert true["estimate near median"] == pytest.approx(5.0, abs=1e-3)
+    assert true["estimate median"] == pytest.approx(5.0, abs=1e-3)
+    with pytest.raises(ValueError, match="BVCF's visual estimate"):
+        estimate_misses(_Reads("rgb"), steps)
+    with pytest.raises(ValueError, match="target_position"):
+        estimate_misses(policy, TensorDict(observation=obs, batch_size=obs.batch_size))
