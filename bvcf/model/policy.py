@@ -454,9 +454,9 @@ class BVCFPolicy(Policy):
     def _action(self, head: torch.Tensor, v_cmd: torch.Tensor, yaw_turn: Optional[torch.Tensor] = None
                 ) -> torch.Tensor:
         """The control branch's velocity command as the translation step, plus the head's correction (its
-        vertical part alone with ``horizontal_servo``); rotation and gripper from the head, and with the yaw servo (``yaw_turn``, rad) its step added to the
-        rotation about the vertical (the TCP's z axis points down, so a positive turn is a negative command).
-        Normalised to the controller's [-1, 1]."""
+        vertical part alone with ``horizontal_servo``); rotation and gripper from the head, and with the yaw servo
+        (``yaw_turn``, rad) its step added to the rotation about the vertical (the TCP's z axis points down, so a
+        positive turn is a negative command). Normalised to the controller's [-1, 1]."""
         c = self.config
         across = head.new_tensor([0.0, 0.0, 1.0] if c.horizontal_servo else [1.0, 1.0, 1.0])
         translation = v_cmd * c.control_dt / c.pos_scale + across * torch.tanh(head[..., :3])
