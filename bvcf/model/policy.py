@@ -56,7 +56,6 @@ from bvcf.data.normalization import ObservationNormalizer
 from bvcf.envs import ACTION_DIM, COMMAND_HISTORY, GOAL_SIZE, policy_inputs, state_size
 from bvcf.layers import YawLabelHead, weighted_action_error
 from bvcf.policy_interface import Policy, register_policy
-from bvcf.tasks.experts.pick_place import object_yaw
 
 from .control import (SlidingModeImpedance, lyapunov, lyapunov_hinge, max_servo_gain, visual_error_correction,
                       wrench_to_world)
@@ -75,9 +74,10 @@ costs 0.065 and pulls 7 times harder than the squared term, a 1 mm miss 50 times
 
 
 def heading_to_world(offset: torch.Tensor, quaternion: torch.Tensor) -> torch.Tensor:
-    """(B, 3) offsets in the heading frame of ``quaternion`` (its x axis' yaw about the vertical; z stays z) ->
-    world."""
-    angle = object_yaw(quaternion)
+    """(B, 3) offsets in the heading frame of ``quaternion`` (w, x, y, z; its x axis' yaw about the vertical; z
+    stays z) -> world."""
+    w, x, y, z = quaternion.unbind(-1)
+    angle = torch.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))  # the rotated x axis' heading
     cos, sin = angle.cos(), angle.sin()
     return torch.stack([cos * offset[:, 0] - sin * offset[:, 1], sin * offset[:, 0] + cos * offset[:, 1],
                         offset[:, 2]], -1)
