@@ -186,8 +186,7 @@ def estimate_misses(policy, steps: TensorDict, batch: int = 256) -> dict[str, fl
         seen = inner._perceive(obs[start:start + batch])
         estimate.append(seen["estimate"])
         servo.append(seen["estimate"] + seen["offset"])
-    miss = (torch.cat(estimate) - label)[:, :2].norm(dim=-1) * 1000.0
-    servo_miss = (torch.cat(servo) - label)[:, :2].norm(dim=-1) * 1000.0
+    miss, servo_miss = ((torch.cat(points) - label)[:, :2].norm(dim=-1) * 1000.0 for points in (estimate, servo))
     height = obs["tcp_pose"][:, 2].float() - label[:, 2]
     near = (height >= 0) & (height <= NEAR_TARGET)
     if not bool(near.any()):

@@ -318,8 +318,7 @@ class BVCFPolicy(Policy):
                                              self._to_control(per.keypoint_depth), rotation_wc)
         # the correction is a small servo term: bound it to the scale of the workspace
         correction = 0.05 * torch.tanh(correction / 0.05)
-        if c.horizontal_servo:
-            correction = correction * correction.new_tensor([0.0, 0.0, 1.0])
+        correction = self._across_from_servo(correction)
         yaw_vector = yaw_turn = None
         if self.yaw_head is not None:
             yaw_vector = self.yaw_head.vector(per.features)
@@ -451,6 +450,13 @@ class BVCFPolicy(Policy):
         integrator as each translation axis)."""
         return max_servo_gain(self.config.delay_steps) * torch.sigmoid(self.raw_yaw_servo)
 
+    def _across_from_servo(self, translation: torch.Tensor) -> torch.Tensor:
+        """A translation term (..., 3) beside the servo's: its vertical part alone with ``horizontal_servo`` (the
+        motion across is the servo's), all of it otherwise."""
+        if not self.config.horizontal_servo:
+            return translation
+        return torch.cat([torch.zeros_like(translation[..., :2]), translation[..., 2:]], -1)
+
     def _action(self, head: torch.Tensor, v_cmd: torch.Tensor, yaw_turn: Optional[torch.Tensor] = None
                 ) -> torch.Tensor:
         """The control branch's velocity command as the translation step, plus the head's correction (its
@@ -458,8 +464,7 @@ class BVCFPolicy(Policy):
         (``yaw_turn``, rad) its step added to the rotation about the vertical (the TCP's z axis points down, so a
         positive turn is a negative command). Normalised to the controller's [-1, 1]."""
         c = self.config
-        across = head.new_tensor([0.0, 0.0, 1.0] if c.horizontal_servo else [1.0, 1.0, 1.0])
-        translation = v_cmd * c.control_dt / c.pos_scale + across * torch.tanh(head[..., :3])
+        translation = v_cmd * c.control_dt / c.pos_scale + self._across_from_servo(torch.tanh(head[..., :3]))
         rotation = torch.tanh(head[..., 3:6])
         if yaw_turn is not None:
             servo = -self.yaw_gain * yaw_turn / c.rot_scale
