@@ -137,6 +137,9 @@ class TrainConfig:
     horizontal_servo: bool = BVCFConfig.horizontal_servo
     """BVCF and static attention: the horizontal motion is the servo to the target estimate alone
     (BVCFConfig.horizontal_servo)"""
+    aligned_descent: float = BVCFConfig.aligned_descent
+    """BVCF and static attention: m, a step down is held back by the servo's remaining error across, 0 off
+    (BVCFConfig.aligned_descent)"""
     delay_steps: int = BVCFConfig.delay_steps
     """BVCF and static attention: the action delay (control steps) the control branch's servo gain is designed for
     (BVCFConfig.delay_steps)"""
@@ -267,8 +270,8 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "state_token": "state_token",
                   "joint_dropout": "joint_dropout", "relative_arm": "relative_arm", "keypoint_cell": "keypoint_cell",
                   "estimate_refinement": "estimate_refinement", "horizontal_servo": "horizontal_servo",
-                  "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
-                  "white_balance": "white_balance", "image_encoder": "encoder",
+                  "aligned_descent": "aligned_descent", "delay_steps": "delay_steps",
+                  "inflight_commands": "inflight_commands", "white_balance": "white_balance", "image_encoder": "encoder",
                   "image_encoder_width": "encoder_width", "action_chunk": "chunk", "state_dropout": "state_dropout"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""

@@ -608,3 +608,28 @@ def test_with_the_horizontal_servo_the_motion_across_is_the_servos_to_the_estima
             toward = step["estimate"][0, :2] - obs["tcp_pose"][0, 0, :2]
             assert float((before[0, 0, :2] * toward).sum()) > 0  # the servo closes the gap across
     assert float(across[True]) < 1e-6 < float(across[False])
+
+
+def test_aligned_descent_holds_a_step_down_until_the_servo_is_above_its_target():
+    """``aligned_descent``: with the servo's target 5 cm across, a head that says "down" moves the arm across and
+    not down; right above the target it descends as it would without the gate; a step up is never held."""
+    obs = fake_batch(b=1, t=1, size=32)["observation"]
+    vertical = {}
+    for gate in (0.002, 0.0):
+        torch.manual_seed(0)
+        policy = BVCFPolicy(BVCFConfig(horizontal_servo=True, aligned_descent=gate))
+        with torch.no_grad():
+            estimate = policy._perceive(obs.reshape(1))["estimate"][0]
+            for name, across in (("above", 0.0), ("across", 0.05)):
+                placed = obs.clone()
+                placed["tcp_pose"][..., :2] = estimate[:2] + torch.tensor([across, 0.0])
+                for sign in (-1.0, 1.0):
+                    policy.head[-1].bias[2] = sign * 3.0
+                    vertical[gate, name, sign] = float(policy(placed)[0][0, 0, 2])
+    assert vertical[0.002, "across", -1.0] == pytest.approx(0.0, abs=1e-6)
+    assert vertical[0.0, "across", -1.0] < -0.5
+    assert vertical[0.002, "above", -1.0] == pytest.approx(vertical[0.0, "above", -1.0])
+    assert vertical[0.002, "above", -1.0] < -0.5
+    for name in ("above", "across"):
+        assert vertical[0.002, name, 1.0] == pytest.approx(vertical[0.0, name, 1.0])
+        assert vertical[0.002, name, 1.0] > 0.5

@@ -118,6 +118,10 @@ class BVCFConfig:
             learned lateral offset (``lateral_offset`` unused), no head correction across and eq. 11's visual term
             only vertical, so that a precise estimate is a precise motion (each of those terms moves the arm
             across by millimetres a step where a task's clearance is one).
+        aligned_descent: m, 0 off: the downward part of the translation step is scaled by exp(-(e / a)^2), e the
+            servo's own remaining horizontal error to its target, so that the arm descends onto a target only
+            once it is above it, as a servo that lines up and then approaches does; behaviour cloning learns the
+            demonstrations' descent pace, which goes on whether or not the motion across has closed.
         goal: the task gives ``goal_position`` (m, world), an input of the joint node relative to the TCP.
         yaw_period: rad, the period of the task scaffold's ``target_yaw_error`` label (set by bvcf.train where
             the scaffold offers it; 0: none). With it, perception's features give a visual estimate of the turn
@@ -176,6 +180,7 @@ class BVCFConfig:
     calibrated_uncertainty: bool = True
     estimate_refinement: bool = False
     horizontal_servo: bool = False
+    aligned_descent: float = 0.0
     goal: bool = False
     yaw_period: float = 0.0
     # loss
@@ -199,7 +204,7 @@ class BVCFConfig:
     added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1,
                                         joint_dropout=0.0, relative_arm=False, inflight_commands=False,
                                         white_balance=False, keypoint_cell=4,
-                                        estimate_refinement=False, horizontal_servo=False)
+                                        estimate_refinement=False, horizontal_servo=False, aligned_descent=0.0)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
     def __post_init__(self):
@@ -211,7 +216,7 @@ class BVCFConfig:
         if not 0 <= self.joint_dropout < 1:
             raise ValueError(f"BVCFConfig.joint_dropout must be in [0, 1), got {self.joint_dropout!r}")
         for name in ("lambda_1", "lambda_2", "eta", "translation_weight", "beta", "impedance_yield",
-                     "lateral_offset"):
+                     "lateral_offset", "aligned_descent"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"BVCFConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         check_keypoint_cell(self.keypoint_cell, "BVCFConfig.keypoint_cell")
@@ -392,7 +397,9 @@ class BVCFPolicy(Policy):
             joint = joint * keep / (1.0 - self.config.joint_dropout)
         wrench = self.force_encoder(self.normalizer("ft_wrench", obs["ft_wrench"].float()))
         nodes = torch.stack([2 * w_v[:, None] * x_v, joint, wrench, 2 * w_c[:, None] * x_c], 1)
+        across_error = torch.linalg.norm((target - seen["x"])[:, :2], dim=-1)
         return dict(per=seen["per"], ctrl=ctrl, x_f=x_f, w_v=w_v, w_c=w_c, nodes=nodes, x_dot=seen["x_dot"],
+                    across_error=across_error,
                     target=target, estimate=seen["estimate"], estimate_log_var=seen["estimate_log_var"],
                     fused_estimate=fused, force_world=seen["force_world"], correction=seen["correction"],
                     x=seen["x"], yaw_vector=seen["yaw_vector"], yaw_turn=seen["yaw_turn"])
@@ -412,7 +419,8 @@ class BVCFPolicy(Policy):
         updated, attention = self.temporal.attend(step["nodes"])
         history = torch.cat([history[:, 1:], self.temporal.step_input(updated)[:, None]], 1)
         out = self.temporal.window_output(history, counts)
-        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["yaw_turn"])
+        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["yaw_turn"],
+                              step["across_error"])
         per, ctrl = step["per"], step["ctrl"]
         return dict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=seen["sigma_v"], sigma_c=ctrl.sigma_c,
                     V=ctrl.V, keypoints=per.keypoints_pixel, visual_target=step["estimate"],
@@ -441,7 +449,8 @@ class BVCFPolicy(Policy):
         out, attention, state = self.temporal(step["nodes"].view(b, t, *step["nodes"].shape[1:]), state)
         raw = self.head(torch.cat([out, step["x_f"].view(b, t, -1)], -1))
         yaw_turn = None if step["yaw_turn"] is None else step["yaw_turn"].view(b, t)
-        return self._action(raw, step["ctrl"].v_cmd.view(b, t, 3), yaw_turn), step, attention, state
+        action = self._action(raw, step["ctrl"].v_cmd.view(b, t, 3), yaw_turn, step["across_error"].view(b, t))
+        return action, step, attention, state
 
     @property
     def yaw_gain(self) -> torch.Tensor:
@@ -457,14 +466,19 @@ class BVCFPolicy(Policy):
             return translation
         return torch.cat([torch.zeros_like(translation[..., :2]), translation[..., 2:]], -1)
 
-    def _action(self, head: torch.Tensor, v_cmd: torch.Tensor, yaw_turn: Optional[torch.Tensor] = None
-                ) -> torch.Tensor:
+    def _action(self, head: torch.Tensor, v_cmd: torch.Tensor, yaw_turn: Optional[torch.Tensor] = None,
+                across_error: Optional[torch.Tensor] = None) -> torch.Tensor:
         """The control branch's velocity command as the translation step, plus the head's correction (its
         vertical part alone with ``horizontal_servo``); rotation and gripper from the head, and with the yaw servo
         (``yaw_turn``, rad) its step added to the rotation about the vertical (the TCP's z axis points down, so a
-        positive turn is a negative command). Normalised to the controller's [-1, 1]."""
+        positive turn is a negative command); with ``aligned_descent`` a step down held back by the servo's
+        remaining error across (``across_error``, m). Normalised to the controller's [-1, 1]."""
         c = self.config
         translation = v_cmd * c.control_dt / c.pos_scale + self._across_from_servo(torch.tanh(head[..., :3]))
+        if c.aligned_descent > 0 and across_error is not None:
+            gate = torch.exp(-(across_error / c.aligned_descent) ** 2)
+            down = translation[..., 2:].clamp(max=0)
+            translation = torch.cat([translation[..., :2], translation[..., 2:] - (1 - gate[..., None]) * down], -1)
         rotation = torch.tanh(head[..., 3:6])
         if yaw_turn is not None:
             servo = -self.yaw_gain * yaw_turn / c.rot_scale
