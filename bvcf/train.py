@@ -138,8 +138,8 @@ class TrainConfig:
     """BVCF and static attention: the horizontal motion is the servo to the target estimate alone
     (BVCFConfig.horizontal_servo)"""
     aligned_descent: float = BVCFConfig.aligned_descent
-    """BVCF and static attention: m, a step down is held back by the servo's remaining error across, 0 off
-    (BVCFConfig.aligned_descent)"""
+    """BVCF and static attention: m, in closed loop a step down is held back by the servo's remaining error across,
+    0 off (BVCFConfig.aligned_descent)"""
     delay_steps: int = BVCFConfig.delay_steps
     """BVCF and static attention: the action delay (control steps) the control branch's servo gain is designed for
     (BVCFConfig.delay_steps)"""

@@ -295,13 +295,18 @@ def test_each_half_of_gat_tf_learns_without_the_other(switch, kept):
     assert not any(name.startswith(removed) for name in grads)
 
 
-@pytest.mark.parametrize("graph, memory, target_filter, inflight", [
-    (True, True, False, False), (False, True, False, False), (True, False, False, False),
-    (False, False, False, False), (True, True, True, False), (True, True, False, True)])
-def test_act_step_by_step_equals_the_training_forward_over_the_same_window(graph, memory, target_filter, inflight):
+INSERTION_OPTIONS = dict(estimate_refinement=True, horizontal_servo=True)
+
+
+@pytest.mark.parametrize("graph, memory, target_filter, inflight, options", [
+    (True, True, False, False, {}), (False, True, False, False, {}), (True, False, False, False, {}),
+    (False, False, False, False, {}), (True, True, True, False, {}), (True, True, False, True, {}),
+    (True, True, False, False, INSERTION_OPTIONS)])
+def test_act_step_by_step_equals_the_training_forward_over_the_same_window(graph, memory, target_filter, inflight,
+                                                                           options):
     torch.manual_seed(0)
     policy = BVCFPolicy(BVCFConfig(graph_attention=graph, temporal_memory=memory, target_filter=target_filter,
-                                   inflight_commands=inflight)).eval()
+                                   inflight_commands=inflight, **options)).eval()
     window = fake_batch(b=2, t=5)["observation"]
     with torch.no_grad():
         stepped = torch.stack([policy.act(window[:, k])["action"] for k in range(5)], 1)
@@ -611,21 +616,24 @@ def test_with_the_horizontal_servo_the_motion_across_is_the_servos_to_the_estima
 
 
 def test_aligned_descent_holds_a_step_down_until_the_servo_is_above_its_target():
-    """``aligned_descent``: with the servo's target 5 cm across, a head that says "down" moves the arm across and
-    not down; right above the target it descends as it would without the gate; a step up is never held."""
+    """``aligned_descent``: in closed loop, with the servo's target 5 cm across, a head that says "down" moves the
+    arm across and not down; right above the target it descends as it would without the gate; a step up is never
+    held. The training loss is the same with or without it (behaviour cloning fits the demonstrator's commands)."""
     obs = fake_batch(b=1, t=1, size=32)["observation"]
-    vertical = {}
+    vertical, losses = {}, {}
     for gate in (0.002, 0.0):
         torch.manual_seed(0)
-        policy = BVCFPolicy(BVCFConfig(horizontal_servo=True, aligned_descent=gate))
+        policy = BVCFPolicy(BVCFConfig(horizontal_servo=True, aligned_descent=gate)).eval()
         with torch.no_grad():
+            losses[gate] = float(policy.loss(fake_batch(b=2, t=3, size=32))["loss"])
             estimate = policy._perceive(obs.reshape(1))["estimate"][0]
             for name, across in (("above", 0.0), ("across", 0.05)):
-                placed = obs.clone()
-                placed["tcp_pose"][..., :2] = estimate[:2] + torch.tensor([across, 0.0])
+                placed = obs[:, 0].clone()
+                placed["tcp_pose"][:, :2] = estimate[:2] + torch.tensor([across, 0.0])
                 for sign in (-1.0, 1.0):
                     policy.head[-1].bias[2] = sign * 3.0
-                    vertical[gate, name, sign] = float(policy(placed)[0][0, 0, 2])
+                    policy.reset()
+                    vertical[gate, name, sign] = float(policy.act(placed)["action"][0, 2])
     assert vertical[0.002, "across", -1.0] == pytest.approx(0.0, abs=1e-6)
     assert vertical[0.0, "across", -1.0] < -0.5
     assert vertical[0.002, "above", -1.0] == pytest.approx(vertical[0.0, "above", -1.0])
@@ -633,3 +641,4 @@ def test_aligned_descent_holds_a_step_down_until_the_servo_is_above_its_target()
     for name in ("above", "across"):
         assert vertical[0.002, name, 1.0] == pytest.approx(vertical[0.0, name, 1.0])
         assert vertical[0.002, name, 1.0] > 0.5
+    assert losses[0.002] == losses[0.0]

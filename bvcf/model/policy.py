@@ -118,10 +118,12 @@ class BVCFConfig:
             learned lateral offset (``lateral_offset`` unused), no head correction across and eq. 11's visual term
             only vertical, so that a precise estimate is a precise motion (each of those terms moves the arm
             across by millimetres a step where a task's clearance is one).
-        aligned_descent: m, 0 off: the downward part of the translation step is scaled by exp(-(e / a)^2), e the
-            servo's own remaining horizontal error to its target, so that the arm descends onto a target only
-            once it is above it, as a servo that lines up and then approaches does; behaviour cloning learns the
-            demonstrations' descent pace, which goes on whether or not the motion across has closed.
+        aligned_descent: m, 0 off: in closed loop (``act``) the downward part of the translation step is scaled
+            by exp(-(e / a)^2), e the servo's own remaining horizontal error to its target, so that the arm
+            descends onto a target once it is above it, as a servo that lines up and then approaches does;
+            behaviour cloning learns the demonstrations' descent pace, which goes on whether or not the motion
+            across has closed. Not in the training loss, which fits the demonstrator's commands as they were
+            (gated there, the loss pulled the descent down where the expert descends while still across).
         goal: the task gives ``goal_position`` (m, world), an input of the joint node relative to the TCP.
         yaw_period: rad, the period of the task scaffold's ``target_yaw_error`` label (set by bvcf.train where
             the scaffold offers it; 0: none). With it, perception's features give a visual estimate of the turn
@@ -419,8 +421,8 @@ class BVCFPolicy(Policy):
         updated, attention = self.temporal.attend(step["nodes"])
         history = torch.cat([history[:, 1:], self.temporal.step_input(updated)[:, None]], 1)
         out = self.temporal.window_output(history, counts)
-        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["yaw_turn"],
-                              step["across_error"])
+        action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["yaw_turn"])
+        action = self._aligned_descent(action, step["across_error"])
         per, ctrl = step["per"], step["ctrl"]
         return dict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=seen["sigma_v"], sigma_c=ctrl.sigma_c,
                     V=ctrl.V, keypoints=per.keypoints_pixel, visual_target=step["estimate"],
@@ -449,8 +451,7 @@ class BVCFPolicy(Policy):
         out, attention, state = self.temporal(step["nodes"].view(b, t, *step["nodes"].shape[1:]), state)
         raw = self.head(torch.cat([out, step["x_f"].view(b, t, -1)], -1))
         yaw_turn = None if step["yaw_turn"] is None else step["yaw_turn"].view(b, t)
-        action = self._action(raw, step["ctrl"].v_cmd.view(b, t, 3), yaw_turn, step["across_error"].view(b, t))
-        return action, step, attention, state
+        return self._action(raw, step["ctrl"].v_cmd.view(b, t, 3), yaw_turn), step, attention, state
 
     @property
     def yaw_gain(self) -> torch.Tensor:
@@ -466,24 +467,28 @@ class BVCFPolicy(Policy):
             return translation
         return torch.cat([torch.zeros_like(translation[..., :2]), translation[..., 2:]], -1)
 
-    def _action(self, head: torch.Tensor, v_cmd: torch.Tensor, yaw_turn: Optional[torch.Tensor] = None,
-                across_error: Optional[torch.Tensor] = None) -> torch.Tensor:
+    def _action(self, head: torch.Tensor, v_cmd: torch.Tensor, yaw_turn: Optional[torch.Tensor] = None
+                ) -> torch.Tensor:
         """The control branch's velocity command as the translation step, plus the head's correction (its
         vertical part alone with ``horizontal_servo``); rotation and gripper from the head, and with the yaw servo
         (``yaw_turn``, rad) its step added to the rotation about the vertical (the TCP's z axis points down, so a
-        positive turn is a negative command); with ``aligned_descent`` a step down held back by the servo's
-        remaining error across (``across_error``, m). Normalised to the controller's [-1, 1]."""
+        positive turn is a negative command). Normalised to the controller's [-1, 1]."""
         c = self.config
         translation = v_cmd * c.control_dt / c.pos_scale + self._across_from_servo(torch.tanh(head[..., :3]))
-        if c.aligned_descent > 0 and across_error is not None:
-            gate = torch.exp(-(across_error / c.aligned_descent) ** 2)
-            down = translation[..., 2:].clamp(max=0)
-            translation = torch.cat([translation[..., :2], translation[..., 2:] - (1 - gate[..., None]) * down], -1)
         rotation = torch.tanh(head[..., 3:6])
         if yaw_turn is not None:
             servo = -self.yaw_gain * yaw_turn / c.rot_scale
             rotation = torch.cat([rotation[..., :2], rotation[..., 2:] + servo[..., None]], -1)
         return torch.cat([translation.clamp(-1, 1), rotation.clamp(-1, 1), torch.tanh(head[..., 6:])], -1)
+
+    def _aligned_descent(self, action: torch.Tensor, across_error: torch.Tensor) -> torch.Tensor:
+        """The closed loop's action (B, 7): a step down scaled by exp(-(e / aligned_descent)^2), e the servo's
+        remaining error across (``across_error`` (B,), m); the action itself with ``aligned_descent`` 0."""
+        if self.config.aligned_descent <= 0:
+            return action
+        gate = torch.exp(-(across_error / self.config.aligned_descent) ** 2)
+        vertical = action[:, 2:3]
+        return torch.cat([action[:, :2], vertical - (1 - gate[:, None]) * vertical.clamp(max=0), action[:, 3:]], -1)
 
     # the policy interface -------------------------------------------------------
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
