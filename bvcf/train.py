@@ -134,6 +134,10 @@ class TrainConfig:
     estimate_refinement: bool = BVCFConfig.estimate_refinement
     """BVCF and static attention: the visual target estimate plus a regressed correction, with a Huber term in mm
     (BVCFConfig.estimate_refinement)"""
+    relative_estimate: bool = BVCFConfig.relative_estimate
+    """BVCF and static attention: the visual target estimate from the TCP and the seen offset of the target from
+    keypoints that move with the TCP, which the camera's calibration error cancels out of
+    (BVCFConfig.relative_estimate)"""
     horizontal_servo: bool = BVCFConfig.horizontal_servo
     """BVCF and static attention: the horizontal motion is the servo to the target estimate alone
     (BVCFConfig.horizontal_servo)"""
@@ -270,8 +274,9 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "state_token": "state_token",
                   "joint_dropout": "joint_dropout", "relative_arm": "relative_arm", "keypoint_cell": "keypoint_cell",
                   "estimate_refinement": "estimate_refinement", "horizontal_servo": "horizontal_servo",
-                  "aligned_descent": "aligned_descent", "delay_steps": "delay_steps",
-                  "inflight_commands": "inflight_commands", "white_balance": "white_balance", "image_encoder": "encoder",
+                  "relative_estimate": "relative_estimate", "aligned_descent": "aligned_descent",
+                  "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
+                  "white_balance": "white_balance", "image_encoder": "encoder",
                   "image_encoder_width": "encoder_width", "action_chunk": "chunk", "state_dropout": "state_dropout"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""

@@ -295,13 +295,13 @@ def test_each_half_of_gat_tf_learns_without_the_other(switch, kept):
     assert not any(name.startswith(removed) for name in grads)
 
 
-INSERTION_OPTIONS = dict(estimate_refinement=True, horizontal_servo=True)
+ESTIMATE_OPTIONS = dict(estimate_refinement=True, horizontal_servo=True, relative_estimate=True)
 
 
 @pytest.mark.parametrize("graph, memory, target_filter, inflight, options", [
     (True, True, False, False, {}), (False, True, False, False, {}), (True, False, False, False, {}),
     (False, False, False, False, {}), (True, True, True, False, {}), (True, True, False, True, {}),
-    (True, True, False, False, INSERTION_OPTIONS)])
+    (True, True, False, False, ESTIMATE_OPTIONS)])
 def test_act_step_by_step_equals_the_training_forward_over_the_same_window(graph, memory, target_filter, inflight,
                                                                            options):
     torch.manual_seed(0)
@@ -642,3 +642,29 @@ def test_aligned_descent_holds_a_step_down_until_the_servo_is_above_its_target()
         assert vertical[0.002, name, 1.0] == pytest.approx(vertical[0.0, name, 1.0])
         assert vertical[0.002, name, 1.0] > 0.5
     assert losses[0.002] == losses[0.0]
+
+
+def test_the_relative_estimate_is_untouched_by_a_camera_calibration_error_that_moves_the_absolute_one():
+    """A camera whose reported extrinsics are off by 8 mm back-projects every point 8 mm off: the keypoints'
+    weighted mean moves with them, the relative estimate (the TCP plus the target's seen offset from keypoints
+    that move with it) does not; and its learned offset turns with the TCP's heading."""
+    obs = fake_batch(b=1, t=1, size=32)["observation"].reshape(1)
+    miscalibrated = obs.clone()
+    miscalibrated["extrinsic"][:, :, 3] += torch.tensor([0.008, 0.0, 0.0])
+    moved = {}
+    for relative in (False, True):
+        torch.manual_seed(0)
+        policy = BVCFPolicy(BVCFConfig(relative_estimate=relative, estimate_refinement=True))
+        with torch.no_grad():
+            moved[relative] = float((policy._perceive(miscalibrated)["estimate"]
+                                     - policy._perceive(obs)["estimate"]).norm())
+    assert moved[False] == pytest.approx(0.008, abs=1e-4)
+    assert moved[True] == pytest.approx(0.0, abs=1e-5)  # float32 rounding of 8 mm moves
+    policy = BVCFPolicy(BVCFConfig(relative_estimate=True))
+    turned = obs.clone()
+    turned["tcp_pose"][:, 3:7] = torch.tensor([0.0, math.sqrt(0.5), math.sqrt(0.5), 0.0])  # a quarter turn
+    with torch.no_grad():
+        policy.anchor_offset.copy_(torch.tensor([1.0, 0.0, 0.5]))
+        shift = policy._perceive(turned)["estimate"] - policy._perceive(obs)["estimate"]
+    assert float(shift[0, :2].norm()) == pytest.approx(0.01 * math.sqrt(2), abs=1e-4)
+    assert float(shift[0, 2]) == pytest.approx(0.0, abs=1e-6)

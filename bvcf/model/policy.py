@@ -114,6 +114,11 @@ class BVCFConfig:
             and perception's features; and eq. 19's term on z adds a Huber term in millimetres. The weighted mean
             of points on surfaces cannot name a point in the air (the TCP position that puts a held body on its
             target), and a squared miss in dm hardly pulls at the last millimetres (docs/experiments.md).
+        relative_estimate: z is the TCP's position plus the difference of two weighted means of the keypoints
+            (the target's and an anchor's, one that moves with the TCP such as a held body or the fingers) and a
+            learned offset in the TCP's heading frame: the camera's calibration error moves every back-projected
+            point alike, so it cancels out of the difference, where the absolute mean moves with it (a
+            millimetre of clearance against a few of calibration error).
         horizontal_servo: the horizontal motion is the control branch's servo to the target estimate alone: no
             learned lateral offset (``lateral_offset`` unused), no head correction across and eq. 11's visual term
             only vertical, so that a precise estimate is a precise motion (each of those terms moves the arm
@@ -181,6 +186,7 @@ class BVCFConfig:
     target_filter: bool = False
     calibrated_uncertainty: bool = True
     estimate_refinement: bool = False
+    relative_estimate: bool = False
     horizontal_servo: bool = False
     aligned_descent: float = 0.0
     goal: bool = False
@@ -206,7 +212,8 @@ class BVCFConfig:
     added_fields: ClassVar[dict] = dict(target_filter=False, calibrated_uncertainty=False, delay_steps=1,
                                         joint_dropout=0.0, relative_arm=False, inflight_commands=False,
                                         white_balance=False, keypoint_cell=4,
-                                        estimate_refinement=False, horizontal_servo=False, aligned_descent=0.0)
+                                        estimate_refinement=False, horizontal_servo=False, aligned_descent=0.0,
+                                        relative_estimate=False)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
     def __post_init__(self):
@@ -254,6 +261,9 @@ class BVCFPolicy(Policy):
         self.estimate_correction = nn.Sequential(
             nn.Linear(c.feature_dim + 3 * c.num_keypoints, c.feature_dim), nn.ReLU(), nn.Linear(c.feature_dim, 3)
         ) if c.estimate_refinement else None
+        if c.relative_estimate:  # which keypoints move with the TCP, and the target's offset from them (heading frame)
+            self.anchor_weights = nn.Linear(c.feature_dim, c.num_keypoints)
+            self.anchor_offset = nn.Parameter(torch.zeros(3))
         if c.calibrated_uncertainty:  # log diag(Sigma_v) of the target estimate, dm^2, from what perception saw
             self.estimate_log_var = nn.Sequential(nn.Linear(c.feature_dim + 2, c.feature_dim), nn.ReLU(),
                                                   nn.Linear(c.feature_dim, 3))
@@ -299,6 +309,11 @@ class BVCFPolicy(Policy):
         weights = torch.softmax(self.target_weights(per.features), -1)
         estimate = (weights[..., None] * per.keypoints_world).sum(1)  # z: where vision puts the target
         tcp = obs["tcp_pose"].float()
+        if c.relative_estimate:
+            anchor = torch.softmax(self.anchor_weights(per.features), -1)
+            seen_offset = estimate - (anchor[..., None] * per.keypoints_world).sum(1)
+            estimate = tcp[:, :3] + seen_offset + heading_to_world(
+                self.anchor_offset.expand(len(tcp), 3) * ESTIMATE_CORRECTION_UNIT, tcp[:, 3:7])
         if self.estimate_correction is not None:
             size = float(max(obs["rgb"].shape[-3:-1]))
             cues = torch.cat([per.features, per.keypoints_pixel.flatten(1) / size, per.keypoint_depth], -1)
