@@ -414,9 +414,7 @@ class BVCFPolicy(Policy):
             joint = joint * keep / (1.0 - self.config.joint_dropout)
         wrench = self.force_encoder(self.normalizer("ft_wrench", obs["ft_wrench"].float()))
         nodes = torch.stack([2 * w_v[:, None] * x_v, joint, wrench, 2 * w_c[:, None] * x_c], 1)
-        across_error = torch.linalg.norm((target - seen["x"])[:, :2], dim=-1)
         return dict(per=seen["per"], ctrl=ctrl, x_f=x_f, w_v=w_v, w_c=w_c, nodes=nodes, x_dot=seen["x_dot"],
-                    across_error=across_error,
                     target=target, estimate=seen["estimate"], estimate_log_var=seen["estimate_log_var"],
                     fused_estimate=fused, force_world=seen["force_world"], correction=seen["correction"],
                     x=seen["x"], yaw_vector=seen["yaw_vector"], yaw_turn=seen["yaw_turn"])
@@ -437,7 +435,7 @@ class BVCFPolicy(Policy):
         history = torch.cat([history[:, 1:], self.temporal.step_input(updated)[:, None]], 1)
         out = self.temporal.window_output(history, counts)
         action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["yaw_turn"])
-        action = self._aligned_descent(action, step["across_error"])
+        action = self._aligned_descent(action, step["target"], step["x"])
         per, ctrl = step["per"], step["ctrl"]
         return dict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=seen["sigma_v"], sigma_c=ctrl.sigma_c,
                     V=ctrl.V, keypoints=per.keypoints_pixel, visual_target=step["estimate"],
@@ -496,11 +494,13 @@ class BVCFPolicy(Policy):
             rotation = torch.cat([rotation[..., :2], rotation[..., 2:] + servo[..., None]], -1)
         return torch.cat([translation.clamp(-1, 1), rotation.clamp(-1, 1), torch.tanh(head[..., 6:])], -1)
 
-    def _aligned_descent(self, action: torch.Tensor, across_error: torch.Tensor) -> torch.Tensor:
+    def _aligned_descent(self, action: torch.Tensor, target: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
         """The closed loop's action (B, 7): a step down scaled by exp(-(e / aligned_descent)^2), e the servo's
-        remaining error across (``across_error`` (B,), m); the action itself with ``aligned_descent`` 0."""
+        remaining error across, from the TCP ``x`` (B, 3) to its ``target`` (B, 3), m; the action itself with
+        ``aligned_descent`` 0."""
         if self.config.aligned_descent <= 0:
             return action
+        across_error = torch.linalg.norm((target - x)[:, :2], dim=-1)
         gate = torch.exp(-(across_error / self.config.aligned_descent) ** 2)
         vertical = action[:, 2:3]
         return torch.cat([action[:, :2], vertical - (1 - gate[:, None]) * vertical.clamp(max=0), action[:, 3:]], -1)
