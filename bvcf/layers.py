@@ -9,12 +9,24 @@ import torch
 from torch import nn
 
 
-def weighted_action_error(action: torch.Tensor, target: torch.Tensor, translation_weight: float) -> torch.Tensor:
+def weighted_action_error(action: torch.Tensor, target: torch.Tensor, translation_weight: float,
+                          labelled: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Mean squared error of normalised actions, the three translation dimensions weighted (see
-    ``BVCFConfig.translation_weight``): the behaviour-cloning term every method trained on demonstrations uses."""
+    ``BVCFConfig.translation_weight``): the behaviour-cloning term every method trained on demonstrations uses.
+    ``labelled`` (the actions' leading shape, bool): the steps whose command is a label; the mean is over those
+    (0 where there are none)."""
     weight = torch.ones(action.shape[-1], device=action.device)
     weight[:3] = translation_weight
-    return (weight * (action - target) ** 2).mean()
+    squared = weight * (action - target) ** 2
+    if labelled is None:
+        return squared.mean()
+    return masked_mean(squared.mean(-1), labelled.reshape(squared.shape[:-1]))
+
+
+def masked_mean(values: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The mean of ``values`` where ``mask`` (same shape, bool) holds, 0 where it holds nowhere."""
+    mask = mask.to(values.dtype)
+    return (values * mask).sum() / mask.sum().clamp(min=1.0)
 
 
 class SpatialSoftArgmax(nn.Module):

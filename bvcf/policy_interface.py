@@ -73,6 +73,10 @@ class Policy(nn.Module):
     def fit_to_data(self, steps: TensorDict) -> None:
         """Statistics of the demonstrations the method keeps (normalisation, action ranges); default none."""
 
+    masks_action_labels: ClassVar[bool] = False
+    """the method's loss honours a batch's ``action_labelled`` (B, T) entry, where present: the steps it marks
+    False teach the task scaffold's labels but not their command (``bvcf.train --dagger-labels targets``)"""
+
     averages_own_weights: bool = False
     """the method keeps an average of its weights itself (Diffusion Policy's EMA), so the training loop's
     ``--weight-average`` leaves it alone"""

@@ -215,12 +215,20 @@ class TrainConfig:
     dagger_lr: Optional[float] = None
     """the peak learning rate of each DAgger phase, whose cosine schedule starts again there; default: --lr. A
     lower one fine-tunes a converged policy on the labels instead of training it afresh"""
+    dagger_labels: str = "commands"
+    """what a DAgger round's states teach: ``commands``, the expert's command (the action loss) and the task
+    scaffold's labels; ``targets``, the scaffold's labels alone (the target estimate and the yaw), the action
+    loss left to the demonstrations, for a policy whose control is right and whose picture of the target fails
+    on the states it reaches itself (the expert's commands there are what earlier rounds were hurt by)"""
     dagger_from: Optional[Path] = None
     """the checkpoint of a finished run of the same command without DAgger: the rounds start from it, and its
     learning curve is carried over, instead of training the demonstrations' phase again"""
     stop_after_steps: Optional[int] = None
     """end this invocation (checkpointed) once this many steps are done; --resume goes on"""
 
+
+DAGGER_LABELS = ("commands", "targets")
+"""the values of --dagger-labels"""
 
 TASK_BUDGETS = {"UR5eGrasp-v1": dict(demos=150, epochs=100, dagger_rounds=1),
                 "UR5ePegInsertion-v1": dict(demos=4000, epochs=20, dagger_rounds=0),
@@ -283,7 +291,7 @@ has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",
                          "epochs", "batch_size", "window", "augment_shift", "augment_gain",
                          "augment_color", "augment_shading", "dagger_rounds", "dagger_episodes",
-                         "dagger_epochs", "dagger_level", "dagger_lr", "dagger_from", "no_scaffold", "scaffold_parts",
+                         "dagger_epochs", "dagger_level", "dagger_lr", "dagger_labels", "dagger_from", "no_scaffold", "scaffold_parts",
                          "lr_schedule", "weight_average", "eval_every")
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
 SIMULATOR_OPTIONS = {"epochs": "rl_frames", "eval_every": "rl_eval_every"}
@@ -570,6 +578,16 @@ def check_config(config: TrainConfig) -> None:
         raise ValueError(f"--dagger-level must be one of {', '.join(PRESETS)}, got {config.dagger_level!r}")
     if config.dagger_lr is not None and not (config.dagger_lr > 0 and math.isfinite(config.dagger_lr)):
         raise ValueError(f"--dagger-lr must be a finite number > 0, got {config.dagger_lr}")
+    if config.dagger_labels not in DAGGER_LABELS:
+        raise ValueError(f"--dagger-labels must be one of {', '.join(DAGGER_LABELS)}, got {config.dagger_labels!r}")
+    if config.dagger_labels != "commands":
+        if not config.dagger_rounds:
+            raise ValueError(f"--dagger-labels {config.dagger_labels} is what DAgger rounds teach: give "
+                             "--dagger-rounds >= 1")
+        if config.method in METHODS and not METHODS[config.method][1].masks_action_labels:
+            raise ValueError(f"--dagger-labels {config.dagger_labels}: {config.method}'s loss has no term to "
+                             "learn a state's labels without its command; methods whose loss has: "
+                             f"{', '.join(m for m in METHODS if METHODS[m][1].masks_action_labels)}")
     if config.dagger_from is not None:
         if not config.dagger_rounds:
             raise ValueError("--dagger-from starts DAgger rounds from a finished run: give --dagger-rounds >= 1")
@@ -628,6 +646,8 @@ def train(config: TrainConfig) -> dict:
             identity["dagger"]["level"] = config.dagger_level
         if config.dagger_lr is not None:
             identity["dagger"]["lr"] = config.dagger_lr
+        if config.dagger_labels != "commands":
+            identity["dagger"]["labels"] = config.dagger_labels
     if learns_online(config.method):  # from the simulator, not from demonstrations
         return train_ppo(config, run_dir, identity, policy_config, setting)
     scaffold = run_scaffold(config)
@@ -710,6 +730,11 @@ def train(config: TrainConfig) -> dict:
             labelled = scaffold_batch(load_demonstrations(round_file(run_dir, phase), config.task), scaffold)
             # episode ids are per file; make them unique over the aggregate, as windows and padding go by them
             labelled["episode"] += int(datasets[-1]["episode"].max()) + 1
+            if config.dagger_labels == "targets":  # the round's commands stay out of the action loss
+                for part in datasets:
+                    if "action_labelled" not in part.keys():
+                        part["action_labelled"] = torch.ones(len(part), dtype=torch.bool)
+                labelled["action_labelled"] = torch.zeros(len(labelled), dtype=torch.bool)
             datasets.append(labelled)
         buffer = None  # the previous phase's storage goes before this phase's is filled
         buffer = window_buffer(datasets, window, config.batch_size, policy.padding)

@@ -126,6 +126,37 @@ def test_dagger_rounds_start_from_a_finished_run_at_their_own_learning_rate(nois
         check_config(dataclasses.replace(rounds, dagger_lr=0.0))
 
 
+def test_a_round_that_teaches_targets_alone_keeps_its_commands_out_of_the_action_loss(noisy_demos, tmp_path,
+                                                                                      monkeypatch):
+    """``--dagger-labels targets``: the demonstrations' steps stay labelled with their commands, the round's are
+    marked unlabelled for the action loss; the option is refused without rounds, for a method whose loss cannot
+    honour it, and with an unknown value."""
+    from bvcf.model.policy import BVCFPolicy
+
+    seen = []
+    real_loss = BVCFPolicy.loss
+
+    def recording(self, batch):
+        seen.append(batch["action_labelled"].clone() if "action_labelled" in batch.keys() else None)
+        return real_loss(self, batch)
+
+    monkeypatch.setattr(BVCFPolicy, "loss", recording)
+    config = TrainConfig(demo_path=noisy_demos, camera_size=32, epochs=1, batch_size=8, window=4, run_dir=tmp_path,
+                         eval_episodes=0, dagger_rounds=1, dagger_episodes=1, dagger_epochs=2,
+                         dagger_labels="targets")
+    train(config)
+    phase_zero = [labels for labels in seen if labels is None]
+    rounds = torch.cat([labels.flatten() for labels in seen if labels is not None])
+    assert phase_zero and len(phase_zero) < len(seen)
+    assert rounds.any() and not rounds.all()  # the demonstrations' windows and the round's, side by side
+    with pytest.raises(ValueError, match="give --dagger-rounds"):
+        check_config(dataclasses.replace(config, dagger_rounds=0))
+    with pytest.raises(ValueError, match="vla_fusion's loss has no term.*bvcf"):
+        check_config(dataclasses.replace(config, method="vla_fusion"))
+    with pytest.raises(ValueError, match="--dagger-labels must be one of commands, targets"):
+        check_config(dataclasses.replace(config, dagger_labels="actions"))
+
+
 class _Still(Policy):
     """Keeps the arm still, the gripper open (``opens``: the peg falls out of the hand) or closed."""
 

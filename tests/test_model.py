@@ -668,3 +668,37 @@ def test_the_relative_estimate_is_untouched_by_a_camera_calibration_error_that_m
         shift = policy._perceive(turned)["estimate"] - policy._perceive(obs)["estimate"]
     assert float(shift[0, :2].norm()) == pytest.approx(0.01 * math.sqrt(2), abs=1e-4)
     assert float(shift[0, 2]) == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.parametrize("method", ["bvcf", "dvs"])
+def test_a_step_whose_command_is_not_a_label_teaches_its_target_and_not_its_command(method):
+    """``action_labelled`` (``bvcf.train --dagger-labels targets``): all True is the loss without it; the
+    commands of the steps marked False change nothing, their target labels do; none marked leaves a finite
+    loss."""
+    from bvcf.registry import build_policy, method_config
+
+    torch.manual_seed(0)
+    policy = build_policy(method, method_config(method)).eval()
+    batch = fake_batch(b=2, t=3, size=32)
+    batch["target_position"] = torch.rand(2, 3, 3) * 0.1
+    labelled = torch.ones(2, 3, dtype=torch.bool)
+    labelled[1] = False
+
+    def loss(**changes):
+        changed = batch.clone()
+        for name, value in changes.items():
+            changed[name] = value
+        with torch.no_grad():
+            return float(policy.loss(changed)["loss"])
+
+    plain = loss()
+    assert loss(action_labelled=torch.ones(2, 3, dtype=torch.bool)) == pytest.approx(plain, rel=1e-6)
+    other_commands = batch["action"].clone()
+    other_commands[1] = -other_commands[1]
+    other_targets = batch["target_position"].clone()
+    other_targets[1] += 0.05
+    masked = loss(action_labelled=labelled)
+    assert loss(action_labelled=labelled, action=other_commands) == pytest.approx(masked, rel=1e-6)
+    assert loss(action=other_commands) != pytest.approx(plain, rel=1e-3)
+    assert loss(action_labelled=labelled, target_position=other_targets) != pytest.approx(masked, rel=1e-3)
+    assert math.isfinite(loss(action_labelled=torch.zeros(2, 3, dtype=torch.bool)))

@@ -54,7 +54,7 @@ from bvcf.agents.ur5e.kinematics import position_jacobian
 
 from bvcf.data.normalization import ObservationNormalizer
 from bvcf.envs import ACTION_DIM, COMMAND_HISTORY, GOAL_SIZE, policy_inputs, state_size
-from bvcf.layers import YawLabelHead, weighted_action_error
+from bvcf.layers import YawLabelHead, masked_mean, weighted_action_error
 from bvcf.policy_interface import Policy, register_policy
 
 from .control import (SlidingModeImpedance, lyapunov, lyapunov_hinge, max_servo_gain, visual_error_correction,
@@ -251,6 +251,8 @@ class StaticAttentionConfig(BVCFConfig):
 @register_policy("static_attention", StaticAttentionConfig)
 @register_policy("bvcf", BVCFConfig)
 class BVCFPolicy(Policy):
+    masks_action_labels = True
+
     def __init__(self, config: Optional[BVCFConfig] = None):
         super().__init__()
         self.config = c = config or BVCFConfig()
@@ -553,9 +555,14 @@ class BVCFPolicy(Policy):
         b, t = obs.batch_size[:2]
         action, step, _, _ = self.forward(obs)
         per, ctrl = step["per"], step["ctrl"]
-        action_error = weighted_action_error(action, target_action, c.translation_weight)
+        labelled = batch.get("action_labelled", None)  # the steps whose command is a label (all by default)
+        action_error = weighted_action_error(action, target_action, c.translation_weight, labelled)
         demo_velocity = target_action[..., :3].reshape(b * t, 3) * c.pos_scale / c.control_dt
-        nll = F.gaussian_nll_loss(ctrl.v_cmd, demo_velocity, ctrl.log_var.exp(), full=False)
+        if labelled is None:
+            nll = F.gaussian_nll_loss(ctrl.v_cmd, demo_velocity, ctrl.log_var.exp(), full=False)
+        else:
+            nll = masked_mean(F.gaussian_nll_loss(ctrl.v_cmd, demo_velocity, ctrl.log_var.exp(), full=False,
+                                                  reduction="none").mean(-1), labelled.reshape(b * t))
         loss_task = action_error + 0.01 * nll
         if "target_position" in batch.keys():
             # eq. 19 on the visual state estimate: x_v against the target the scaffold's label records
