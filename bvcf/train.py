@@ -291,8 +291,8 @@ has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",
                          "epochs", "batch_size", "window", "augment_shift", "augment_gain",
                          "augment_color", "augment_shading", "dagger_rounds", "dagger_episodes",
-                         "dagger_epochs", "dagger_level", "dagger_lr", "dagger_labels", "dagger_from", "no_scaffold", "scaffold_parts",
-                         "lr_schedule", "weight_average", "eval_every")
+                         "dagger_epochs", "dagger_level", "dagger_lr", "dagger_labels", "dagger_from", "no_scaffold",
+                         "scaffold_parts", "lr_schedule", "weight_average", "eval_every")
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
 SIMULATOR_OPTIONS = {"epochs": "rl_frames", "eval_every": "rl_eval_every"}
 """options of learning from demonstrations -> their counterpart for a method that learns in the simulator"""

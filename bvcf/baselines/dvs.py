@@ -92,9 +92,8 @@ class DVSPolicy(Policy):
         flat = batch["observation"].reshape(-1)
         features = self.features(flat)
         action = torch.tanh(self.head(features))
-        labelled = batch.get("action_labelled", None)
         loss = weighted_action_error(action, batch["action"].reshape(-1, ACTION_DIM).float(),
-                                     self.config.translation_weight, None if labelled is None else labelled.reshape(-1))
+                                     self.config.translation_weight, batch.get("action_labelled", None))
         labels = {name: batch[name].flatten(0, 1) for name in LABELS if name in batch.keys()}
         auxiliary = label_losses(self.target_head, self.yaw_head, features, flat["tcp_pose"][:, :3], labels)
         terms = dict(loss_task=loss.detach(), **{name: term.detach() for name, term in auxiliary.items()})
