@@ -77,6 +77,10 @@ class Policy(nn.Module):
     """the method's loss honours a batch's ``action_labelled`` (B, T) entry, where present: the steps it marks
     False teach the task scaffold's labels but not their command (``bvcf.train --dagger-labels targets``)"""
 
+    reads_extrinsics: ClassVar[bool] = False
+    """the method back-projects the picture through the reported camera extrinsics (``extrinsic``), so that a
+    calibration error the picture does not show reaches what it does (``bvcf.train --dagger-augment-calibration``)"""
+
     averages_own_weights: bool = False
     """the method keeps an average of its weights itself (Diffusion Policy's EMA), so the training loop's
     ``--weight-average`` leaves it alone"""

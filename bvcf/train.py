@@ -40,7 +40,7 @@ from tqdm import tqdm
 
 from bvcf.data.demonstrations import CollectConfig, collect, task_options, trajectory_stem
 from bvcf.data.dagger import check_labellable, collect_round, round_file
-from bvcf.data.dataset import augment, check_lighting, load_demonstrations, window_buffer
+from bvcf.data.dataset import augment, check_calibration, check_lighting, load_demonstrations, window_buffer
 from bvcf.model.perception import WHITE_BALANCE
 from bvcf.model.policy import BVCFConfig
 from bvcf.baselines.diffusion_policy import IMAGE_ENCODERS, DiffusionPolicyConfig
@@ -220,6 +220,11 @@ class TrainConfig:
     scaffold's labels; ``targets``, the scaffold's labels alone (the target estimate and the yaw), the action
     loss left to the demonstrations, for a policy whose control is right and whose picture of the target fails
     on the states it reaches itself (the expert's commands there are what earlier rounds were hurt by)"""
+    dagger_augment_calibration: tuple[float, float] = (0.0, 0.0)
+    """DEGREES MM: each training window of the DAgger phases reports its camera extrinsics turned by up to DEGREES
+    about a random axis and moved by up to MM, the picture unchanged (bvcf.data.dataset.miscalibrated), as the
+    task's calibration error does; 0 0: none. A target estimate from back-projected points then learns to rest
+    on points whose difference a turned camera hardly turns"""
     dagger_from: Optional[Path] = None
     """the checkpoint of a finished run of the same command without DAgger: the rounds start from it, and its
     learning curve is carried over, instead of training the demonstrations' phase again"""
@@ -291,8 +296,9 @@ has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",
                          "epochs", "batch_size", "window", "augment_shift", "augment_gain",
                          "augment_color", "augment_shading", "dagger_rounds", "dagger_episodes",
-                         "dagger_epochs", "dagger_level", "dagger_lr", "dagger_labels", "dagger_from", "no_scaffold",
-                         "scaffold_parts", "lr_schedule", "weight_average", "eval_every")
+                         "dagger_epochs", "dagger_level", "dagger_lr", "dagger_labels", "dagger_augment_calibration",
+                         "dagger_from", "no_scaffold", "scaffold_parts", "lr_schedule", "weight_average",
+                         "eval_every")
 """options of learning from demonstrations, which a method that learns in the simulator has no use for"""
 SIMULATOR_OPTIONS = {"epochs": "rl_frames", "eval_every": "rl_eval_every"}
 """options of learning from demonstrations -> their counterpart for a method that learns in the simulator"""
@@ -588,6 +594,15 @@ def check_config(config: TrainConfig) -> None:
             raise ValueError(f"--dagger-labels {config.dagger_labels}: {config.method}'s loss has no term to "
                              "learn a state's labels without its command; methods whose loss has: "
                              f"{', '.join(m for m in METHODS if METHODS[m][1].masks_action_labels)}")
+    check_calibration("--dagger-augment-calibration", config.dagger_augment_calibration)
+    if any(config.dagger_augment_calibration):
+        if not config.dagger_rounds:
+            raise ValueError("--dagger-augment-calibration augments the DAgger phases' training: give "
+                             "--dagger-rounds >= 1")
+        if config.method in METHODS and not METHODS[config.method][1].reads_extrinsics:
+            raise ValueError(f"--dagger-augment-calibration: {config.method} does not read the camera extrinsics, "
+                             "so a calibration error changes nothing it does; methods that read them: "
+                             f"{', '.join(m for m in METHODS if METHODS[m][1].reads_extrinsics)}")
     if config.dagger_from is not None:
         if not config.dagger_rounds:
             raise ValueError("--dagger-from starts DAgger rounds from a finished run: give --dagger-rounds >= 1")
@@ -648,6 +663,8 @@ def train(config: TrainConfig) -> dict:
             identity["dagger"]["lr"] = config.dagger_lr
         if config.dagger_labels != "commands":
             identity["dagger"]["labels"] = config.dagger_labels
+        if any(config.dagger_augment_calibration):
+            identity["dagger"]["augment_calibration"] = list(config.dagger_augment_calibration)
     if learns_online(config.method):  # from the simulator, not from demonstrations
         return train_ppo(config, run_dir, identity, policy_config, setting)
     scaffold = run_scaffold(config)
@@ -753,7 +770,8 @@ def train(config: TrainConfig) -> dict:
                         disable=not main_rank or step >= phase_end)
         while step < end:
             batch = buffer.sample().reshape(config.batch_size, window).to(config.device)
-            batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator, **lighting)
+            batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator, **lighting,
+                                           calibration=config.dagger_augment_calibration if phase else (0.0, 0.0))
             terms = loss_module(batch)
             for name, value in terms.items():
                 if not torch.isfinite(value):

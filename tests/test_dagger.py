@@ -130,25 +130,42 @@ def test_a_round_that_teaches_targets_alone_keeps_its_commands_out_of_the_action
                                                                                       monkeypatch):
     """``--dagger-labels targets``: the demonstrations' steps stay labelled with their commands, the round's are
     marked unlabelled for the action loss; the option is refused without rounds, for a method whose loss cannot
-    honour it, and with an unknown value."""
+    honour it, and with an unknown value. ``--dagger-augment-calibration`` miscalibrates the rounds' windows
+    alone, and is refused without rounds and for a method that never reads the extrinsics."""
+    import bvcf.train as training
+    from bvcf.checkpoint import load_policy
     from bvcf.model.policy import BVCFPolicy
 
-    seen = []
-    real_loss = BVCFPolicy.loss
+    seen, calibrations = [], []
+    real_loss, real_augment = BVCFPolicy.loss, training.augment
 
     def recording(self, batch):
         seen.append(batch["action_labelled"].clone() if "action_labelled" in batch.keys() else None)
         return real_loss(self, batch)
 
+    def augmenting(observation, *args, calibration=(0.0, 0.0), **kwargs):
+        calibrations.append(tuple(calibration))
+        return real_augment(observation, *args, calibration=calibration, **kwargs)
+
     monkeypatch.setattr(BVCFPolicy, "loss", recording)
+    monkeypatch.setattr(training, "augment", augmenting)
     config = TrainConfig(demo_path=noisy_demos, camera_size=32, epochs=1, batch_size=8, window=4, run_dir=tmp_path,
                          eval_episodes=0, dagger_rounds=1, dagger_episodes=1, dagger_epochs=2,
-                         dagger_labels="targets")
+                         dagger_labels="targets", dagger_augment_calibration=(3.0, 8.0))
     train(config)
     phase_zero = [labels for labels in seen if labels is None]
     rounds = torch.cat([labels.flatten() for labels in seen if labels is not None])
     assert phase_zero and len(phase_zero) < len(seen)
     assert rounds.any() and not rounds.all()  # the demonstrations' windows and the round's, side by side
+    # phase 0 trained as without the option; the round's phase on miscalibrated windows
+    assert calibrations == [(0.0, 0.0)] * len(phase_zero) + [(3.0, 8.0)] * (len(seen) - len(phase_zero))
+    assert load_policy(tmp_path / "checkpoint.pt")[1]["dagger"]["augment_calibration"] == [3.0, 8.0]
+    with pytest.raises(ValueError, match="--dagger-augment-calibration augments the DAgger phases"):
+        check_config(dataclasses.replace(config, dagger_rounds=0, dagger_labels="commands"))
+    with pytest.raises(ValueError, match="dvs does not read the camera extrinsics.*bvcf, static_attention"):
+        check_config(dataclasses.replace(config, method="dvs"))
+    with pytest.raises(ValueError, match="DEGREES MM"):
+        check_config(dataclasses.replace(config, dagger_augment_calibration=(-1.0, 8.0)))
     with pytest.raises(ValueError, match="give --dagger-rounds"):
         check_config(dataclasses.replace(config, dagger_rounds=0))
     with pytest.raises(ValueError, match="vla_fusion's loss has no term.*bvcf"):

@@ -1,6 +1,7 @@
 """bvcf.train: the loss falls, resume is exact, bad checkpoints and NaNs stop with a message, DDP runs."""
 
 import dataclasses
+import math
 import os
 import subprocess
 import sys
@@ -512,3 +513,38 @@ def test_the_shift_augmentation_moves_the_image_and_its_principal_point_together
             assert (out["depth"][i, :, :, :column - 9, 0] == 500).all()
         moved += (row, column) != (7, 9)
     assert moved > 0
+
+
+def test_the_calibration_augmentation_reports_a_turned_and_moved_camera_and_keeps_the_picture():
+    """What a miscalibrated camera reports: back-projected points moved rigidly (distances kept), their
+    differences turned by up to the angle, one error per window; without it the extrinsics and every other
+    draw stay as they were."""
+    from bvcf.data.dataset import augment, check_calibration
+    from bvcf.model.perception import camera_to_world
+
+    b, t, size = 64, 3, 8
+    generator = torch.Generator().manual_seed(1)
+    rotation = torch.linalg.qr(torch.randn(3, 3, generator=generator))[0]
+    rotation = rotation * torch.det(rotation)  # proper
+    extrinsic = torch.cat([rotation, torch.tensor([[0.1], [-0.2], [0.5]])], 1).expand(b, t, 3, 4).clone()
+    obs = TensorDict(dict(rgb=torch.full((b, t, size, size, 3), 90, dtype=torch.uint8),
+                          depth=torch.full((b, t, size, size, 1), 300, dtype=torch.int16),
+                          intrinsic=torch.eye(3).expand(b, t, 3, 3).clone(), extrinsic=extrinsic), batch_size=[b, t])
+    plain = augment(obs, 2, torch.Generator().manual_seed(0))
+    assert torch.equal(plain["extrinsic"], extrinsic)
+    out = augment(obs, 2, torch.Generator().manual_seed(0), calibration=(3.0, 8.0))
+    for key in ("rgb", "depth", "intrinsic"):  # the picture and its draws as without the option
+        assert torch.equal(out[key], plain[key])
+    assert torch.equal(out["extrinsic"], out["extrinsic"][:, :1].expand_as(out["extrinsic"]))  # one per window
+    points = torch.tensor([[0.0, 0.0, 0.3], [0.05, 0.0, 0.3]]).expand(b, 2, 3)  # camera frame, 5 cm apart
+    seen = camera_to_world(points, out["extrinsic"][:, 0])
+    truth = camera_to_world(points, extrinsic[:, 0])
+    assert torch.allclose((seen[:, 1] - seen[:, 0]).norm(dim=-1), torch.tensor(0.05), atol=1e-6)
+    turned = torch.rad2deg(torch.arccos(torch.nn.functional.cosine_similarity(
+        seen[:, 1] - seen[:, 0], truth[:, 1] - truth[:, 0], dim=-1).clamp(max=1.0)))
+    assert turned.max() <= 3.0 + 1e-3 and turned.max() > 1.0
+    moved = (seen[:, 0] - truth[:, 0]).norm(dim=-1)
+    assert moved.max() <= 0.008 + 0.3 * math.radians(3.0) + 1e-5 and moved.max() > 0.004
+    for bad in ((46.0, 1.0), (1.0, -1.0), (float("nan"), 0.0), (1.0,)):
+        with pytest.raises(ValueError, match="DEGREES MM"):
+            check_calibration("--x", bad)

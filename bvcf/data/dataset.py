@@ -10,7 +10,8 @@ with a ``SliceSampler`` that draws windows of consecutive steps from one
 episode, as the LSTM of GAT-TF needs. ``augment`` shifts RGB and depth by
 the same random crop (moving the principal point with them) and changes the
 picture's lighting as the disturbance levels do (brightness, contrast, a
-colour cast and a shading ramp), leaving depth values untouched.
+colour cast and a shading ramp), leaving depth values untouched, and can
+report the camera's extrinsics with a calibration error.
 """
 
 from __future__ import annotations
@@ -175,12 +176,14 @@ def window_buffer(steps: TensorDict | Sequence[TensorDict], window: int, batch_w
 
 
 def augment(observation: TensorDict, max_shift: int, generator: torch.Generator | None = None,
-            gain: float = 0.2, color: float = 0.0, shading: float = 0.0) -> TensorDict:
+            gain: float = 0.2, color: float = 0.0, shading: float = 0.0,
+            calibration: tuple[float, float] = (0.0, 0.0)) -> TensorDict:
     """Random shift of the wrist RGB-D and a random change of the RGB's lighting, one draw per window ((B, T, ...)
     batches share it over T). Lighting, on 0-255 values: ``gain`` scales the whole picture by 1 + U[-gain, gain]
     (with a bias of U[-20, 20]), ``color`` each channel by 1 + U[-color, color] (a coloured light), ``shading`` by
     a linear ramp across the image, 1 + a (u cos t + v sin t) with a in U[0, shading] and u, v in [-1, 1] (a
-    tilted key light); each in [0, 1)."""
+    tilted key light); each in [0, 1). ``calibration`` (degrees, mm): the reported extrinsics are miscalibrated
+    (:func:`miscalibrated`), the picture left as it was."""
     rgb, depth = observation["rgb"], observation["depth"]
     b = rgb.shape[0]
     height, width = rgb.shape[-3:-1]
@@ -203,7 +206,40 @@ def augment(observation: TensorDict, max_shift: int, generator: torch.Generator 
     rgb_out = relit(rgb_out, generator, gain, color, shading)
     out = observation.clone(False)
     out["rgb"], out["depth"], out["intrinsic"] = rgb_out, depth_out, intrinsic
+    if any(calibration):  # drawn after the lighting, so that a run without it draws what it drew before
+        out["extrinsic"] = miscalibrated(observation["extrinsic"], generator, *calibration)
     return out
+
+
+def check_calibration(name: str, calibration: Sequence[float]) -> None:
+    """A calibration error to augment with is (degrees in [0, 45], mm >= 0), both finite."""
+    if len(calibration) != 2 or not all(math.isfinite(v) for v in calibration) \
+            or not 0 <= calibration[0] <= 45 or calibration[1] < 0:
+        raise ValueError(f"{name} takes DEGREES MM, degrees in [0, 45] and mm >= 0, got "
+                         f"{' '.join(map(str, calibration))}")
+
+
+def miscalibrated(extrinsic: torch.Tensor, generator: torch.Generator | None, degrees: float,
+                  mm: float) -> torch.Tensor:
+    """World-to-camera extrinsics (B, ..., 3, 4) as a camera calibrated with an error would report them: each
+    row's camera frame turned by U[0, degrees] about a random axis and moved by U[0, mm] in a random direction,
+    one draw per row (the rest of the dimensions share it, as a mount's error holds over an episode). The task's
+    ``camera_*_jitter`` moves the camera and reports the nominal pose; this keeps the picture and reports a moved
+    one, the same disagreement between the two."""
+    from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_matrix
+
+    b = extrinsic.shape[0]
+    axis = torch.nn.functional.normalize(torch.randn(b, 3, generator=generator, dtype=torch.float64), dim=-1)
+    angle = math.radians(degrees) * torch.rand(b, 1, generator=generator, dtype=torch.float64)
+    direction = torch.nn.functional.normalize(torch.randn(b, 3, generator=generator, dtype=torch.float64), dim=-1)
+    shift = direction * (mm / 1000.0) * torch.rand(b, 1, generator=generator, dtype=torch.float64)
+    error = torch.eye(4, dtype=torch.float64).repeat(b, 1, 1)
+    error[:, :3, :3] = axis_angle_to_matrix(axis * angle)
+    error[:, :3, 3] = shift
+    error = error.view((b,) + (1,) * (extrinsic.dim() - 3) + (4, 4)).to(extrinsic.device)
+    rigid = torch.cat([extrinsic.double(), torch.zeros_like(extrinsic[..., :1, :]).double()], -2)
+    rigid[..., 3, 3] = 1.0
+    return (error @ rigid)[..., :3, :].to(extrinsic.dtype)
 
 
 def check_lighting(ranges: dict[str, float]) -> None:

@@ -252,6 +252,7 @@ class StaticAttentionConfig(BVCFConfig):
 @register_policy("bvcf", BVCFConfig)
 class BVCFPolicy(Policy):
     masks_action_labels = True
+    reads_extrinsics = True
 
     def __init__(self, config: Optional[BVCFConfig] = None):
         super().__init__()
