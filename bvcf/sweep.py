@@ -50,8 +50,11 @@ KNOBS: dict[str, tuple[str, ...]] = {
     "push": ("push_force_n", "push_object_speed"),
     "delay": ("action_delay_steps",),
     "calibration": ("camera_position_jitter_mm", "camera_rotation_jitter_deg"),
+    "calibration_position": ("camera_position_jitter_mm",),
+    "calibration_rotation": ("camera_rotation_jitter_deg",),
 }
-"""knob -> the disturbance fields it scales together (``light_*``: one part of the light alone)"""
+"""knob -> the disturbance fields it scales together (``light_*``, ``calibration_*``: one part of the light or
+of the calibration error alone)"""
 DEFAULT_KNOBS = ("sensor_noise", "light", "occlusion", "push", "delay", "calibration")
 """the knobs a sweep runs unless told: every kind of disturbance, the light as one"""
 HELD_WHILE_ON = {"push": ("push_rate_hz",),
@@ -86,7 +89,8 @@ class SweepConfig:
     methods: tuple[str, ...] = (EXPERT_LABEL,)
     """method labels as bvcf.evaluate takes them (expert, ibvs, bvcf, a baseline, an ablation)"""
     knobs: tuple[str, ...] = DEFAULT_KNOBS
-    """knobs of KNOBS to sweep; light_intensity, light_color and light_direction split the light into its parts"""
+    """knobs of KNOBS to sweep; light_intensity, light_color and light_direction split the light into its parts,
+    calibration_position and calibration_rotation the calibration error"""
     scales: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0)
     """multiples of each knob's strong values (1 = strong)"""
     trials: int = 50

@@ -33,6 +33,19 @@ def test_the_parts_of_the_light_each_alone_make_up_the_light_knob():
     assert "light_color" not in SweepConfig().knobs  # a sweep runs the light as one unless told
 
 
+def test_the_calibration_errors_parts_each_alone_make_up_the_calibration_knob():
+    turned, moved = knob_disturbance("calibration_rotation", 1.0), knob_disturbance("calibration_position", 1.0)
+    strong = PRESETS["strong"]
+    assert (turned.camera_rotation_jitter_deg, turned.camera_position_jitter_mm) == \
+        (strong.camera_rotation_jitter_deg, 0)
+    assert (moved.camera_rotation_jitter_deg, moved.camera_position_jitter_mm) == \
+        (0, strong.camera_position_jitter_mm)
+    whole = knob_disturbance("calibration", 1.0)
+    assert (whole.camera_rotation_jitter_deg, whole.camera_position_jitter_mm) == \
+        (turned.camera_rotation_jitter_deg, moved.camera_position_jitter_mm)
+    assert "calibration_rotation" not in SweepConfig().knobs
+
+
 def test_the_sweep_on_two_seeds_and_two_points_writes_its_csv_and_figure(tmp_path):
     config = SweepConfig(methods=("expert",), knobs=("delay",), scales=(0.0, 2.0), trials=2, seed_start=90000,
                          out=tmp_path)
