@@ -30,6 +30,10 @@ each part of ``--expert-parts`` (``translation``, ``rotation``), with that part 
 the task's privileged expert's (the state-following one DAgger labels with). A part whose replacement turns
 failures into successes is the one the policy has not learned.
 
+``--knob K`` runs those closed-loop episodes under one knob of :data:`bvcf.sweep.KNOBS` alone at ``strong``'s
+setting (``calibration_rotation``: a camera turned by 3 degrees), to tell which part of the policy a
+disturbance breaks.
+
 ``--estimate-miss FILE ...`` (a BVCF policy) reads the first ``--estimate-miss-episodes`` episodes of each
 recorded trajectory file (demonstrations, or a DAgger round's own rollouts) and prints the horizontal miss of
 the visual target estimate, and of the servo target (the estimate plus the learned offset), against the
@@ -93,6 +97,10 @@ class ProbeConfig:
     estimate's miss of the scaffold's target label"""
     estimate_miss_episodes: int = 60
     """the first episodes of each --estimate-miss file that are read"""
+    knob: Optional[str] = None
+    """the closed-loop episodes (--true-target-episodes, --expert-part-episodes) under this knob of
+    bvcf.sweep.KNOBS alone at strong's setting (calibration_rotation: a turned camera); default: the task's own
+    level"""
 
 
 def seeds_from(count: int) -> list[int]:
@@ -245,14 +253,17 @@ class WithExpertPart:
 
 
 def closed_loop_successes(policy, task: str, seeds: list[int], camera_size: int, true_target: bool = False,
-                          expert_parts: tuple[str, ...] = ()) -> dict[str, int]:
+                          expert_parts: tuple[str, ...] = (), knob: Optional[str] = None) -> dict[str, int]:
     """Closed-loop successes on ``seeds``: as trained, with ``true_target`` also with the true servo target for
-    the estimate (:func:`true_visual_target`), and with each of ``expert_parts`` taken from the expert."""
+    the estimate (:func:`true_visual_target`), and with each of ``expert_parts`` taken from the expert; under
+    ``knob`` alone at ``strong``'s setting where given (:func:`bvcf.sweep.knob_disturbance`)."""
     from bvcf.envs import ManiSkillTorchRLEnv
     from bvcf.rollout import run_episode
+    from bvcf.sweep import knob_disturbance
 
     check_expert_parts(expert_parts)
-    env = ManiSkillTorchRLEnv(task, camera_size=camera_size, seed=seeds[0])
+    disturbance = None if knob is None else knob_disturbance(knob, 1.0)
+    env = ManiSkillTorchRLEnv(task, camera_size=camera_size, seed=seeds[0], disturbance=disturbance)
     base = env.maniskill_env.unwrapped
     variants = [("as trained", nullcontext(), policy)]
     if true_target:
@@ -276,6 +287,10 @@ def probe(config: ProbeConfig) -> dict:
         if getattr(config, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be 0 or more, got {getattr(config, name)}")
     check_expert_parts(config.expert_parts)
+    if config.knob is not None:
+        from bvcf.sweep import knob_disturbance
+
+        knob_disturbance(config.knob, 1.0)  # an unknown knob is refused before anything runs
     policy, identity = load_policy(config.checkpoint)
     task = config.task or identity["task"]
     steps = tuple(sorted(set(config.steps)))
@@ -290,18 +305,21 @@ def probe(config: ProbeConfig) -> dict:
           f"episodes; mean |difference| over the translation actions (controller units):")
     for name, value in figures.items():
         print(f"  {name:<22} {value:.3f}")
+    under = "" if config.knob is None else f" under {config.knob} alone at strong's setting"
+    result["closed-loop knob"] = config.knob
     if config.true_target_episodes > 0:
         episodes = seeds_from(config.true_target_episodes)
-        counts = closed_loop_successes(policy, task, episodes, camera_size, true_target=True)
+        counts = closed_loop_successes(policy, task, episodes, camera_size, true_target=True, knob=config.knob)
         result["true target successes"] = counts
-        print(f"  closed loop on {len(episodes)} validation seeds: {counts['as trained']} successes as trained, "
+        print(f"  closed loop on {len(episodes)} validation seeds{under}: {counts['as trained']} successes as trained, "
               f"{counts['true target']} with the true servo target for its visual estimate")
     if config.expert_part_episodes > 0:
         episodes = seeds_from(config.expert_part_episodes)
-        counts = closed_loop_successes(policy, task, episodes, camera_size, expert_parts=config.expert_parts)
+        counts = closed_loop_successes(policy, task, episodes, camera_size, expert_parts=config.expert_parts,
+                                       knob=config.knob)
         result["expert part successes"] = counts
         taken = ", ".join(f"{counts[f'expert {part}']} with the expert's {part}" for part in config.expert_parts)
-        print(f"  closed loop on {len(episodes)} validation seeds: {counts['as trained']} successes as trained, "
+        print(f"  closed loop on {len(episodes)} validation seeds{under}: {counts['as trained']} successes as trained, "
               f"{taken}")
     if config.estimate_miss:
         from bvcf.data.dataset import load_demonstrations

@@ -138,6 +138,31 @@ def test_the_probe_refuses_an_unknown_expert_part_before_it_runs_anything(tmp_pa
         probe(ProbeConfig(checkpoint=tmp_path / "none.pt", expert_parts=("gripper",)))
 
 
+def test_the_closed_loop_probe_runs_under_one_knob_alone_and_refuses_an_unknown_one(tmp_path, monkeypatch):
+    import bvcf.envs
+    from bvcf.probe import ProbeConfig, closed_loop_successes
+    from bvcf.tasks.disturbances import PRESETS
+
+    made = []
+
+    class Built(Exception):
+        pass
+
+    def fake_env(task, camera_size, seed, disturbance=None):
+        made.append(disturbance)
+        raise Built
+
+    monkeypatch.setattr(bvcf.envs, "ManiSkillTorchRLEnv", fake_env)
+    for knob in (None, "calibration_rotation"):
+        with pytest.raises(Built):
+            closed_loop_successes(None, "UR5ePegInsertion-v1", [90000], 32, knob=knob)
+    assert made[0] is None
+    assert made[1].camera_rotation_jitter_deg == PRESETS["strong"].camera_rotation_jitter_deg
+    assert made[1].camera_position_jitter_mm == 0 and made[1].action_delay_steps == 0
+    with pytest.raises(ValueError, match="unknown knob 'wind'"):
+        probe(ProbeConfig(checkpoint=tmp_path / "none.pt", knob="wind"))
+
+
 def test_the_estimate_miss_is_measured_across_near_the_target_and_is_zero_for_the_true_target():
     """On recorded steps, the miss counts only the steps with the TCP at most 4 cm above the label, across (a
     3-4-5 mm miss is 5 mm whatever the height), and the true target misses by nothing."""
