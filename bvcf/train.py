@@ -223,8 +223,8 @@ class TrainConfig:
     dagger_augment_calibration: tuple[float, float] = (0.0, 0.0)
     """DEGREES MM: each training window of the DAgger phases reports its camera extrinsics turned by up to DEGREES
     about a random axis and moved by up to MM, the picture unchanged (bvcf.data.dataset.miscalibrated), as the
-    task's calibration error does; 0 0: none. A target estimate from back-projected points then learns to rest
-    on points whose difference a turned camera hardly turns"""
+    task's calibration error does; 0 0: none. It trains what back-projects the picture to meet a camera whose
+    reported pose is wrong"""
     dagger_from: Optional[Path] = None
     """the checkpoint of a finished run of the same command without DAgger: the rounds start from it, and its
     learning curve is carried over, instead of training the demonstrations' phase again"""
