@@ -551,6 +551,13 @@ def build_actor(config: TrainConfig, policy_config, scaffold):
     return policy, with_scaffold(policy, scaffold)
 
 
+def refuse_unless_method_can(method: str, capability: str, why: str) -> None:
+    """Refused (``why``, then the methods that can) unless ``method``'s policy class has the ``capability``
+    ClassVar of :class:`bvcf.policy_interface.Policy` set; a method not registered is left to its own check."""
+    if method in METHODS and not getattr(METHODS[method][1], capability):
+        raise ValueError(f"{why}: {', '.join(m for m in METHODS if getattr(METHODS[m][1], capability))}")
+
+
 def check_config(config: TrainConfig) -> None:
     """Every field in its valid range (ValueError naming it), before anything runs."""
     task_class(config.task)
@@ -590,19 +597,17 @@ def check_config(config: TrainConfig) -> None:
         if not config.dagger_rounds:
             raise ValueError(f"--dagger-labels {config.dagger_labels} is what DAgger rounds teach: give "
                              "--dagger-rounds >= 1")
-        if config.method in METHODS and not METHODS[config.method][1].masks_action_labels:
-            raise ValueError(f"--dagger-labels {config.dagger_labels}: {config.method}'s loss has no term to "
-                             "learn a state's labels without its command; methods whose loss has: "
-                             f"{', '.join(m for m in METHODS if METHODS[m][1].masks_action_labels)}")
+        refuse_unless_method_can(config.method, "masks_action_labels",
+                                 f"--dagger-labels {config.dagger_labels}: {config.method}'s loss has no term to "
+                                 "learn a state's labels without its command; methods whose loss has")
     check_calibration("--dagger-augment-calibration", config.dagger_augment_calibration)
     if any(config.dagger_augment_calibration):
         if not config.dagger_rounds:
             raise ValueError("--dagger-augment-calibration augments the DAgger phases' training: give "
                              "--dagger-rounds >= 1")
-        if config.method in METHODS and not METHODS[config.method][1].reads_extrinsics:
-            raise ValueError(f"--dagger-augment-calibration: {config.method} does not read the camera extrinsics, "
-                             "so a calibration error changes nothing it does; methods that read them: "
-                             f"{', '.join(m for m in METHODS if METHODS[m][1].reads_extrinsics)}")
+        refuse_unless_method_can(config.method, "reads_extrinsics",
+                                 f"--dagger-augment-calibration: {config.method} does not read the camera "
+                                 "extrinsics, so a calibration error changes nothing it does; methods that read them")
     if config.dagger_from is not None:
         if not config.dagger_rounds:
             raise ValueError("--dagger-from starts DAgger rounds from a finished run: give --dagger-rounds >= 1")

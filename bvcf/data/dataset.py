@@ -24,11 +24,13 @@ from typing import Optional, Sequence
 import h5py
 import numpy as np
 import torch
+from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_matrix
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 
 from bvcf.envs import COMMAND_HISTORY, flatten_observation
 from bvcf.files import hdf5_external_reference
+from bvcf.tasks.disturbances.scene import unit_vectors
 from bvcf.tasks.experts.pick_place import object_yaw, wrap_angle
 from bvcf.tasks.scaffold import hold_latch
 
@@ -226,20 +228,17 @@ def miscalibrated(extrinsic: torch.Tensor, generator: torch.Generator | None, de
     one draw per row (the rest of the dimensions share it, as a mount's error holds over an episode). The task's
     ``camera_*_jitter`` moves the camera and reports the nominal pose; this keeps the picture and reports a moved
     one, the same disagreement between the two."""
-    from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_matrix
-
     b = extrinsic.shape[0]
-    axis = torch.nn.functional.normalize(torch.randn(b, 3, generator=generator, dtype=torch.float64), dim=-1)
+    axis = unit_vectors(b, generator)
     angle = math.radians(degrees) * torch.rand(b, 1, generator=generator, dtype=torch.float64)
-    direction = torch.nn.functional.normalize(torch.randn(b, 3, generator=generator, dtype=torch.float64), dim=-1)
+    direction = unit_vectors(b, generator)
     shift = direction * (mm / 1000.0) * torch.rand(b, 1, generator=generator, dtype=torch.float64)
-    error = torch.eye(4, dtype=torch.float64).repeat(b, 1, 1)
-    error[:, :3, :3] = axis_angle_to_matrix(axis * angle)
-    error[:, :3, 3] = shift
-    error = error.view((b,) + (1,) * (extrinsic.dim() - 3) + (4, 4)).to(extrinsic.device)
-    rigid = torch.cat([extrinsic.double(), torch.zeros_like(extrinsic[..., :1, :]).double()], -2)
-    rigid[..., 3, 3] = 1.0
-    return (error @ rigid)[..., :3, :].to(extrinsic.dtype)
+    rows = (b,) + (1,) * (extrinsic.dim() - 3)
+    turn = axis_angle_to_matrix(axis * angle).view(rows + (3, 3)).to(extrinsic.device)
+    shift = shift.view(rows + (3, 1)).to(extrinsic.device)
+    extrinsic_64 = extrinsic.double()
+    # [R_e | s] applied after [R | t]: [R_e R | R_e t + s]
+    return torch.cat([turn @ extrinsic_64[..., :3], turn @ extrinsic_64[..., 3:] + shift], -1).to(extrinsic.dtype)
 
 
 def check_lighting(ranges: dict[str, float]) -> None:
