@@ -144,6 +144,9 @@ class TrainConfig:
     aligned_descent: float = BVCFConfig.aligned_descent
     """BVCF and static attention: m, in closed loop a step down is held back by the servo's remaining error across,
     0 off (BVCFConfig.aligned_descent)"""
+    level_camera: bool = BVCFConfig.level_camera
+    """BVCF and static attention: the wrist camera's reported rotation levelled by the horizontal surfaces its depth
+    sees, before anything is back-projected (BVCFConfig.level_camera)"""
     delay_steps: int = BVCFConfig.delay_steps
     """BVCF and static attention: the action delay (control steps) the control branch's servo gain is designed for
     (BVCFConfig.delay_steps)"""
@@ -288,6 +291,7 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "joint_dropout": "joint_dropout", "relative_arm": "relative_arm", "keypoint_cell": "keypoint_cell",
                   "estimate_refinement": "estimate_refinement", "horizontal_servo": "horizontal_servo",
                   "relative_estimate": "relative_estimate", "aligned_descent": "aligned_descent",
+                  "level_camera": "level_camera",
                   "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
                   "white_balance": "white_balance", "image_encoder": "encoder",
                   "image_encoder_width": "encoder_width", "action_chunk": "chunk", "state_dropout": "state_dropout"}

@@ -702,3 +702,113 @@ def test_a_step_whose_command_is_not_a_label_teaches_its_target_and_not_its_comm
     assert loss(action=other_commands) != pytest.approx(plain, rel=1e-3)
     assert loss(action_labelled=labelled, target_position=other_targets) != pytest.approx(masked, rel=1e-3)
     assert math.isfinite(loss(action_labelled=torch.zeros(2, 3, dtype=torch.bool)))
+
+
+def _looking_down(tilt_deg: float = 8.0) -> torch.Tensor:
+    """R_wc (3, 3) of an OpenCV camera looking down, tilted forward by ``tilt_deg`` (as the wrist camera)."""
+    tilt = math.radians(tilt_deg)
+    forward = torch.tensor([math.sin(tilt), 0.0, -math.cos(tilt)], dtype=torch.float64)
+    right = torch.tensor([0.0, -1.0, 0.0], dtype=torch.float64)
+    return torch.stack([right, torch.linalg.cross(forward, right), forward], 1)
+
+
+def _turn(axis, degrees: float) -> torch.Tensor:
+    from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_matrix
+
+    axis = torch.nn.functional.normalize(torch.tensor(axis, dtype=torch.float64), dim=0)
+    return axis_angle_to_matrix(axis * math.radians(degrees))
+
+
+def _table_depth_mm(rotation_wc: torch.Tensor, centre: torch.Tensor, intrinsic: torch.Tensor, size: int = 64):
+    """(1, size, size, 1) int16 depth in mm of a table at z = 0 with a 10 cm box 5 cm high under the camera and a
+    near body (a held peg) in the bottom rows, as the camera at ``centre`` with rotation ``rotation_wc`` sees
+    them."""
+    v, u = torch.meshgrid(torch.arange(size, dtype=torch.float64) + 0.5, torch.arange(size, dtype=torch.float64) + 0.5,
+                          indexing="ij")
+    rays = torch.stack([(u - intrinsic[0, 2]) / intrinsic[0, 0], (v - intrinsic[1, 2]) / intrinsic[1, 1],
+                        torch.ones_like(u)], -1) @ rotation_wc.T  # world directions, camera z = 1
+    depth = -centre[2] / rays[..., 2]  # the table
+    top = (0.05 - centre[2]) / rays[..., 2]
+    hit = centre[:2] + top[..., None] * rays[..., :2]
+    on_box = ((hit - centre[:2]).abs() < 0.05).all(-1)
+    depth = torch.where(on_box, top, depth)
+    depth[-12:, 24:40] = 0.09  # a body held below the camera, nearer than any level surface counted
+    depth[::7, ::5] = 0.0  # no return
+    return (depth * 1000).round().to(torch.int16)[None, ..., None]
+
+
+def _extrinsic(rotation_wc: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    rotation_cw = rotation_wc.T
+    return torch.cat([rotation_cw, -(rotation_cw @ centre)[:, None]], 1)[None]
+
+
+def _up_error_deg(extrinsic: torch.Tensor, true_rotation_wc: torch.Tensor) -> float:
+    seen = extrinsic[0, :, :3].double() @ torch.tensor([0.0, 0, 1], dtype=torch.float64)
+    true = true_rotation_wc.T @ torch.tensor([0.0, 0, 1], dtype=torch.float64)
+    return math.degrees(math.acos(float((seen * true).sum().clamp(-1, 1))))
+
+
+def test_levelling_recovers_the_tilt_of_a_miscalibrated_camera_from_the_table_and_keeps_the_rest():
+    """A camera turned by 3 degrees that reports its nominal rotation: the levelled extrinsics put up where the
+    true camera has it, to a tenth of a degree (millimetre depth steps, dropouts and a near body included), keep
+    the camera's centre and leave the turn about the vertical as reported; with no error they change nothing."""
+    from bvcf.model.perception import levelled_extrinsic
+
+    intrinsic = torch.tensor([[57.73, 0, 32], [0, 57.73, 32], [0, 0, 1]], dtype=torch.float64)
+    centre = torch.tensor([0.45, 0.02, 0.32], dtype=torch.float64)
+    nominal = _looking_down()
+    for axis in ([1.0, 0.3, 0.0], [0.2, 1.0, 0.6], [0.0, 0.0, 1.0]):
+        true = _turn(axis, 3.0) @ nominal
+        depth = _table_depth_mm(true, centre, intrinsic)
+        reported = _extrinsic(nominal, centre)
+        levelled = levelled_extrinsic(depth, intrinsic[None], reported).double()
+        tilt_before = _up_error_deg(reported, true)
+        assert _up_error_deg(levelled, true) < 0.1, axis
+        turn = levelled[0, :, :3].T @ reported[0, :, :3]  # R_wc' R_cw: the turn levelling made, world frame
+        axis_of_turn = torch.stack([turn[2, 1] - turn[1, 2], turn[0, 2] - turn[2, 0], turn[1, 0] - turn[0, 1]])
+        assert abs(float(axis_of_turn[2])) < 1e-9, "levelling turns about a horizontal axis only"
+        torch.testing.assert_close(-(levelled[0, :, :3].T @ levelled[0, :, 3]), centre)
+        if axis == [0.0, 0.0, 1.0]:
+            assert tilt_before < 1e-6 and _up_error_deg(levelled, true) < 0.05  # a pure turn about the vertical
+        else:
+            assert tilt_before > 1.0
+    calibrated = _extrinsic(nominal, centre)
+    unchanged = levelled_extrinsic(_table_depth_mm(nominal, centre, intrinsic), intrinsic[None], calibrated)
+    assert _up_error_deg(unchanged, nominal) < 0.05
+    blind = levelled_extrinsic(torch.zeros(1, 64, 64, 1, dtype=torch.int16), intrinsic[None], calibrated)
+    torch.testing.assert_close(blind, calibrated)
+
+
+def test_a_levelled_camera_gives_bvcf_the_estimate_the_true_calibration_gives():
+    """``level_camera``: the relative target estimate from a tilted camera's nominal extrinsics is the one its true
+    extrinsics give (the tilt turns the seen offset, which no difference of points cancels); without the option it
+    is not."""
+    intrinsic = torch.tensor([[28.9, 0, 16], [0, 28.9, 16], [0, 0, 1]], dtype=torch.float64)
+    centre = torch.tensor([0.45, 0.02, 0.32], dtype=torch.float64)
+    nominal, true = _looking_down(), _turn([1.0, 0.4, 0.0], 3.0) @ _looking_down()
+    obs = fake_batch(b=1, t=1, size=32)["observation"].reshape(1)
+    obs["depth"] = _table_depth_mm(true, centre, intrinsic, size=32)
+    obs["intrinsic"] = intrinsic.float()[None]
+    reported, truly = obs.clone(), obs.clone()
+    reported["extrinsic"] = _extrinsic(nominal, centre).float()
+    truly["extrinsic"] = _extrinsic(true, centre).float()
+
+    class TwoKeypoints(torch.nn.Module):  # keypoint 0 on the box top, keypoint 1 on the held body below the camera
+        def forward(self, maps):
+            logits = torch.full((len(maps), 16, *maps.shape[-2:]), -50.0)
+            logits[:, 0, 3, 3] = logits[:, 1, 7, 4] = 50.0
+            return logits
+
+    moved = {}
+    for level in (False, True):
+        torch.manual_seed(0)
+        policy = BVCFPolicy(BVCFConfig(relative_estimate=True, level_camera=level))
+        policy.perception.keypoint_logits = TwoKeypoints()
+        with torch.no_grad():
+            for weights, keypoint in ((policy.target_weights, 0), (policy.anchor_weights, 1)):
+                weights.weight.zero_()
+                weights.bias.fill_(-50.0)
+                weights.bias[keypoint] = 50.0
+            moved[level] = float((policy._perceive(reported)["estimate"] - policy._perceive(truly)["estimate"]).norm())
+    assert moved[False] > 2e-3, moved  # millimetres, where the clearance is one
+    assert moved[True] < 0.05 * moved[False], moved

@@ -548,3 +548,31 @@ def test_the_calibration_augmentation_reports_a_turned_and_moved_camera_and_keep
     for bad in ((46.0, 1.0), (1.0, -1.0), (float("nan"), 0.0), (1.0,)):
         with pytest.raises(ValueError, match="DEGREES MM"):
             check_calibration("--x", bad)
+
+
+def test_a_variant_changes_a_closed_loop_field_of_a_trained_checkpoint_and_nothing_else(demos, tmp_path):
+    """``python -m bvcf.variant``: the variant loads with the field changed and the same weights, records what it
+    came from; a field that shapes the model, a bad value, no field and overwriting the source are refused."""
+    from bvcf.checkpoint import load_policy
+    from bvcf.variant import VariantConfig, main
+
+    train(tiny(demos, tmp_path / "run", stop_after_steps=3))
+    source, out = tmp_path / "run" / "checkpoint.pt", tmp_path / "level" / "checkpoint.pt"
+    identity = main(VariantConfig(source=source, out=out, set=("level_camera=true", "aligned_descent=0.005")))
+    assert identity["variant_of"] == dict(source=str(source), changed=dict(level_camera=True, aligned_descent=0.005))
+    original, _ = load_policy(source)
+    variant, loaded = load_policy(out)
+    assert variant.config.level_camera and variant.config.aligned_descent == 0.005
+    assert not original.config.level_camera and loaded["task"] == "UR5eGrasp-v1"
+    for (name, a), b in zip(original.state_dict().items(), variant.state_dict().values()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+    again = main(VariantConfig(source=out, out=tmp_path / "again.pt", set=("aligned_descent=0",)))
+    assert again["variant_of"] == dict(source=str(source), changed=dict(level_camera=True, aligned_descent=0))
+    for bad, message in ((("fusion=\"learned\"",), "FIELD one of aligned_descent, level_camera"),
+                         (("aligned_descent=-1",), "aligned_descent must be >= 0"),
+                         (("level_camera=yes",), "must be JSON"), ((), "names no field")):
+        with pytest.raises(ValueError, match=message):
+            main(VariantConfig(source=source, out=tmp_path / "bad.pt", set=bad))
+    with pytest.raises(ValueError, match="overwrite its source"):
+        main(VariantConfig(source=source, out=source, set=("level_camera=true",)))
+    assert not (tmp_path / "bad.pt").exists()

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
+from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_matrix
 from torch import nn
 
 
@@ -72,6 +73,80 @@ def camera_to_world(points: torch.Tensor, extrinsic_cv: torch.Tensor) -> torch.T
     """OpenCV camera-frame points (B, P, 3) to world, given world-to-camera extrinsics (B, 3, 4)."""
     rotation, translation = extrinsic_cv[:, :, :3], extrinsic_cv[:, :, 3]
     return (points - translation[:, None]) @ rotation
+
+
+LEVEL_STRIDE = 4
+"""pixels between the neighbours whose depth gives a pixel's surface normal in :func:`support_plane_up`: at one or
+two, the depth's millimetre steps tilt the normals of the nearest surfaces by tenths of a degree"""
+LEVEL_GATES_DEG = (10.0, 4.0)
+"""the angles from the current estimate of up within which a normal counts as a horizontal surface's, one pass
+each: the first from the reported rotation (a calibration error of a few degrees stays well inside it)"""
+LEVEL_MIN_DEPTH = 0.12
+"""m: nearer surfaces (the fingers, a held body) move with the camera and say nothing of the world's up"""
+LEVEL_MIN_PIXELS = 64
+"""horizontal-surface pixels below which the reported rotation is kept as it is"""
+
+
+def support_plane_up(depth: torch.Tensor, intrinsic: torch.Tensor, prior_up: torch.Tensor,
+                     stride: int = LEVEL_STRIDE, gates_deg: tuple[float, ...] = LEVEL_GATES_DEG,
+                     min_depth: float = LEVEL_MIN_DEPTH) -> tuple[torch.Tensor, torch.Tensor]:
+    """The world's up in the camera's (OpenCV) frame, measured from the horizontal surfaces in a depth image.
+
+    depth (B, H, W) in m (0: no return); intrinsic (B, 3, 3); prior_up (B, 3): up as the reported extrinsics put
+    it. Each pixel's normal is the cross product of its neighbours' differences ``stride`` pixels apart (area
+    weighted, so that summing them fits the surfaces' common normal); the normals within each of ``gates_deg``
+    of the current estimate are summed into the next. Returns (up (B, 3) unit, pixels counted in the last pass
+    (B,)); where none count, up is the prior."""
+    b, height, width = depth.shape
+    s = stride
+    v, u = torch.meshgrid(torch.arange(height, dtype=depth.dtype, device=depth.device) + 0.5,
+                          torch.arange(width, dtype=depth.dtype, device=depth.device) + 0.5, indexing="ij")
+    x = (u - intrinsic[:, 0, 2, None, None]) / intrinsic[:, 0, 0, None, None]
+    y = (v - intrinsic[:, 1, 2, None, None]) / intrinsic[:, 1, 1, None, None]
+    points = torch.stack([x * depth, y * depth, depth], -1)  # (B, H, W, 3)
+    near = depth > min_depth
+    across = points[:, s:-s, 2 * s:] - points[:, s:-s, :-2 * s]
+    down = points[:, 2 * s:, s:-s] - points[:, :-2 * s, s:-s]
+    seen = near[:, s:-s, 2 * s:] & near[:, s:-s, :-2 * s] & near[:, 2 * s:, s:-s] & near[:, :-2 * s, s:-s]
+    normals = torch.cross(down, across, dim=-1)
+    towards_camera = (normals * points[:, s:-s, s:-s]).sum(-1, keepdim=True) < 0
+    normals = torch.where(towards_camera, normals, -normals) * seen[..., None]
+    unit = F.normalize(normals, dim=-1)
+    up, count = F.normalize(prior_up, dim=-1), torch.zeros(b, dtype=torch.long, device=depth.device)
+    for gate in gates_deg:
+        inlier = (unit * up[:, None, None]).sum(-1) > math.cos(math.radians(gate))
+        count = inlier.sum((1, 2))
+        summed = (normals * inlier[..., None]).sum((1, 2))
+        up = torch.where((count > 0)[:, None], F.normalize(summed, dim=-1), up)
+    return up, count
+
+
+def levelled_extrinsic(depth_mm: torch.Tensor, intrinsic: torch.Tensor, extrinsic_cv: torch.Tensor,
+                       min_pixels: int = LEVEL_MIN_PIXELS) -> torch.Tensor:
+    """World-to-camera extrinsics (B, 3, 4) whose rotation is turned, about the camera's centre, by the least
+    rotation that makes the up they put in the camera frame the up that the depth's horizontal surfaces show
+    (:func:`support_plane_up`; the table and what stands on it are level).
+
+    A camera's calibration error turns what it sees about the camera: the camera's tilt is observable this
+    way, its turn about the vertical is not and stays as reported. depth_mm (B, H, W, 1) or (B, H, W), int or
+    float mm. Where fewer than ``min_pixels`` pixels see a horizontal surface, the extrinsics are returned as
+    they are."""
+    depth = depth_mm.double()
+    depth = (depth[..., 0] if depth.dim() == 4 else depth) / 1000.0
+    extrinsic = extrinsic_cv.double()
+    rotation_cw, translation = extrinsic[:, :, :3], extrinsic[:, :, 3]
+    up_world = rotation_cw.new_tensor([0.0, 0.0, 1.0])
+    reported_up = rotation_cw @ up_world  # world up in the camera frame, as reported
+    seen_up, count = support_plane_up(depth, intrinsic.double(), reported_up)
+    # R_cw' maps the world up onto the seen up: R_cw' = R_cw R, R the least world rotation taking up to R_cw^T seen
+    target = (rotation_cw.transpose(1, 2) @ seen_up[..., None])[..., 0]
+    axis = torch.cross(up_world.expand_as(target), target, dim=-1)
+    sin, cos = axis.norm(dim=-1), (target * up_world).sum(-1)
+    turn = axis_angle_to_matrix(F.normalize(axis, dim=-1) * torch.atan2(sin, cos)[:, None])
+    rotation = torch.where((count >= min_pixels)[:, None, None], rotation_cw @ turn, rotation_cw)
+    centre = -(rotation_cw.transpose(1, 2) @ translation[..., None])[..., 0]
+    levelled = torch.cat([rotation, -(rotation @ centre[..., None])], -1)
+    return levelled.to(extrinsic_cv.dtype)
 
 
 @dataclass

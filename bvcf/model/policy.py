@@ -61,7 +61,7 @@ from .control import (SlidingModeImpedance, lyapunov, lyapunov_hinge, max_servo_
                       wrench_to_world)
 from .fusion import FUSION_MODES, UAAF
 from .gat_tf import GATTemporalFusion
-from .perception import WHITE_BALANCE, VisualPerception, check_keypoint_cell, normalize_pixels
+from .perception import WHITE_BALANCE, VisualPerception, check_keypoint_cell, levelled_extrinsic, normalize_pixels
 
 
 RELATIVE_ARM_SIZE = 3 + 4 + 2
@@ -129,6 +129,11 @@ class BVCFConfig:
             behaviour cloning learns the demonstrations' descent pace, which goes on whether or not the motion
             across has closed. Not in the training loss, which fits the demonstrator's commands as they were
             (gated there, the loss pulled the descent down where the expert descends while still across).
+        level_camera: the wrist camera's reported rotation is levelled by the horizontal surfaces its depth sees
+            (:func:`bvcf.model.perception.levelled_extrinsic`) before anything is back-projected: a calibration
+            error that tilts the camera turns every seen offset between two points, which no difference of
+            points cancels (a vertical offset of 5 cm turned by 3 degrees moves 2.6 mm across); the tilt is
+            observable from the table, the turn about the vertical is not and stays as reported.
         goal: the task gives ``goal_position`` (m, world), an input of the joint node relative to the TCP.
         yaw_period: rad, the period of the task scaffold's ``target_yaw_error`` label (set by bvcf.train where
             the scaffold offers it; 0: none). With it, perception's features give a visual estimate of the turn
@@ -189,6 +194,7 @@ class BVCFConfig:
     relative_estimate: bool = False
     horizontal_servo: bool = False
     aligned_descent: float = 0.0
+    level_camera: bool = False
     goal: bool = False
     yaw_period: float = 0.0
     # loss
@@ -213,8 +219,11 @@ class BVCFConfig:
                                         joint_dropout=0.0, relative_arm=False, inflight_commands=False,
                                         white_balance=False, keypoint_cell=4,
                                         estimate_refinement=False, horizontal_servo=False, aligned_descent=0.0,
-                                        relative_estimate=False)
+                                        relative_estimate=False, level_camera=False)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
+    closed_loop_fields: ClassVar[tuple[str, ...]] = ("aligned_descent", "level_camera")
+    """fields that hold no parameter and change only how trained weights act, which ``python -m bvcf.variant``
+    may change on a trained checkpoint"""
 
     def __post_init__(self):
         if self.fusion not in FUSION_MODES:
@@ -308,7 +317,10 @@ class BVCFPolicy(Policy):
         estimate z (m, world) and its uncertainty sigma_v (eq. 7), the servo target's learned offset from it,
         and the arm's state the control branch reads."""
         c = self.config
-        per = self.perception(obs["rgb"], obs["depth"], obs["intrinsic"], obs["extrinsic"])
+        extrinsic = obs["extrinsic"]
+        if c.level_camera:
+            extrinsic = levelled_extrinsic(obs["depth"], obs["intrinsic"], extrinsic)
+        per = self.perception(obs["rgb"], obs["depth"], obs["intrinsic"], extrinsic)
         weights = torch.softmax(self.target_weights(per.features), -1)
         estimate = (weights[..., None] * per.keypoints_world).sum(1)  # z: where vision puts the target
         tcp = obs["tcp_pose"].float()
@@ -337,7 +349,7 @@ class BVCFPolicy(Policy):
         offset = reach * torch.tanh(self.target_offset(torch.cat([features, arm], -1)))  # up to 20 cm above
         x_dot = (position_jacobian(qpos[:, :6]).float() @ qvel[:, :6, None])[..., 0]
         force_world = wrench_to_world(obs["ft_wrench"].float()[:, :3], tcp[:, 3:7])
-        rotation_wc = obs["extrinsic"][:, :, :3].float().transpose(1, 2)
+        rotation_wc = extrinsic[:, :, :3].float().transpose(1, 2)
         normalized = normalize_pixels(self._to_control(per.keypoints_pixel), obs["intrinsic"].float())
         correction = visual_error_correction(normalized, torch.tanh(self.desired_features).expand_as(normalized),
                                              self._to_control(per.keypoint_depth), rotation_wc)
