@@ -16,6 +16,8 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import tyro
+
 from bvcf.checkpoint import CheckpointError, atomic_save, load_checkpoint, saved_policy_fields
 from bvcf.registry import METHODS, build_policy, method_config
 
@@ -28,8 +30,8 @@ class VariantConfig:
     set: FIELD=VALUE pairs of the policy config's closed-loop fields, VALUE as JSON (``true``, ``0.005``).
     """
 
-    source: Path
-    out: Path
+    source: tyro.conf.Positional[Path]
+    out: tyro.conf.Positional[Path]
     set: tuple[str, ...] = field(default_factory=tuple)
 
 
