@@ -42,6 +42,9 @@ from bvcf.tasks.disturbances.config import FIELD_RANGES
 KNOBS: dict[str, tuple[str, ...]] = {
     "sensor_noise": ("rgb_noise_std", "depth_noise_coeff", "depth_dropout_prob", "ft_force_noise_std",
                      "ft_torque_noise_std"),
+    "sensor_rgb": ("rgb_noise_std",),
+    "sensor_depth": ("depth_noise_coeff", "depth_dropout_prob"),
+    "sensor_ft": ("ft_force_noise_std", "ft_torque_noise_std"),
     "light": ("light_intensity_range", "light_color_jitter", "light_direction_jitter_deg"),
     "light_intensity": ("light_intensity_range",),
     "light_color": ("light_color_jitter",),
@@ -53,8 +56,8 @@ KNOBS: dict[str, tuple[str, ...]] = {
     "calibration_position": ("camera_position_jitter_mm",),
     "calibration_rotation": ("camera_rotation_jitter_deg",),
 }
-"""knob -> the disturbance fields it scales together (``light_*``, ``calibration_*``: one part of the light or
-of the calibration error alone)"""
+"""knob -> the disturbance fields it scales together (``sensor_*``, ``light_*``, ``calibration_*``: one part of the
+sensor noise, the light or the calibration error alone)"""
 DEFAULT_KNOBS = ("sensor_noise", "light", "occlusion", "push", "delay", "calibration")
 """the knobs a sweep runs unless told: every kind of disturbance, the light as one"""
 HELD_WHILE_ON = {"push": ("push_rate_hz",),
@@ -89,8 +92,9 @@ class SweepConfig:
     methods: tuple[str, ...] = (EXPERT_LABEL,)
     """method labels as bvcf.evaluate takes them (expert, ibvs, bvcf, a baseline, an ablation)"""
     knobs: tuple[str, ...] = DEFAULT_KNOBS
-    """knobs of KNOBS to sweep; light_intensity, light_color and light_direction split the light into its parts,
-    calibration_position and calibration_rotation the calibration error"""
+    """knobs of KNOBS to sweep; sensor_rgb, sensor_depth and sensor_ft split the sensor noise into its parts,
+    light_intensity, light_color and light_direction the light, calibration_position and calibration_rotation the
+    calibration error"""
     scales: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0)
     """multiples of each knob's strong values (1 = strong)"""
     trials: int = 50

@@ -46,6 +46,26 @@ def test_the_calibration_errors_parts_each_alone_make_up_the_calibration_knob():
     assert "calibration_rotation" not in SweepConfig().knobs
 
 
+@pytest.mark.parametrize("whole, parts", [("sensor_noise", ("sensor_rgb", "sensor_depth", "sensor_ft")),
+                                         ("light", ("light_intensity", "light_color", "light_direction")),
+                                         ("calibration", ("calibration_rotation", "calibration_position"))])
+def test_each_field_of_a_knob_is_in_exactly_one_of_its_parts_which_set_strongs_value_alone(whole, parts):
+    from dataclasses import fields
+
+    strong, off = PRESETS["strong"], PRESETS["none"]
+    whole_setting = knob_disturbance(whole, 1.0)
+    changed = {part: {f.name for f in fields(off) if getattr(knob_disturbance(part, 1.0), f.name) != getattr(off, f.name)}
+               for part in parts}
+    held = {"light_change_period_s"}  # a period, on whenever a light part is
+    in_whole = {f.name for f in fields(off) if getattr(whole_setting, f.name) != getattr(off, f.name)} - held
+    assert sorted(name for names in changed.values() for name in names - held) == sorted(in_whole)
+    for part, names in changed.items():
+        assert names - held, f"{part} changes nothing"
+        for name in names:
+            assert getattr(knob_disturbance(part, 1.0), name) == getattr(strong, name)
+    assert not set(parts) & set(SweepConfig().knobs)  # a sweep runs the whole knob unless told
+
+
 def test_the_sweep_on_two_seeds_and_two_points_writes_its_csv_and_figure(tmp_path):
     config = SweepConfig(methods=("expert",), knobs=("delay",), scales=(0.0, 2.0), trials=2, seed_start=90000,
                          out=tmp_path)
