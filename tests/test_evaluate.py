@@ -74,7 +74,12 @@ def test_a_tiny_run_writes_tables_figures_report_and_reports_the_missing_method(
     assert saved["checkpoints"]["bvcf/UR5eGrasp-v1"]["sha256"] and saved["versions"]["torch"]
     # what the checkpoint's training took, from the checkpoint itself, and the report's cost table
     trained = saved["checkpoints"]["bvcf/UR5eGrasp-v1"]
-    assert trained["train_wall_s"] > 0 and trained["train_wall_source"] == "checkpoint" and trained["steps"] > 0
+    from bvcf.checkpoint import load_checkpoint
+
+    written = load_checkpoint(runs / "bvcf-UR5eGrasp-v1" / "checkpoint.pt")
+    assert written["train_wall_s"] > 0  # a tiny run can train in under the 0.1 s the report rounds to
+    assert trained["train_wall_s"] == round(written["train_wall_s"], 1) and trained["train_wall_source"] == "checkpoint"
+    assert trained["steps"] == written["step"] > 0
     cost = {row[0]: row for row in csv.reader((tmp_path / "cost.csv").read_text().splitlines()[1:])}
     assert float(cost["bvcf"][2]) == pytest.approx(trained["train_wall_s"] / 60, abs=0.05)
     ibvs_seconds = sum(t["wall_s"] for t in results["trials"] if t["method"] == "ibvs")
