@@ -173,6 +173,10 @@ class TrainConfig:
     """relative range of the random brightness of the training images, in [0, 1) (bvcf.data.dataset.augment)"""
     augment_color: float = 0.0
     """relative range of each colour channel's random gain, a coloured light, in [0, 1)"""
+    augment_sensor_noise: float = 0.0
+    """each training window's depth and wrist wrench get strong's sensor noise times U[0, this] on top of what
+    they carry (bvcf.data.dataset.noisier_sensors), so that the sensors' noise does not tell a demonstration's
+    level; 0: off"""
     augment_shading: float = 0.0
     """largest relative brightness change of a random linear ramp across the image, a tilted light, in [0, 1)"""
     seed: int = 0
@@ -299,7 +303,7 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",
                          "epochs", "batch_size", "window", "augment_shift", "augment_gain",
-                         "augment_color", "augment_shading", "dagger_rounds", "dagger_episodes",
+                         "augment_color", "augment_shading", "augment_sensor_noise", "dagger_rounds", "dagger_episodes",
                          "dagger_epochs", "dagger_level", "dagger_lr", "dagger_labels", "dagger_augment_calibration",
                          "dagger_from", "no_scaffold", "scaffold_parts", "lr_schedule", "weight_average",
                          "eval_every")
@@ -625,6 +629,9 @@ def check_config(config: TrainConfig) -> None:
         if not getattr(config, name) >= 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(config, name)}")
     check_lighting({f"--augment-{name}": value for name, value in lighting_augmentation(config).items()})
+    if not 0 <= config.augment_sensor_noise <= 10:
+        raise ValueError(f"--augment-sensor-noise must be in [0, 10] (1: strong's sensor noise at most), got "
+                         f"{config.augment_sensor_noise}")
     if not config.allow_test_seeds:
         check_not_test_seeds(config.eval_seed_start, config.eval_episodes)
     if not (config.lr > 0 and math.isfinite(config.lr)):
@@ -683,6 +690,8 @@ def train(config: TrainConfig) -> dict:
     lighting = lighting_augmentation(config)
     if lighting != DEFAULT_LIGHTING:  # the images' lighting is part of the data; the default keeps its identity
         identity["lighting_augmentation"] = lighting
+    if config.augment_sensor_noise > 0:  # the sensors' noise is part of the data too
+        identity["sensor_noise_augmentation"] = config.augment_sensor_noise
     shares = demo_shares(config)
     identity["demonstrations"] = [dict(level=level, episodes=episodes) for level, episodes, _ in shares]
 
@@ -780,7 +789,8 @@ def train(config: TrainConfig) -> dict:
         while step < end:
             batch = buffer.sample().reshape(config.batch_size, window).to(config.device)
             batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator, **lighting,
-                                           calibration=config.dagger_augment_calibration if phase else (0.0, 0.0))
+                                           calibration=config.dagger_augment_calibration if phase else (0.0, 0.0),
+                                           sensor_noise=config.augment_sensor_noise)
             terms = loss_module(batch)
             for name, value in terms.items():
                 if not torch.isfinite(value):

@@ -515,6 +515,33 @@ def test_the_shift_augmentation_moves_the_image_and_its_principal_point_together
     assert moved > 0
 
 
+def test_the_sensor_noise_augmentation_adds_strongs_noise_at_a_random_level_per_window(tmp_path):
+    """``--augment-sensor-noise S``: each window's depth and wrench get up to S times ``strong``'s noise, one level
+    per window (some windows almost clean, some at ``strong``); the colour picture and every other draw stay as
+    they were; a value out of range is refused."""
+    from bvcf.data.dataset import augment
+    from bvcf.tasks.disturbances import PRESETS
+
+    b, t, size = 200, 2, 16
+    obs = TensorDict(dict(rgb=torch.full((b, t, size, size, 3), 90, dtype=torch.uint8),
+                          depth=torch.full((b, t, size, size, 1), 300, dtype=torch.int16),
+                          intrinsic=torch.eye(3).expand(b, t, 3, 3).clone(),
+                          ft_wrench=torch.zeros(b, t, 6)), batch_size=[b, t])
+    plain = augment(obs, 2, torch.Generator().manual_seed(0))
+    out = augment(obs, 2, torch.Generator().manual_seed(0), sensor_noise=1.0)
+    for key in ("rgb", "intrinsic"):
+        assert torch.equal(out[key], plain[key])
+    assert torch.equal(plain["depth"], obs["depth"]) and torch.equal(plain["ft_wrench"], obs["ft_wrench"])
+    strong = PRESETS["strong"]
+    dropped = (out["depth"] == 0).flatten(1).float().mean(1)
+    assert 0.3 * strong.depth_dropout_prob < float(dropped.mean()) < 0.7 * strong.depth_dropout_prob  # U[0, 1] x 5%
+    assert float(dropped.max()) < 2 * strong.depth_dropout_prob and float(dropped.min()) < 0.01
+    force = out["ft_wrench"][..., :3].flatten(1).std(1)
+    assert float(force.max()) < 1.5 * strong.ft_force_noise_std and float(force.min()) < 0.2 * strong.ft_force_noise_std
+    with pytest.raises(ValueError, match="augment-sensor-noise"):
+        check_config(TrainConfig(augment_sensor_noise=-1.0, run_dir=tmp_path))
+
+
 def test_the_calibration_augmentation_reports_a_turned_and_moved_camera_and_keeps_the_picture():
     """What a miscalibrated camera reports: back-projected points moved rigidly (distances kept), their
     differences turned by up to the angle, one error per window; without it the extrinsics and every other

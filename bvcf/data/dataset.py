@@ -179,13 +179,15 @@ def window_buffer(steps: TensorDict | Sequence[TensorDict], window: int, batch_w
 
 def augment(observation: TensorDict, max_shift: int, generator: torch.Generator | None = None,
             gain: float = 0.2, color: float = 0.0, shading: float = 0.0,
-            calibration: tuple[float, float] = (0.0, 0.0)) -> TensorDict:
+            calibration: tuple[float, float] = (0.0, 0.0), sensor_noise: float = 0.0) -> TensorDict:
     """Random shift of the wrist RGB-D and a random change of the RGB's lighting, one draw per window ((B, T, ...)
     batches share it over T). Lighting, on 0-255 values: ``gain`` scales the whole picture by 1 + U[-gain, gain]
     (with a bias of U[-20, 20]), ``color`` each channel by 1 + U[-color, color] (a coloured light), ``shading`` by
     a linear ramp across the image, 1 + a (u cos t + v sin t) with a in U[0, shading] and u, v in [-1, 1] (a
     tilted key light); each in [0, 1). ``calibration`` (degrees, mm): the reported extrinsics are miscalibrated
-    (:func:`miscalibrated`), the picture left as it was."""
+    (:func:`miscalibrated`), the picture left as it was. ``sensor_noise`` (>= 0): each window's depth and wrist
+    wrench get ``strong``'s depth noise, dropouts and wrench noise scaled by U[0, sensor_noise], on top of what
+    they carry, so that how noisy the sensors are does not tell which level a demonstration was drawn at."""
     rgb, depth = observation["rgb"], observation["depth"]
     b = rgb.shape[0]
     height, width = rgb.shape[-3:-1]
@@ -210,7 +212,28 @@ def augment(observation: TensorDict, max_shift: int, generator: torch.Generator 
     out["rgb"], out["depth"], out["intrinsic"] = rgb_out, depth_out, intrinsic
     if any(calibration):  # drawn after the lighting, so that a run without it draws what it drew before
         out["extrinsic"] = miscalibrated(observation["extrinsic"], generator, *calibration)
+    if sensor_noise > 0:  # drawn last, so that a run without it draws what it drew before
+        out["depth"], out["ft_wrench"] = noisier_sensors(out["depth"], observation["ft_wrench"], generator,
+                                                         sensor_noise)
     return out
+
+
+def noisier_sensors(depth: torch.Tensor, wrench: torch.Tensor, generator: torch.Generator | None,
+                    scale: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Windows' (B, ...) int16 depth in mm and wrench (B, ..., 6) with ``strong``'s sensor noise times U[0, scale]
+    per window added (``bvcf.tasks.disturbances.sensors.perturb_depth``, Gaussian force and torque noise)."""
+    from bvcf.tasks.disturbances import PRESETS
+    from bvcf.tasks.disturbances.sensors import perturb_depth
+
+    strong = PRESETS["strong"]
+    levels = torch.rand(len(depth), generator=generator, dtype=torch.float64) * scale
+    noisy = torch.stack([perturb_depth(window, strong.depth_noise_coeff * float(u),
+                                       min(1.0, strong.depth_dropout_prob * float(u)), generator)
+                         for window, u in zip(depth, levels)])
+    std = torch.tensor([strong.ft_force_noise_std] * 3 + [strong.ft_torque_noise_std] * 3, dtype=wrench.dtype)
+    view = (len(wrench),) + (1,) * (wrench.dim() - 1)
+    noise = torch.randn(wrench.shape, generator=generator, dtype=wrench.dtype) * std * levels.to(wrench.dtype).view(view)
+    return noisy, wrench + noise.to(wrench.device)
 
 
 def check_calibration(name: str, calibration: Sequence[float]) -> None:
