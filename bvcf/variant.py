@@ -51,9 +51,10 @@ def parse_assignments(pairs: tuple[str, ...], allowed: tuple[str, ...]) -> dict:
     return changes
 
 
-def write_variant(source: Path, out: Path, changes: dict) -> dict:
-    """Write ``source`` with its policy's closed-loop fields changed to ``out``; returns the new identity. The
-    variant is built and its weights loaded before anything is written, so a bad value is refused."""
+def write_variant(source: Path, out: Path, pairs: tuple[str, ...]) -> dict:
+    """Write ``source`` with its policy's closed-loop fields set by the FIELD=VALUE ``pairs`` to ``out``; returns
+    the new identity. The variant is built and its weights loaded before anything is written, so a bad value is
+    refused."""
     if Path(out).resolve() == Path(source).resolve():
         raise ValueError(f"{out}: the variant would overwrite its source; give another path")
     checkpoint = load_checkpoint(source)
@@ -61,12 +62,7 @@ def write_variant(source: Path, out: Path, changes: dict) -> dict:
     method = identity.get("method")
     if method not in METHODS:
         raise CheckpointError(f"{source}: unknown method {method!r}")
-    config_class = METHODS[method][0]
-    allowed = tuple(getattr(config_class, "closed_loop_fields", ()))
-    unknown = sorted(set(changes) - set(allowed))
-    if unknown:
-        raise ValueError(f"{method} has no closed-loop field {', '.join(unknown)}; closed-loop fields: "
-                         f"{', '.join(allowed) or 'none'}")
+    changes = parse_assignments(pairs, tuple(getattr(METHODS[method][0], "closed_loop_fields", ())))
     fields = {**saved_policy_fields(identity), **changes}
     config = method_config(method, **fields)  # the config's own checks refuse a bad value
     build_policy(method, config).load_state_dict(checkpoint["model"])
@@ -80,9 +76,7 @@ def write_variant(source: Path, out: Path, changes: dict) -> dict:
 
 
 def main(config: VariantConfig) -> dict:
-    method = load_checkpoint(config.source)["identity"].get("method")
-    allowed = tuple(getattr(METHODS[method][0], "closed_loop_fields", ())) if method in METHODS else ()
-    identity = write_variant(config.source, config.out, parse_assignments(config.set, allowed))
+    identity = write_variant(config.source, config.out, config.set)
     print(f"{config.out}: {identity['method']} on {identity['task']}, "
           + ", ".join(f"{k}={v}" for k, v in identity["variant_of"]["changed"].items()))
     return identity

@@ -30,7 +30,9 @@ from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
 
 from bvcf.envs import COMMAND_HISTORY, flatten_observation
 from bvcf.files import hdf5_external_reference
+from bvcf.tasks.disturbances import PRESETS
 from bvcf.tasks.disturbances.scene import unit_vectors
+from bvcf.tasks.disturbances.sensors import perturb_depth
 from bvcf.tasks.experts.pick_place import object_yaw, wrap_angle
 from bvcf.tasks.scaffold import hold_latch
 
@@ -222,9 +224,6 @@ def noisier_sensors(depth: torch.Tensor, wrench: torch.Tensor, generator: torch.
                     scale: float) -> tuple[torch.Tensor, torch.Tensor]:
     """Windows' (B, ...) int16 depth in mm and wrench (B, ..., 6) with ``strong``'s sensor noise times U[0, scale]
     per window added (``bvcf.tasks.disturbances.sensors.perturb_depth``, Gaussian force and torque noise)."""
-    from bvcf.tasks.disturbances import PRESETS
-    from bvcf.tasks.disturbances.sensors import perturb_depth
-
     strong = PRESETS["strong"]
     levels = torch.rand(len(depth), generator=generator, dtype=torch.float64) * scale
     noisy = torch.stack([perturb_depth(window, strong.depth_noise_coeff * float(u),
