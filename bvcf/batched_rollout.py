@@ -4,12 +4,10 @@
 
 - ``num_envs=1``: the episodes run one after another in this process.
 - CPU, ``num_envs=N > 1``: N worker processes each hold one env (ManiSkill's CPU simulation holds one scene
-  per process) and step it with the same :class:`bvcf.rollout.EpisodeStepper`, while the policy acts here on
-  the N observations at once; a worker whose episode ends starts the next seed and the policy's memory of
-  that row is reset. A seed's episode is the one the single-env path runs: the same env, reset with the same
-  seed, stepped by the policy's action for the same observation. A learned policy's batched forward can
-  differ from its batch-1 forward in the last bits of a float, which a long closed loop can amplify; the
-  scripted methods act per row and are exact.
+  per process) and step it with the same :class:`bvcf.rollout.EpisodeStepper`, while the policy acts here,
+  one copy of it per worker on a batch of one; a worker whose episode ends starts the next seed with its copy
+  reset. A seed's episode is exactly the one the single-env path runs: the same env, reset with the same seed,
+  stepped by the same policy's batch-1 action for the same observation.
 - ``physx_cuda``: one env holds N sub-scenes, reset together with a seed each; a wave of N seeds runs until
   every one has ended. ManiSkill seeds a GPU scene's torch randomness from the wave's first seed, so GPU
   episodes are not the CPU episodes of the same seeds.
@@ -20,6 +18,7 @@ from ``env_policy`` (a picklable callable ``env -> policy``).
 
 from __future__ import annotations
 
+import copy
 import multiprocessing
 import time
 from dataclasses import dataclass
@@ -91,7 +90,7 @@ class EpisodeResult:
     wall_s: float
     """seconds from the reset to the end (recording saved), the episode's own wall time"""
     policy_s: float
-    """seconds in the policy's ``act`` for this episode (a batched call's time shared among its rows)"""
+    """seconds in the policy's ``act`` for this episode"""
     record_s: float = 0.0
     """seconds recording it: the recorder, and the video where it is filmed"""
     recording: Optional[Path] = None
@@ -245,6 +244,10 @@ def _run_workers(spec, seeds, policy, env_policy, n, recording, device, video=No
     context = multiprocessing.get_context("spawn")
     workers = [WorkerProcess(context, f"episode worker {k}", _Episodes, spec, recording, env_policy, seeds[k], video)
                for k in range(n)]
+    # each row acts through its own copy of the policy on a batch of one: a learned policy's batched forward
+    # parts from its batch-1 forward in the last bits, which a closed loop that touches a rim amplifies into
+    # another episode; one copy per row keeps each seed's episode the single-env path's, bit for bit
+    replicas = None if policy is None else [copy.deepcopy(policy) for _ in range(n)]
     try:
         for worker in workers:
             worker.receive()
@@ -257,28 +260,21 @@ def _run_workers(spec, seeds, policy, env_policy, n, recording, device, video=No
                 return False
             workers[row].send("begin_remote", seed)
             obs[row] = _from_numpy(workers[row].receive())
+            if replicas is not None:
+                replicas[row].reset()
             return True
 
         active = [row for row in range(n) if start(row)]
-        if policy is not None:
-            policy.reset()
         with torch.no_grad(), closed_loop_threads(device):
             while active:
-                if policy is not None:
-                    out, policy_s = _act(policy, torch.cat([obs[row] for row in range(n)]), device)
-                    for row in active:
-                        workers[row].send("step_remote", (_to_numpy(out[row:row + 1]), policy_s / len(active)))
-                else:
-                    for row in active:
-                        workers[row].send("step_remote", (None, 0.0))
+                for row in active:  # a row's worker steps while the next row's action is computed
+                    out, policy_s = (None, 0.0) if replicas is None else _act(replicas[row], obs[row], device)
+                    workers[row].send("step_remote", (None if out is None else _to_numpy(out), policy_s))
                 for row in list(active):
                     reply = workers[row].receive()
                     if isinstance(reply, EpisodeResult):
                         yield reply
-                        if start(row):
-                            if policy is not None:
-                                policy.reset(torch.tensor([row]))
-                        else:
+                        if not start(row):
                             active.remove(row)
                     else:
                         obs[row] = _from_numpy(reply)

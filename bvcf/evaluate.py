@@ -1,7 +1,7 @@
 """Closed-loop evaluation: ``python -m bvcf.evaluate`` measures the paper's Tables 1-2 and Figures 2-5.
 
 Episodes run through :func:`bvcf.batched_rollout.run_episodes` (one after another, or ``--num-envs`` side
-by side with the policy acting on them as one batch). The harness runs methods x tasks x disturbance levels
+by side: CPU worker processes, each row acting through its own copy of the policy, or ``physx_cuda`` waves). The harness runs methods x tasks x disturbance levels
 x trials. Every method sees the same seeds (``seed_start`` on, disjoint from every training
 seed: demonstrations use 0, 1, ..., RL training episodes start at
 :data:`bvcf.baselines.rl_ppo.RL_SEED_BASE`), and the disturbances draw from
@@ -86,8 +86,9 @@ class EvaluateConfig:
     workers: int = 1
     """processes running (method, task, level) cells side by side"""
     num_envs: int = 1
-    """episodes of one cell run side by side, the policy acting on them as one batch: on the CPU one worker
-    process per env (per-seed outcomes as with 1), on physx_cuda one env of this many sub-scenes"""
+    """episodes of one cell run side by side: on the CPU one worker process per env and one copy of the policy
+    per env (each seed's episode exactly as with 1); on physx_cuda one env of this many sub-scenes, the policy
+    acting on them as one batch"""
     sim_backend: str = "physx_cpu"
     """physx_cpu, or physx_cuda (needs a CUDA GPU) for GPU-batched episodes"""
     device: str = "cpu"

@@ -86,6 +86,25 @@ def test_diffusion_policy_samples_finite_actions_inside_the_bounds_and_replans_e
     assert calls == [3, 3, 1]
 
 
+def test_a_diffusion_policy_episode_depends_on_its_own_observations_not_on_what_ran_before():
+    """The sampler's noise restarts with each env's episode: an episode after other sampling, or beside
+    another env, is sampled from the same noise as one run first and alone (a seed fixes the episode)."""
+    torch.manual_seed(0)
+    policy = build_policy("diffusion_policy", method_config("diffusion_policy", inference_steps=2))
+    steps = fake_batch(b=2, t=2 * policy.config.action_horizon + 1, size=64)["observation"]
+
+    def episode(rows: slice) -> torch.Tensor:
+        policy.reset()
+        return torch.stack([policy.act(steps[rows, k])["action"] for k in range(steps.shape[1])], 1)
+
+    first = episode(slice(1, 2))
+    torch.randn(1000)  # whatever else draws from the global generator in between
+    assert torch.equal(episode(slice(1, 2)), first)
+    beside = episode(slice(0, 2))  # the same env as row 1 of two
+    torch.testing.assert_close(beside[1:], first, rtol=0, atol=1e-5)
+    assert not torch.allclose(beside[0], beside[1], atol=1e-3)  # the rows differ where their pictures do
+
+
 def test_diffusion_policy_trains_by_the_reference_recipe_unless_told_otherwise():
     from bvcf.train import TrainConfig, with_task_budget
 

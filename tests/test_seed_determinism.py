@@ -63,3 +63,22 @@ def test_an_evaluation_in_worker_processes_runs_the_episodes_of_one_process(tmp_
         np.testing.assert_array_equal(actions[2][name], executed, err_msg=name)
     with pytest.raises(ValueError, match="workers"):
         evaluate_policy(policy, TASK, 1, 90000, 32, workers=0)
+
+
+def test_episodes_side_by_side_are_the_single_env_episodes_of_a_learned_policy_bit_for_bit():
+    """``run_episodes(num_envs=2)`` (``bvcf.evaluate --num-envs 2``): each seed's TCP path under a learned policy
+    is exactly the one the single-env loop gives; three seeds, so that one row starts a seed beside another."""
+    import torch
+
+    from bvcf.batched_rollout import EnvSpec, run_episodes
+    from bvcf.model.policy import BVCFPolicy
+    from bvcf.scaffold import task_scaffold, with_scaffold
+
+    torch.manual_seed(0)
+    policy = with_scaffold(BVCFPolicy(), task_scaffold(TASK)).eval()
+    spec, seeds = EnvSpec(TASK, 32), [90000, 90001, 90002]
+    one = {r.seed: r.positions for r in run_episodes(spec, seeds, policy, num_envs=1)}
+    two = {r.seed: r.positions for r in run_episodes(spec, seeds, policy, num_envs=2)}
+    assert sorted(two) == seeds
+    for seed in seeds:
+        np.testing.assert_array_equal(two[seed], one[seed], err_msg=f"seed {seed}")

@@ -31,7 +31,7 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
-from typing import ClassVar, Optional
+from typing import ClassVar, Optional, Sequence, Union
 
 import torch
 import torch.nn.functional as F
@@ -46,6 +46,10 @@ from bvcf.policy_interface import Policy, register_policy
 from bvcf.layers import (ROBOT_STATE_KEYS, ChunkQueue, TargetLabelHead, YawLabelHead, conv_encoder, label_losses,
                          resnet18_encoder, robot_state, robot_state_size)
 from bvcf.tasks.scaffold import LABELS
+
+
+SAMPLER_SEED = 0
+"""the seed each episode's sampler noise starts from (one generator per env, reseeded at its reset)"""
 
 
 @dataclass
@@ -314,12 +318,17 @@ class DiffusionPolicy(Policy):
 
     @torch.no_grad()
     def sample(self, obs_window: TensorDict, inference_steps: Optional[int] = None,
-               generator: Optional[torch.Generator] = None) -> torch.Tensor:
-        """(B, obs_horizon) observations -> (B, pred_horizon, 7) actions, DDIM with the EMA weights."""
+               generator: Union[torch.Generator, Sequence[torch.Generator], None] = None) -> torch.Tensor:
+        """(B, obs_horizon) observations -> (B, pred_horizon, 7) actions, DDIM with the EMA weights. The
+        starting noise comes from ``generator``, or from one generator per row (a sequence of B)."""
         c = self.config
         cond = self.ema["encoder"](obs_window)
         b = cond.shape[0]
-        x = torch.randn(b, c.pred_horizon, ACTION_DIM, generator=generator, device=cond.device)
+        shape = (c.pred_horizon, ACTION_DIM)
+        if isinstance(generator, Sequence):
+            x = torch.stack([torch.randn(shape, generator=g, device=cond.device) for g in generator])
+        else:
+            x = torch.randn((b, *shape), generator=generator, device=cond.device)
         scheduler = self.sample_scheduler
         scheduler.set_timesteps(inference_steps or c.inference_steps)
         for t in scheduler.timesteps:
@@ -334,6 +343,8 @@ class DiffusionPolicy(Policy):
             return
         self._chunks.clear(env_ids)
         self._fresh[env_ids] = True
+        for row in env_ids.tolist():
+            self._noise[row].manual_seed(SAMPLER_SEED)
 
     @torch.no_grad()
     def act(self, obs: TensorDict) -> TensorDict:
@@ -344,6 +355,9 @@ class DiffusionPolicy(Policy):
             self._obs_history = current.expand(b, c.obs_horizon).clone()  # the first step, repeated
             self._chunks.start(b, obs.device)
             self._fresh = torch.zeros(b, dtype=torch.bool, device=obs.device)
+            # each env's sampler noise starts afresh with its episode, so that an episode depends on its seed
+            # alone, not on the episodes or the rows beside it
+            self._noise = [torch.Generator(obs.device).manual_seed(SAMPLER_SEED) for _ in range(b)]
         else:
             rolled = torch.cat([self._obs_history[:, 1:], current], 1)
             # an env just reset starts its history from its first observation, repeated
@@ -354,6 +368,6 @@ class DiffusionPolicy(Policy):
             self._obs_history = rolled
         need = self._chunks.spent()
         if len(need):
-            chunk = self.sample(self._obs_history[need])
+            chunk = self.sample(self._obs_history[need], generator=[self._noise[row] for row in need.tolist()])
             self._chunks.fill(need, chunk[:, c.obs_horizon - 1 : c.obs_horizon - 1 + c.action_horizon])
         return TensorDict(action=self._chunks.pop(), batch_size=obs.batch_size)
