@@ -184,7 +184,8 @@ class TrainConfig:
     run_dir: Path = Path("runs/train")
     checkpoint_every: int = 200
     eval_every: int = 0
-    """evaluate every this many epochs during training (0: only at the end)"""
+    """evaluate every this many epochs of each training phase, the end of each phase before the last included
+    (0: only at the end)"""
     eval_episodes: int = 100
     workers: int = 1
     """CPU worker processes that collect the demonstrations and run the evaluation's episodes side by side (the
@@ -828,8 +829,10 @@ def train(config: TrainConfig) -> dict:
                                      train_config=plain_config(config) | dict(demo_paths=list(map(str, paths)))),
                                 checkpoint_path)
                     last_good = step
-            if main_rank and config.eval_every and step % (config.eval_every * steps_per_epoch) == 0 \
-                    and step < phase_end:
+            # every --eval-every epochs of each phase; the end of the run has its full evaluation below, the
+            # end of an earlier phase is a point
+            if main_rank and config.eval_every and (step - phase_start) % (config.eval_every * steps_per_epoch) == 0 \
+                    and (step < phase_end or phase < config.dagger_rounds):
                 with acting_with(average):
                     result = evaluate_policy(actor, config.task, point_episodes(config.eval_episodes),
                                              config.eval_seed_start, config.camera_size, config.device,

@@ -93,12 +93,25 @@ def test_dagger_labels_the_policys_states_and_a_killed_round_resumes_without_dou
     assert not torch.allclose(labelled["action"], labelled["executed_action"])
 
 
-def test_dagger_rounds_roll_out_at_the_level_asked_for(noisy_demos, tmp_path):
+def test_dagger_rounds_roll_out_at_the_level_asked_for_and_the_curve_has_the_point_before_them(
+        noisy_demos, tmp_path, monkeypatch):
+    import bvcf.train as training
+    from bvcf.curves import scalar_points
+
+    def evaluated(policy, task, episodes, seed_start, *args, **kwargs):
+        return dict(success_rate=0.5, successes=episodes // 2, episodes=episodes, mean_steps_to_success=1.0)
+
+    monkeypatch.setattr(training, "evaluate_policy", evaluated)
     config = TrainConfig(demo_path=noisy_demos, camera_size=32, epochs=1, batch_size=2, window=4, run_dir=tmp_path,
-                         eval_episodes=0, dagger_rounds=1, dagger_episodes=1, dagger_epochs=1, dagger_level="strong")
-    train(config)
+                         eval_episodes=4, eval_every=1, dagger_rounds=1, dagger_episodes=1, dagger_epochs=1,
+                         dagger_level="strong")
+    result = train(config)
     meta = json.loads(round_file(tmp_path, 1).with_suffix(".json").read_text())
     assert meta["env_info"]["env_kwargs"]["disturbance"] == "strong"
+    points = [step for step, _ in scalar_points(tmp_path / "tb", "eval/success_rate")]
+    phase_zero_end = min(points)
+    assert 0 < phase_zero_end < result["steps"]  # the weights the round starts from are measured
+    assert points == [phase_zero_end, result["steps"]]  # and the run's end once, by its full evaluation
     with pytest.raises(ValueError, match="--dagger-level must be one of none"):
         check_config(dataclasses.replace(config, dagger_level="stormy"))
 
