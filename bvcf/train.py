@@ -44,7 +44,7 @@ from bvcf.data.dataset import augment, check_calibration, check_lighting, load_d
 from bvcf.model.perception import WHITE_BALANCE
 from bvcf.model.policy import BVCFConfig
 from bvcf.baselines.diffusion_policy import IMAGE_ENCODERS, DiffusionPolicyConfig
-from bvcf.baselines.vla_fusion import VLAFusionConfig
+from bvcf.baselines.vla_fusion import ACTION_HEADS, VLAFusionConfig
 from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, clean_run_folder,  # noqa: F401
                              checkpoint_of, plain_config, resume_checkpoint)
 from bvcf.cli import run_command
@@ -167,6 +167,9 @@ class TrainConfig:
     """VLA fusion: actions predicted at once and executed before the next prediction (1: one action a step)"""
     state_dropout: float = VLAFusionConfig.state_dropout
     """VLA fusion: the share of training samples whose state token is hidden, in [0, 1)"""
+    action_head: str = VLAFusionConfig.action_head
+    """VLA fusion: bins (OpenVLA's 256-way classification per dimension) or l1 (OpenVLA-OFT's continuous
+    regression)"""
     augment_shift: int = 3
     """pixels of random shift of the wrist RGB-D"""
     augment_gain: float = 0.2
@@ -299,7 +302,8 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "level_camera": "level_camera",
                   "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
                   "white_balance": "white_balance", "image_encoder": "encoder",
-                  "image_encoder_width": "encoder_width", "action_chunk": "chunk", "state_dropout": "state_dropout"}
+                  "image_encoder_width": "encoder_width", "action_chunk": "chunk", "state_dropout": "state_dropout",
+                  "action_head": "action_head"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",
@@ -587,6 +591,8 @@ def check_config(config: TrainConfig) -> None:
         raise ValueError(f"--action-chunk must be >= 1, got {config.action_chunk}")
     if not 0 <= config.state_dropout < 1:
         raise ValueError(f"--state-dropout must be in [0, 1), got {config.state_dropout}")
+    if config.action_head not in ACTION_HEADS:
+        raise ValueError(f"--action-head must be one of {', '.join(ACTION_HEADS)}, got {config.action_head!r}")
     if config.lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {config.lr_schedule!r}")
     if not 0 <= config.weight_average < 1:

@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from tensordict import TensorDict
 from test_model import fake_batch
 
 from bvcf.registry import METHODS, build_policy, method_config
@@ -341,6 +342,30 @@ def test_vla_executes_its_chunk_then_predicts_again_and_learns_it_from_the_windo
     logits = original(batch["observation"][:, 0])
     assert logits.shape == (2, 4 * 7, policy.config.bins) and target.shape == (2, 28)
     assert torch.isfinite(loss["loss"])
+
+
+def test_vla_with_the_l1_head_regresses_continuous_actions_between_the_bins():
+    """OpenVLA-OFT's head: each action query regresses its action under an L1 loss, so the executed action is
+    not a bin's centre, and the chunks of a tiny dataset are fitted."""
+    torch.manual_seed(0)
+    policy = build_policy("vla_fusion", method_config("vla_fusion", chunk=4, action_head="l1", state_dropout=0.0))
+    batch = fake_batch(b=2, t=4)
+    policy.fit_to_data(TensorDict(action=batch["action"].flatten(0, 1),
+                                  observation=batch["observation"].flatten(0, 1), batch_size=[8]))
+    tokenizer = policy.tokenizer
+    torch.testing.assert_close(tokenizer.from_unit(tokenizer.to_unit(batch["action"])), batch["action"])
+    losses = overfit(policy, batch, steps=150)
+    assert losses[-1] < 0.3 * losses[0], losses[::15]
+    assert "token_accuracy" not in policy.loss(batch).keys()
+    policy.reset()
+    executed = torch.stack([policy.act(batch["observation"][:, 0])["action"] for _ in range(4)], 1)
+    labels = batch["action"].clamp(-1, 1)
+    miss, mean_miss = (executed - labels).abs().mean(), (labels.mean((0, 1)) - labels).abs().mean()
+    assert float(miss) < 0.3 * float(mean_miss)  # the chunks are fitted, not their average
+    centres = tokenizer.decode(tokenizer.encode(executed))
+    assert float((executed - centres).abs().max()) > 1e-3  # values between the bins' centres
+    with pytest.raises(ValueError, match="action_head must be one of bins, l1"):
+        build_policy("vla_fusion", method_config("vla_fusion", action_head="softmax"))
 
 
 def test_vla_state_dropout_hides_the_state_from_a_share_of_the_samples_and_learns_the_absent_token():

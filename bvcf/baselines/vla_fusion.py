@@ -14,7 +14,12 @@ What is kept from OpenVLA:
   to the bin centres;
 - action chunks, as OpenVLA-OFT fine-tunes it: ``chunk`` steps of actions
   decoded in parallel from ``chunk`` x 7 query tokens and executed before the
-  next prediction (``chunk`` = 1 is OpenVLA's one action a step).
+  next prediction (``chunk`` = 1 is OpenVLA's one action a step);
+- or, with ``action_head="l1"``, OpenVLA-OFT's continuous actions: each query
+  token regresses its action, in the bins' range scaled to [-1, 1], under an L1
+  loss, in place of the 256-way classification and its argmax. An argmax over
+  bins returns the mode, and where half the labels are the zero motion of a held
+  step the mode is to stay still; a regression returns the conditional median.
 
 What is not: the 7B Llama 2 backbone and DINOv2/SigLIP encoders pretrained
 on 970k episodes. The instruction encoder is a real pretrained sentence
@@ -52,6 +57,7 @@ from bvcf.policy_interface import Policy, register_policy
 from bvcf.tasks.scaffold import LABELS
 
 SENTENCE_DIM = 384  # all-MiniLM-L6-v2
+ACTION_HEADS = ("bins", "l1")
 
 
 class ActionTokenizer(nn.Module):
@@ -83,6 +89,14 @@ class ActionTokenizer(nn.Module):
     def decode(self, tokens: torch.Tensor) -> torch.Tensor:
         """(..., dims) bin indices -> the bins' centres."""
         return self.low + (tokens.float() + 0.5) * self.width
+
+    def to_unit(self, actions: torch.Tensor) -> torch.Tensor:
+        """(..., dims) actions -> the bins' range scaled to [-1, 1] (outside it, beyond), what an L1 head regresses."""
+        return 2 * (actions.float() - self.low) / (self.high - self.low) - 1
+
+    def from_unit(self, values: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`to_unit`."""
+        return self.low + (values + 1) * (self.high - self.low) / 2
 
 
 @functools.lru_cache(maxsize=16)
@@ -127,8 +141,11 @@ class VLAFusionConfig:
     """actions predicted at once and executed before the next prediction (>= 1; 1: one action a step)"""
     state_dropout: float = 0.5
     """the share of training samples whose state token is replaced by the learned absent token, in [0, 1)"""
+    action_head: str = "bins"
+    """``bins``: OpenVLA's 256-way classification of each action dimension, decoded by argmax; ``l1``:
+    OpenVLA-OFT's continuous regression of each dimension under an L1 loss"""
 
-    added_fields: ClassVar[dict] = dict(white_balance=False, chunk=1, state_dropout=0.0)
+    added_fields: ClassVar[dict] = dict(white_balance=False, chunk=1, state_dropout=0.0, action_head="bins")
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
 
 
@@ -147,6 +164,8 @@ class VLAFusionPolicy(Policy):
             raise ValueError(f"chunk must be >= 1, got {c.chunk}")
         if not 0 <= c.state_dropout < 1:
             raise ValueError(f"state_dropout must be in [0, 1), got {c.state_dropout}")
+        if c.action_head not in ACTION_HEADS:
+            raise ValueError(f"action_head must be one of {', '.join(ACTION_HEADS)}, got {c.action_head!r}")
         self.register_buffer("instruction_embedding", encode_instruction(c.instruction))
         self.patches = nn.Conv2d(4, c.dim, c.patch, stride=c.patch)
         self.patch_position = nn.Parameter(torch.randn((c.image_size // c.patch) ** 2, c.dim) * 0.02)
@@ -163,9 +182,9 @@ class VLAFusionPolicy(Policy):
         self.action_queries = nn.Parameter(torch.randn(c.chunk * ACTION_DIM, c.dim) * 0.02)
         self.type_embedding = nn.Parameter(torch.randn(4, c.dim) * 0.02)  # vision, language, state, action
         self.fusion = _encoder(c.dim, c.heads, c.fusion_layers)
-        self.readout = nn.Sequential(nn.LayerNorm(c.dim), nn.Linear(c.dim, c.bins))
+        self.readout = nn.Sequential(nn.LayerNorm(c.dim), nn.Linear(c.dim, c.bins if c.action_head == "bins" else 1))
         self.tokenizer = ActionTokenizer(ACTION_DIM, c.bins)
-        self._chunks = ChunkQueue(c.chunk)  # (B, chunk, 7) action tokens
+        self._chunks = ChunkQueue(c.chunk)  # (B, chunk, 7) actions
 
     @property
     def window(self) -> Optional[int]:
@@ -193,8 +212,10 @@ class VLAFusionPolicy(Policy):
             self.normalizer.fit(steps["observation"])
 
     def logits(self, obs: TensorDict, with_tokens: bool = False, drop_state: Optional[torch.Tensor] = None):
-        """(B,) observations -> (B, chunk * 7, bins), the chunk's steps in order (and, ``with_tokens``, the fused tokens
-        (B, N, dim)); ``drop_state`` (B,) bool: those samples get the absent token in place of their state's."""
+        """(B,) observations -> the readout of each action query, the chunk's steps in order: (B, chunk * 7, bins)
+        logits, or with the ``l1`` head (B, chunk * 7, 1) actions in [-1, 1] of the bins' range (and, ``with_tokens``,
+        the fused tokens (B, N, dim)); ``drop_state`` (B,) bool: those samples get the absent token in place of their
+        state's."""
         c = self.config
         image = VisualPerception.image_tensor(obs["rgb"], obs["depth"], self.config.white_balance)
         if image.shape[-1] != c.image_size or image.shape[-2] != c.image_size:
@@ -217,18 +238,25 @@ class VLAFusionPolicy(Policy):
         """Drop the chunk being executed (of the given envs, all if None): they predict at their next step."""
         self._chunks.clear(env_ids)
 
+    def decode(self, readout: torch.Tensor) -> torch.Tensor:
+        """:meth:`logits`' (B, chunk * 7, .) readout -> (B, chunk, 7) actions: the argmax bins' centres, or the
+        regressed values in the bins' range."""
+        shape = (readout.shape[0], self.config.chunk, ACTION_DIM)
+        if self.config.action_head == "bins":
+            actions = self.tokenizer.decode(readout.argmax(-1).view(shape))
+        else:
+            actions = self.tokenizer.from_unit(readout[..., 0].view(shape))
+        return actions.clamp(-1, 1)
+
     @torch.no_grad()
     def act(self, obs: TensorDict) -> TensorDict:
-        c = self.config
         b = obs.batch_size[0]
         if not self._chunks.fits(b):
             self._chunks.start(b, obs.device)
         need = self._chunks.spent()
         if len(need):
-            self._chunks.fill(need, self.logits(obs[need]).argmax(-1).view(len(need), c.chunk, ACTION_DIM))
-        tokens = self._chunks.pop()
-        return TensorDict(action=self.tokenizer.decode(tokens).clamp(-1, 1), action_tokens=tokens,
-                          batch_size=obs.batch_size)
+            self._chunks.fill(need, self.decode(self.logits(obs[need])))
+        return TensorDict(action=self._chunks.pop(), batch_size=obs.batch_size)
 
     def loss(self, batch: TensorDict) -> TensorDict:
         c = self.config
@@ -238,16 +266,19 @@ class VLAFusionPolicy(Policy):
         else:
             obs, actions = batch["observation"].reshape(-1), batch["action"].reshape(-1, 1, ACTION_DIM)
             labels = {name: batch[name].flatten(0, 1) for name in LABELS if name in batch.keys()}
-        target = self.tokenizer.encode(actions).flatten(1)  # (N, chunk * 7)
         drop = None
         if c.state_token and c.state_dropout > 0:
-            drop = torch.rand(obs.batch_size[0], device=target.device) < c.state_dropout
-        logits, tokens = self.logits(obs, with_tokens=True, drop_state=drop)
-        loss = F.cross_entropy(logits.reshape(-1, c.bins), target.reshape(-1))
-        accuracy = (logits.argmax(-1) == target).float().mean()
+            drop = torch.rand(obs.batch_size[0], device=actions.device) < c.state_dropout
+        readout, tokens = self.logits(obs, with_tokens=True, drop_state=drop)
+        if c.action_head == "bins":
+            target = self.tokenizer.encode(actions).flatten(1)  # (N, chunk * 7)
+            loss = F.cross_entropy(readout.reshape(-1, c.bins), target.reshape(-1))
+            fit = dict(token_accuracy=(readout.argmax(-1) == target).float().mean())
+        else:
+            loss = F.l1_loss(readout[..., 0], self.tokenizer.to_unit(actions).flatten(1))
+            fit = {}
         # the scaffold's labels, from the mean of the fused tokens
         auxiliary = label_losses(self.target_head, self.yaw_head, tokens.mean(1), obs["tcp_pose"][:, :3], labels)
-        terms = dict(loss_task=loss.detach(), token_accuracy=accuracy.detach(),
-                     **{name: term.detach() for name, term in auxiliary.items()})
+        terms = dict(loss_task=loss.detach(), **{name: term.detach() for name, term in (fit | auxiliary).items()})
         loss = loss + sum(auxiliary.values())
         return TensorDict(loss=loss, **terms, batch_size=[])
