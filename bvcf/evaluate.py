@@ -101,7 +101,8 @@ class EvaluateConfig:
     compile: bool = False
     """compile each policy's per-step inference where the method supports it (``Policy.compile_inference``,
     BVCF and its ablations; needs a C++ compiler); its closed-loop and policy Hz figures are then the compiled
-    ones"""
+    ones. The compiled graph rounds its floats otherwise than the eager one, so a seed's episode can part from
+    the eager episode of that seed: an output folder holds one or the other"""
 
 
 def resolved(config: EvaluateConfig) -> EvaluateConfig:
@@ -142,8 +143,11 @@ def resolved(config: EvaluateConfig) -> EvaluateConfig:
 
 
 SETTINGS_FILE = "settings.json"
-SHARED_SETTINGS = ("seed_start", "trials", "camera_size", "image_stride", "record")
-"""what every trial in one output folder must share"""
+SHARED_SETTINGS = ("seed_start", "trials", "camera_size", "image_stride", "record", "compile", "sim_backend")
+"""what every trial in one output folder must share: a compiled policy's floats, and the GPU simulation, make
+other episodes of the same seeds"""
+SETTINGS_BEFORE_RECORDED = dict(compile=False, sim_backend="physx_cpu")
+"""the value of a shared setting in a folder whose settings.json was written before it was recorded"""
 
 
 def check_settings(config: EvaluateConfig, checkpoint_hashes: dict[str, str]) -> None:
@@ -170,8 +174,8 @@ def check_settings(config: EvaluateConfig, checkpoint_hashes: dict[str, str]) ->
         raise ValueError(f"{out} holds trials of an evaluation whose settings are not recorded; "
                          f"pass --overwrite to start afresh, or another --out")
     if isinstance(saved, dict):
-        differ = [f"{k}: folder {saved.get(k)!r} vs now {current[k]!r}" for k in SHARED_SETTINGS
-                  if saved.get(k) != current[k]]
+        folder = {k: saved.get(k, SETTINGS_BEFORE_RECORDED.get(k)) for k in SHARED_SETTINGS}
+        differ = [f"{k}: folder {folder[k]!r} vs now {current[k]!r}" for k in SHARED_SETTINGS if folder[k] != current[k]]
         retrained = [cell for cell, digest in checkpoint_hashes.items()
                      if saved.get("checkpoints", {}).get(cell, digest) != digest]
         retrain_hint = ", --replace to evaluate the retrained cells afresh" if retrained else ""

@@ -260,12 +260,21 @@ def test_evaluation_refuses_a_folder_of_other_settings_unless_overwrite(tmp_path
     append_jsonl(tmp_path / "trials" / "ibvs__UR5eGrasp-v1__default.jsonl", dict(seed=100_000))
     check_settings(config, {"bvcf/UR5eGrasp-v1": "a" * 64, "dvs/UR5eGrasp-v1": "b" * 64})  # same, plus a new one
     for changed, hashes in ((dict(seed_start=5), {}), (dict(trials=7), {}), (dict(camera_size=128), {}),
+                            (dict(compile=True), {}), (dict(sim_backend="physx_cuda"), {}),
                             ({}, {"bvcf/UR5eGrasp-v1": "c" * 64}), ({}, {"dvs/UR5eGrasp-v1": "d" * 64})):
         with pytest.raises(ValueError, match="other settings.*--overwrite"):
             check_settings(dataclasses.replace(config, **changed), hashes)
     check_settings(dataclasses.replace(config, seed_start=5, overwrite=True), {})
     assert not (tmp_path / "trials").exists()
     assert json.loads((tmp_path / "settings.json").read_text())["seed_start"] == 5
+    # a folder recorded before compile and the backend were: eager CPU trials, which the same settings resume
+    settings = json.loads((tmp_path / "settings.json").read_text())
+    (tmp_path / "settings.json").write_text(json.dumps({k: v for k, v in settings.items()
+                                                        if k not in ("compile", "sim_backend")}))
+    append_jsonl(tmp_path / "trials" / "ibvs__UR5eGrasp-v1__default.jsonl", dict(seed=5))
+    check_settings(dataclasses.replace(config, seed_start=5), {})
+    with pytest.raises(ValueError, match="compile: folder False vs now True"):
+        check_settings(dataclasses.replace(config, seed_start=5, compile=True), {})
 
 
 def test_replace_discards_only_the_retrained_cell(tmp_path):
