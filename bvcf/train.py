@@ -144,6 +144,9 @@ class TrainConfig:
     aligned_descent: float = BVCFConfig.aligned_descent
     """BVCF and static attention: m, in closed loop a step down is held back by the servo's remaining error across,
     0 off (BVCFConfig.aligned_descent)"""
+    contact_guard: float = BVCFConfig.contact_guard
+    """BVCF and static attention: N, in closed loop a step down is held back by the wrist's contact force, 0 off
+    (BVCFConfig.contact_guard)"""
     level_camera: bool = BVCFConfig.level_camera
     """BVCF and static attention: the wrist camera's reported rotation levelled by the horizontal surfaces its depth
     sees, before anything is back-projected (BVCFConfig.level_camera)"""
@@ -299,6 +302,7 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "joint_dropout": "joint_dropout", "relative_arm": "relative_arm", "keypoint_cell": "keypoint_cell",
                   "estimate_refinement": "estimate_refinement", "horizontal_servo": "horizontal_servo",
                   "relative_estimate": "relative_estimate", "aligned_descent": "aligned_descent",
+                  "contact_guard": "contact_guard",
                   "level_camera": "level_camera",
                   "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
                   "white_balance": "white_balance", "image_encoder": "encoder",

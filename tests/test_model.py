@@ -644,6 +644,35 @@ def test_aligned_descent_holds_a_step_down_until_the_servo_is_above_its_target()
     assert losses[0.002] == losses[0.0]
 
 
+def test_the_contact_guard_holds_a_step_down_while_the_wrist_is_pressed():
+    """``contact_guard``: in closed loop a head that says "down" does not descend while the wrist feels 100 N
+    (a peg pressed onto a rim), descends as without the guard at the deadband's 5 N and below, and a step up is
+    never held; the training loss is the same with or without it."""
+    obs = fake_batch(b=1, t=1, size=32)["observation"][:, 0]
+    vertical, losses = {}, {}
+    for guard in (20.0, 0.0):
+        torch.manual_seed(0)
+        policy = BVCFPolicy(BVCFConfig(contact_guard=guard)).eval()
+        with torch.no_grad():
+            losses[guard] = float(policy.loss(fake_batch(b=2, t=3, size=32))["loss"])
+            for force in (100.0, 5.0):
+                pressed = obs.clone()
+                pressed["ft_wrench"][:] = torch.tensor([0.0, 0.0, force, 0.0, 0.0, 0.0])
+                for sign in (-1.0, 1.0):
+                    policy.head[-1].bias[2] = sign * 3.0
+                    policy.reset()
+                    vertical[guard, force, sign] = float(policy.act(pressed)["action"][0, 2])
+    assert vertical[0.0, 100.0, -1.0] < -0.5
+    assert abs(vertical[20.0, 100.0, -1.0]) < 1e-6
+    assert vertical[20.0, 5.0, -1.0] == pytest.approx(vertical[0.0, 5.0, -1.0])
+    for force in (100.0, 5.0):
+        assert vertical[20.0, force, 1.0] == pytest.approx(vertical[0.0, force, 1.0])
+        assert vertical[20.0, force, 1.0] > 0.5
+    assert losses[20.0] == losses[0.0]
+    with pytest.raises(ValueError, match="contact_guard must be >= 0"):
+        BVCFConfig(contact_guard=-1.0)
+
+
 def test_the_relative_estimate_is_untouched_by_a_camera_calibration_error_that_moves_the_absolute_one():
     """A camera whose reported extrinsics are off by 8 mm back-projects every point 8 mm off: the keypoints'
     weighted mean moves with them, the relative estimate (the TCP plus the target's seen offset from keypoints

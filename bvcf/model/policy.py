@@ -57,8 +57,8 @@ from bvcf.envs import ACTION_DIM, COMMAND_HISTORY, GOAL_SIZE, policy_inputs, sta
 from bvcf.layers import YawLabelHead, masked_mean, weighted_action_error
 from bvcf.policy_interface import Policy, register_policy
 
-from .control import (SlidingModeImpedance, lyapunov, lyapunov_hinge, max_servo_gain, visual_error_correction,
-                      wrench_to_world)
+from .control import (SlidingModeImpedance, contact_force, lyapunov, lyapunov_hinge, max_servo_gain,
+                      visual_error_correction, wrench_to_world)
 from .fusion import FUSION_MODES, UAAF
 from .gat_tf import GATTemporalFusion
 from .perception import WHITE_BALANCE, VisualPerception, check_keypoint_cell, levelled_extrinsic, normalize_pixels
@@ -129,6 +129,11 @@ class BVCFConfig:
             behaviour cloning learns the demonstrations' descent pace, which goes on whether or not the motion
             across has closed. Not in the training loss, which fits the demonstrator's commands as they were
             (gated there, the loss pulled the descent down where the expert descends while still across).
+        contact_guard: N, 0 off: in closed loop (``act``) the downward part of the translation step is scaled
+            by exp(-(f / g)^2), f the wrist's contact force beyond the control branch's deadband, so that a held
+            body pressed onto a rim is not driven on down through the fingers while the servo across goes on
+            (a force-guarded move); the step down resumes as the force falls. Not in the training loss: the
+            demonstrations never press on anything.
         level_camera: the wrist camera's reported rotation is levelled by the horizontal surfaces its depth sees
             (:func:`bvcf.model.perception.levelled_extrinsic`) before anything is back-projected: a calibration
             error that tilts the camera turns every seen offset between two points, which no difference of
@@ -194,6 +199,7 @@ class BVCFConfig:
     relative_estimate: bool = False
     horizontal_servo: bool = False
     aligned_descent: float = 0.0
+    contact_guard: float = 0.0
     level_camera: bool = False
     goal: bool = False
     yaw_period: float = 0.0
@@ -219,9 +225,9 @@ class BVCFConfig:
                                         joint_dropout=0.0, relative_arm=False, inflight_commands=False,
                                         white_balance=False, keypoint_cell=4,
                                         estimate_refinement=False, horizontal_servo=False, aligned_descent=0.0,
-                                        relative_estimate=False, level_camera=False)
+                                        relative_estimate=False, level_camera=False, contact_guard=0.0)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
-    closed_loop_fields: ClassVar[tuple[str, ...]] = ("aligned_descent", "level_camera")
+    closed_loop_fields: ClassVar[tuple[str, ...]] = ("aligned_descent", "contact_guard", "level_camera")
     """fields that hold no parameter and change only how trained weights act, which ``python -m bvcf.variant``
     may change on a trained checkpoint"""
 
@@ -234,7 +240,7 @@ class BVCFConfig:
         if not 0 <= self.joint_dropout < 1:
             raise ValueError(f"BVCFConfig.joint_dropout must be in [0, 1), got {self.joint_dropout!r}")
         for name in ("lambda_1", "lambda_2", "eta", "translation_weight", "beta", "impedance_yield",
-                     "lateral_offset", "aligned_descent"):
+                     "lateral_offset", "aligned_descent", "contact_guard"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"BVCFConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         check_keypoint_cell(self.keypoint_cell, "BVCFConfig.keypoint_cell")
@@ -450,7 +456,7 @@ class BVCFPolicy(Policy):
         history = torch.cat([history[:, 1:], self.temporal.step_input(updated)[:, None]], 1)
         out = self.temporal.window_output(history, counts)
         action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["yaw_turn"])
-        action = self._aligned_descent(action, step["target"], step["x"])
+        action = self._gated_descent(action, step["target"], step["x"], step["force_world"])
         per, ctrl = step["per"], step["ctrl"]
         return dict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=seen["sigma_v"], sigma_c=ctrl.sigma_c,
                     V=ctrl.V, keypoints=per.keypoints_pixel, visual_target=step["estimate"],
@@ -509,14 +515,22 @@ class BVCFPolicy(Policy):
             rotation = torch.cat([rotation[..., :2], rotation[..., 2:] + servo[..., None]], -1)
         return torch.cat([translation.clamp(-1, 1), rotation.clamp(-1, 1), torch.tanh(head[..., 6:])], -1)
 
-    def _aligned_descent(self, action: torch.Tensor, target: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    def _gated_descent(self, action: torch.Tensor, target: torch.Tensor, x: torch.Tensor,
+                       force_world: torch.Tensor) -> torch.Tensor:
         """The closed loop's action (B, 7): a step down scaled by exp(-(e / aligned_descent)^2), e the servo's
-        remaining error across, from the TCP ``x`` (B, 3) to its ``target`` (B, 3), m; the action itself with
-        ``aligned_descent`` 0."""
-        if self.config.aligned_descent <= 0:
+        remaining error across, from the TCP ``x`` (B, 3) to its ``target`` (B, 3), m, and by
+        exp(-(f / contact_guard)^2), f the contact force beyond the deadband in ``force_world`` (B, 3), N; each
+        factor 1 where its option is 0."""
+        c = self.config
+        if c.aligned_descent <= 0 and c.contact_guard <= 0:
             return action
-        across_error = torch.linalg.norm((target - x)[:, :2], dim=-1)
-        gate = torch.exp(-(across_error / self.config.aligned_descent) ** 2)
+        gate = torch.ones_like(action[:, 2])
+        if c.aligned_descent > 0:
+            across_error = torch.linalg.norm((target - x)[:, :2], dim=-1)
+            gate = gate * torch.exp(-(across_error / c.aligned_descent) ** 2)
+        if c.contact_guard > 0:
+            pressed = torch.linalg.norm(contact_force(force_world, self.control.force_deadband), dim=-1)
+            gate = gate * torch.exp(-(pressed / c.contact_guard) ** 2)
         vertical = action[:, 2:3]
         return torch.cat([action[:, :2], vertical - (1 - gate[:, None]) * vertical.clamp(max=0), action[:, 3:]], -1)
 
