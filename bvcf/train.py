@@ -147,6 +147,9 @@ class TrainConfig:
     contact_guard: float = BVCFConfig.contact_guard
     """BVCF and static attention: N, in closed loop a step down is held back by the wrist's contact force, 0 off
     (BVCFConfig.contact_guard)"""
+    jam_wiggle: float = BVCFConfig.jam_wiggle
+    """BVCF and static attention: degrees, while the contact guard holds the descent the arm turns to and fro
+    about the vertical by about this much either side, 0 off (BVCFConfig.jam_wiggle)"""
     level_camera: bool = BVCFConfig.level_camera
     """BVCF and static attention: the wrist camera's reported rotation levelled by the horizontal surfaces its depth
     sees, before anything is back-projected (BVCFConfig.level_camera)"""
@@ -302,7 +305,7 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "joint_dropout": "joint_dropout", "relative_arm": "relative_arm", "keypoint_cell": "keypoint_cell",
                   "estimate_refinement": "estimate_refinement", "horizontal_servo": "horizontal_servo",
                   "relative_estimate": "relative_estimate", "aligned_descent": "aligned_descent",
-                  "contact_guard": "contact_guard",
+                  "contact_guard": "contact_guard", "jam_wiggle": "jam_wiggle",
                   "level_camera": "level_camera",
                   "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
                   "white_balance": "white_balance", "image_encoder": "encoder",

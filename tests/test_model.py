@@ -673,6 +673,35 @@ def test_the_contact_guard_holds_a_step_down_while_the_wrist_is_pressed():
         BVCFConfig(contact_guard=-1.0)
 
 
+def test_the_jam_wiggle_turns_to_and_fro_while_pressed_and_not_otherwise():
+    """``jam_wiggle``: pressed at 100 N, the commanded turns about the vertical over one cycle of
+    ``JAM_WIGGLE_STEPS`` steps add up to a to-and-fro of about the asked angle either side; at 5 N (within the
+    deadband) the turn is the one without the wiggle; it needs the contact guard."""
+    import math
+
+    from bvcf.model.policy import JAM_WIGGLE_STEPS
+
+    obs = fake_batch(b=1, t=1, size=32)["observation"][:, 0]
+    turns = {}
+    for wiggle in (2.0, 0.0):
+        torch.manual_seed(0)
+        policy = BVCFPolicy(BVCFConfig(contact_guard=20.0, jam_wiggle=wiggle)).eval()
+        with torch.no_grad():
+            for force in (100.0, 5.0):
+                pressed = obs.clone()
+                pressed["ft_wrench"][:] = torch.tensor([0.0, 0.0, force, 0.0, 0.0, 0.0])
+                policy.reset()
+                turns[wiggle, force] = torch.tensor([float(policy.act(pressed)["action"][0, 5])
+                                                     for _ in range(JAM_WIGGLE_STEPS)])
+    torch.testing.assert_close(turns[2.0, 5.0], turns[0.0, 5.0])
+    added = (turns[2.0, 100.0] - turns[0.0, 100.0]) * policy.config.rot_scale  # rad a step
+    swept = torch.cumsum(added, 0)
+    assert math.degrees(float(swept.max() - swept.min())) == pytest.approx(2 * 2.0, rel=0.25)
+    assert abs(math.degrees(float(swept[-1]))) < 0.05  # a whole cycle comes back
+    with pytest.raises(ValueError, match="give contact_guard"):
+        BVCFConfig(jam_wiggle=2.0)
+
+
 def test_the_relative_estimate_is_untouched_by_a_camera_calibration_error_that_moves_the_absolute_one():
     """A camera whose reported extrinsics are off by 8 mm back-projects every point 8 mm off: the keypoints'
     weighted mean moves with them, the relative estimate (the TCP plus the target's seen offset from keypoints

@@ -83,6 +83,10 @@ def heading_to_world(offset: torch.Tensor, quaternion: torch.Tensor) -> torch.Te
                         offset[:, 2]], -1)
 
 
+JAM_WIGGLE_STEPS = 8
+"""control steps of one cycle of ``BVCFConfig.jam_wiggle`` (0.4 s at 20 Hz)"""
+
+
 @dataclass
 class BVCFConfig:
     """BVCF's configuration (paper section 3).
@@ -134,6 +138,10 @@ class BVCFConfig:
             body pressed onto a rim is not driven on down through the fingers while the servo across goes on
             (a force-guarded move); the step down resumes as the force falls. Not in the training loss: the
             demonstrations never press on anything.
+        jam_wiggle: degrees, 0 off (needs ``contact_guard``): while the guard holds the descent, the arm turns to
+            and fro about the vertical by about this much either side, one cycle every :data:`JAM_WIGGLE_STEPS`
+            control steps, so that a square peg pressed onto the rim a degree or two off the hole's turn passes
+            through the turn where it fits (a wiggle, the classical search for a jammed peg).
         level_camera: the wrist camera's reported rotation is levelled by the horizontal surfaces its depth sees
             (:func:`bvcf.model.perception.levelled_extrinsic`) before anything is back-projected: a calibration
             error that tilts the camera turns every seen offset between two points, which no difference of
@@ -200,6 +208,7 @@ class BVCFConfig:
     horizontal_servo: bool = False
     aligned_descent: float = 0.0
     contact_guard: float = 0.0
+    jam_wiggle: float = 0.0
     level_camera: bool = False
     goal: bool = False
     yaw_period: float = 0.0
@@ -225,9 +234,10 @@ class BVCFConfig:
                                         joint_dropout=0.0, relative_arm=False, inflight_commands=False,
                                         white_balance=False, keypoint_cell=4,
                                         estimate_refinement=False, horizontal_servo=False, aligned_descent=0.0,
-                                        relative_estimate=False, level_camera=False, contact_guard=0.0)
+                                        relative_estimate=False, level_camera=False, contact_guard=0.0,
+                                        jam_wiggle=0.0)
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
-    closed_loop_fields: ClassVar[tuple[str, ...]] = ("aligned_descent", "contact_guard", "level_camera")
+    closed_loop_fields: ClassVar[tuple[str, ...]] = ("aligned_descent", "contact_guard", "jam_wiggle", "level_camera")
     """fields that hold no parameter and change only how trained weights act, which ``python -m bvcf.variant``
     may change on a trained checkpoint"""
 
@@ -237,10 +247,12 @@ class BVCFConfig:
         for name in ("num_keypoints", "channels", "feature_dim", "heads", "head_dim", "hidden", "memory"):
             if not (isinstance(getattr(self, name), int) and getattr(self, name) >= 1):
                 raise ValueError(f"BVCFConfig.{name} must be an integer >= 1, got {getattr(self, name)!r}")
+        if self.jam_wiggle > 0 and not self.contact_guard > 0:
+            raise ValueError("BVCFConfig.jam_wiggle acts while the contact guard holds the descent: give contact_guard")
         if not 0 <= self.joint_dropout < 1:
             raise ValueError(f"BVCFConfig.joint_dropout must be in [0, 1), got {self.joint_dropout!r}")
         for name in ("lambda_1", "lambda_2", "eta", "translation_weight", "beta", "impedance_yield",
-                     "lateral_offset", "aligned_descent", "contact_guard"):
+                     "lateral_offset", "aligned_descent", "contact_guard", "jam_wiggle"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"BVCFConfig.{name} must be >= 0, got {getattr(self, name)!r}")
         check_keypoint_cell(self.keypoint_cell, "BVCFConfig.keypoint_cell")
@@ -456,7 +468,7 @@ class BVCFPolicy(Policy):
         history = torch.cat([history[:, 1:], self.temporal.step_input(updated)[:, None]], 1)
         out = self.temporal.window_output(history, counts)
         action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["yaw_turn"])
-        action = self._gated_descent(action, step["target"], step["x"], step["force_world"])
+        action = self._gated_descent(action, step["target"], step["x"], step["force_world"], counts)
         per, ctrl = step["per"], step["ctrl"]
         return dict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=seen["sigma_v"], sigma_c=ctrl.sigma_c,
                     V=ctrl.V, keypoints=per.keypoints_pixel, visual_target=step["estimate"],
@@ -516,11 +528,12 @@ class BVCFPolicy(Policy):
         return torch.cat([translation.clamp(-1, 1), rotation.clamp(-1, 1), torch.tanh(head[..., 6:])], -1)
 
     def _gated_descent(self, action: torch.Tensor, target: torch.Tensor, x: torch.Tensor,
-                       force_world: torch.Tensor) -> torch.Tensor:
+                       force_world: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
         """The closed loop's action (B, 7): a step down scaled by exp(-(e / aligned_descent)^2), e the servo's
         remaining error across, from the TCP ``x`` (B, 3) to its ``target`` (B, 3), m, and by
         exp(-(f / contact_guard)^2), f the contact force beyond the deadband in ``force_world`` (B, 3), N; each
-        factor 1 where its option is 0."""
+        factor 1 where its option is 0. With ``jam_wiggle``, a turn about the vertical added in proportion to
+        how far the guard holds the descent, in phase with each env's step count ``counts`` (B,)."""
         c = self.config
         if c.aligned_descent <= 0 and c.contact_guard <= 0:
             return action
@@ -528,11 +541,19 @@ class BVCFPolicy(Policy):
         if c.aligned_descent > 0:
             across_error = torch.linalg.norm((target - x)[:, :2], dim=-1)
             gate = gate * torch.exp(-(across_error / c.aligned_descent) ** 2)
+        held = torch.zeros_like(gate)  # how far the contact guard holds the step down, in [0, 1]
         if c.contact_guard > 0:
             pressed = torch.linalg.norm(contact_force(force_world, self.control.force_deadband), dim=-1)
-            gate = gate * torch.exp(-(pressed / c.contact_guard) ** 2)
+            held = 1 - torch.exp(-(pressed / c.contact_guard) ** 2)
+            gate = gate * (1 - held)
         vertical = action[:, 2:3]
-        return torch.cat([action[:, :2], vertical - (1 - gate[:, None]) * vertical.clamp(max=0), action[:, 3:]], -1)
+        action = torch.cat([action[:, :2], vertical - (1 - gate[:, None]) * vertical.clamp(max=0), action[:, 3:]], -1)
+        if c.jam_wiggle > 0:
+            # a turn of a cos(2 pi k / N) a step adds up to a N / (2 pi) sin(2 pi k / N): jam_wiggle either side
+            rate = math.radians(c.jam_wiggle) * 2 * math.pi / JAM_WIGGLE_STEPS / c.rot_scale
+            wiggle = held * rate * torch.cos(2 * math.pi * counts.to(action.dtype) / JAM_WIGGLE_STEPS)
+            action = torch.cat([action[:, :5], (action[:, 5] + wiggle).clamp(-1, 1)[:, None], action[:, 6:]], -1)
+        return action
 
     # the policy interface -------------------------------------------------------
     def reset(self, env_ids: Optional[torch.Tensor] = None) -> None:
