@@ -674,9 +674,10 @@ def test_the_contact_guard_holds_a_step_down_while_the_wrist_is_pressed():
 
 
 def test_the_jam_wiggle_turns_to_and_fro_while_pressed_and_not_otherwise():
-    """``jam_wiggle``: pressed at 100 N, the commanded turns about the vertical over one cycle of
-    ``JAM_WIGGLE_STEPS`` steps add up to a to-and-fro of about the asked angle either side; at 5 N (within the
-    deadband) the turn is the one without the wiggle; it needs the contact guard."""
+    """``jam_wiggle``: pressed at 100 N, the commanded turns about the vertical over a cycle of
+    ``JAM_WIGGLE_STEPS`` steps, the third of a press that outlasts the LSTM's window, add up to a to-and-fro of
+    about the asked angle either side; at 5 N (within the deadband) the turn is the one without the wiggle; it
+    needs the contact guard."""
     import math
 
     from bvcf.model.policy import JAM_WIGGLE_STEPS
@@ -692,9 +693,11 @@ def test_the_jam_wiggle_turns_to_and_fro_while_pressed_and_not_otherwise():
                 pressed["ft_wrench"][:] = torch.tensor([0.0, 0.0, force, 0.0, 0.0, 0.0])
                 policy.reset()
                 turns[wiggle, force] = torch.tensor([float(policy.act(pressed)["action"][0, 5])
-                                                     for _ in range(JAM_WIGGLE_STEPS)])
+                                                     for _ in range(3 * JAM_WIGGLE_STEPS)])
+    assert 3 * JAM_WIGGLE_STEPS > policy.config.memory  # the cycle outlasts the LSTM's window
     torch.testing.assert_close(turns[2.0, 5.0], turns[0.0, 5.0])
-    added = (turns[2.0, 100.0] - turns[0.0, 100.0]) * policy.config.rot_scale  # rad a step
+    # the last cycle, pressed all along (rad a step)
+    added = (turns[2.0, 100.0] - turns[0.0, 100.0])[-JAM_WIGGLE_STEPS:] * policy.config.rot_scale
     swept = torch.cumsum(added, 0)
     assert math.degrees(float(swept.max() - swept.min())) == pytest.approx(2 * 2.0, rel=0.25)
     assert abs(math.degrees(float(swept[-1]))) < 0.05  # a whole cycle comes back

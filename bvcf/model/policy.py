@@ -318,7 +318,8 @@ class BVCFPolicy(Policy):
         self.decoder = nn.Sequential(nn.Conv2d(c.channels, c.channels, 3, padding=1), nn.ReLU(), nn.Conv2d(c.channels, 4, 1))
         self.normalizer = ObservationNormalizer()
         self._history: Optional[torch.Tensor] = None  # (B, memory, .): the last steps' inputs of the LSTM
-        self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset
+        self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset, at most memory
+        self._steps: Optional[torch.Tensor] = None  # (B,) steps since the env's reset
         self._prior: Optional[torch.Tensor] = None  # (B, 3) m, world: the last fused target estimate
         self._commands: Optional[torch.Tensor] = None  # (B, COMMAND_HISTORY * 7), with inflight_commands: the last
         # steps' executed commands
@@ -453,9 +454,10 @@ class BVCFPolicy(Policy):
                     x=seen["x"], yaw_vector=seen["yaw_vector"], yaw_turn=seen["yaw_turn"])
 
     def _act_graph(self, obs: TensorDict, history: torch.Tensor, counts: torch.Tensor, prior: torch.Tensor,
-                   first: torch.Tensor) -> dict:
+                   first: torch.Tensor, steps: torch.Tensor) -> dict:
         """What ``act`` computes of one step, given the LSTM window's cached inputs of the earlier steps
-        (``history`` (B, memory, .)), each env's steps since its reset (``counts`` (B,), this one included), the
+        (``history`` (B, memory, .)), each env's steps in that window (``counts`` (B,), this one included, at most
+        ``memory``) and since its reset (``steps`` (B,), this one included), the
         last fused target estimate (``prior`` (B, 3)) and whether this is an env's first step since its reset
         (``first`` (B,), where the prior is not used): the step's features, its graph attention (a step's update
         depends on that step alone, so it is computed once), the window with this step's LSTM input gates
@@ -468,7 +470,7 @@ class BVCFPolicy(Policy):
         history = torch.cat([history[:, 1:], self.temporal.step_input(updated)[:, None]], 1)
         out = self.temporal.window_output(history, counts)
         action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["yaw_turn"])
-        action = self._gated_descent(action, step["target"], step["x"], step["force_world"], counts)
+        action = self._gated_descent(action, step["target"], step["x"], step["force_world"], steps)
         per, ctrl = step["per"], step["ctrl"]
         return dict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=seen["sigma_v"], sigma_c=ctrl.sigma_c,
                     V=ctrl.V, keypoints=per.keypoints_pixel, visual_target=step["estimate"],
@@ -528,12 +530,12 @@ class BVCFPolicy(Policy):
         return torch.cat([translation.clamp(-1, 1), rotation.clamp(-1, 1), torch.tanh(head[..., 6:])], -1)
 
     def _gated_descent(self, action: torch.Tensor, target: torch.Tensor, x: torch.Tensor,
-                       force_world: torch.Tensor, counts: torch.Tensor) -> torch.Tensor:
+                       force_world: torch.Tensor, steps: torch.Tensor) -> torch.Tensor:
         """The closed loop's action (B, 7): a step down scaled by exp(-(e / aligned_descent)^2), e the servo's
         remaining error across, from the TCP ``x`` (B, 3) to its ``target`` (B, 3), m, and by
         exp(-(f / contact_guard)^2), f the contact force beyond the deadband in ``force_world`` (B, 3), N; each
         factor 1 where its option is 0. With ``jam_wiggle``, a turn about the vertical added in proportion to
-        how far the guard holds the descent, in phase with each env's step count ``counts`` (B,)."""
+        how far the guard holds the descent, in phase with each env's steps since its reset ``steps`` (B,)."""
         c = self.config
         if c.aligned_descent <= 0 and c.contact_guard <= 0:
             return action
@@ -551,7 +553,7 @@ class BVCFPolicy(Policy):
         if c.jam_wiggle > 0:
             # a turn of a cos(2 pi k / N) a step adds up to a N / (2 pi) sin(2 pi k / N): jam_wiggle either side
             rate = math.radians(c.jam_wiggle) * 2 * math.pi / JAM_WIGGLE_STEPS / c.rot_scale
-            wiggle = held * rate * torch.cos(2 * math.pi * counts.to(action.dtype) / JAM_WIGGLE_STEPS)
+            wiggle = held * rate * torch.cos(2 * math.pi * steps.to(action.dtype) / JAM_WIGGLE_STEPS)
             action = torch.cat([action[:, :5], (action[:, 5] + wiggle).clamp(-1, 1)[:, None], action[:, 6:]], -1)
         return action
 
@@ -562,6 +564,7 @@ class BVCFPolicy(Policy):
             self._history = None
             return
         self._count[env_ids] = 0
+        self._steps[env_ids] = 0
 
     @torch.no_grad()
     def act(self, obs: TensorDict) -> TensorDict:
@@ -571,6 +574,7 @@ class BVCFPolicy(Policy):
         if self._history is None or self._history.shape[0] != b:
             self._history = torch.zeros(b, self.config.memory, self.temporal.step_input_size, device=obs.device)
             self._count = torch.zeros(b, dtype=torch.long, device=obs.device)
+            self._steps = torch.zeros(b, dtype=torch.long, device=obs.device)
             self._prior = torch.zeros(b, 3, device=obs.device)
             self._commands = torch.zeros(b, COMMAND_HISTORY * ACTION_DIM, device=obs.device) \
                 if self.config.inflight_commands else None
@@ -580,7 +584,9 @@ class BVCFPolicy(Policy):
             obs = obs.clone(False)
             obs["previous_actions"] = self._commands
         self._count = (self._count + 1).clamp(max=self.config.memory)
-        step = (self._compiled_graph or self._act_graph)(obs, self._history, self._count, self._prior, first)
+        self._steps = self._steps + 1
+        step = (self._compiled_graph or self._act_graph)(obs, self._history, self._count, self._prior, first,
+                                                         self._steps)
         self._history = step.pop("history")
         self._prior = step["fused_target"]
         if self._commands is not None:
