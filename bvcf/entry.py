@@ -4,7 +4,8 @@ Each FOLDER holds episode recordings of ``UR5ePegInsertion-v1`` (a run's ``recor
 ``recordings/``). For each episode it finds the entry: the first step at which the peg's tip (the centre of its
 lower face) is less than :data:`ENTRY_HEIGHT_MM` above the hole's rim, before the two can touch. There, in the
 hole's frame, it measures the tip's offset across (mm), the peg's turn about the vertical against the hole's
-(degrees, modulo the square's quarter turn), the peg's tilt, and whether the peg's lower face lies inside the
+(degrees, modulo the square's quarter turn), where the policy records its yaw head's estimate of the turn still
+to make (``yaw_turn``) how far that estimate misses the true one, the peg's tilt, and whether the peg's lower face lies inside the
 hole's opening (``fits``: every corner within the hole's half width; the clearance is 1 mm a side, so a turn
 of a degree and a half alone uses most of it). After the entry it measures how far the peg moved in the hand
 (mm, against where the hand held it at the entry: a peg pushed onto the rim slips up and tilts in the fingers)
@@ -28,7 +29,7 @@ from bvcf.tasks.peg_insertion import HOLE_DEPTH, HOLE_HALF_WIDTH, PEG_HALF_LENGT
 
 ENTRY_HEIGHT_MM = 5.0
 """mm of the peg's tip above the rim at which the entry is measured"""
-MEASURES = ("offset_mm", "yaw_deg", "tilt_deg", "slip_mm", "peak_wrench_n")
+MEASURES = ("offset_mm", "yaw_deg", "yaw_head_miss_deg", "tilt_deg", "slip_mm", "peak_wrench_n")
 """what :func:`episode_entry` measures of an episode that reached the rim"""
 
 
@@ -66,18 +67,26 @@ def episode_entry(recording) -> dict:
     offset = in_hole.apply(tip[t] - hole[t, :3])
     relative = in_hole * peg_rotation[t]
     axis = relative.apply([0.0, 0.0, 1.0])
-    yaw = np.degrees(np.arctan2(*relative.apply([1.0, 0.0, 0.0])[[1, 0]]))
+    yaw = _quarter(np.degrees(np.arctan2(*relative.apply([1.0, 0.0, 0.0])[[1, 0]])))  # the peg's turn on the hole's
     corners = np.array([[sx * PEG_HALF_WIDTH, sy * PEG_HALF_WIDTH, -PEG_HALF_LENGTH]
                         for sx in (-1, 1) for sy in (-1, 1)])
     footprint = in_hole.apply(peg_rotation[t].apply(corners) + peg[t, :3] - hole[t, :3])[:, :2]
     hand = _rotations(recording.tcp)
     held = hand.inv().apply(peg[:, :3] - recording.tcp[:, :3])  # the peg's centre in the hand's frame
     out.update(step=t, fits=bool(np.abs(footprint).max() <= HOLE_HALF_WIDTH),
-               offset_mm=float(1000 * np.linalg.norm(offset[:2])), yaw_deg=float(abs((yaw + 45) % 90 - 45)),
+               offset_mm=float(1000 * np.linalg.norm(offset[:2])), yaw_deg=float(abs(yaw)),
                tilt_deg=float(np.degrees(np.arccos(np.clip(axis[2], -1, 1)))),
                slip_mm=float(1000 * np.linalg.norm(held[t:] - held[t], axis=1).max()),
                peak_wrench_n=float(np.linalg.norm(recording.ft_wrench[t:, :3], axis=1).max()))
+    head = recording.diagnostics.get("yaw_turn")
+    if head is not None:  # the turn still to make, by the yaw head, against the true one (minus the peg's)
+        out["yaw_head_miss_deg"] = float(abs(_quarter(np.degrees(float(np.asarray(head)[t].reshape(-1)[0])) + yaw)))
     return out
+
+
+def _quarter(degrees: float) -> float:
+    """An angle about the vertical modulo the square's quarter turn, in [-45, 45)."""
+    return (degrees + 45) % 90 - 45
 
 
 def _median(values: list) -> str:
@@ -88,7 +97,8 @@ def _median(values: list) -> str:
 def table(entries: list[dict]) -> str:
     """The entries' medians by outcome, and the inserted share of those that fitted and did not, as markdown."""
     lines = ["| episodes | n | reached the rim | fitted at the entry | offset across (mm) | turn (deg) | "
-             "tilt (deg) | slip in the hand (mm) | peak wrist force (N) |", "|---|---|---|---|---|---|---|---|---|"]
+             "the yaw head's miss (deg) | tilt (deg) | slip in the hand (mm) | peak wrist force (N) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, rows in (("inserted", [e for e in entries if e["success"]]),
                        ("not inserted", [e for e in entries if not e["success"]]), ("all", entries)):
         lines.append(f"| {name} | {len(rows)} | {sum(e['step'] is not None for e in rows)} | "

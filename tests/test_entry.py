@@ -19,10 +19,11 @@ def _quaternion(yaw_deg: float) -> list[float]:
     return [math.cos(half), 0.0, 0.0, math.sin(half)]
 
 
-def _recording(folder, seed, across_mm=0.0, yaw_deg=0.0, inserted=True, slips=False):
+def _recording(folder, seed, across_mm=0.0, yaw_deg=0.0, inserted=True, slips=False, head_turn_deg=None):
     """The peg held upright, its tip descending from 30 mm above the rim at 5 mm a step, ``across_mm`` off the
     hole's axis along the hole's x and turned by ``yaw_deg`` against it (the hole itself turned by 30 degrees);
-    with ``slips`` it rises 20 mm in the hand over the last steps, pushed by the rim."""
+    with ``slips`` it rises 20 mm in the hand over the last steps, pushed by the rim; ``head_turn_deg``: the
+    policy's yaw head says the peg must still turn by this much."""
     hole_q = _quaternion(30.0)
     across = np.array([math.cos(math.radians(30)), math.sin(math.radians(30)), 0.0]) * across_mm / 1000
     tip_z = HOLE_DEPTH + 0.03 - 0.005 * np.arange(STEPS)
@@ -44,12 +45,14 @@ def _recording(folder, seed, across_mm=0.0, yaw_deg=0.0, inserted=True, slips=Fa
     recording = Recording(meta=dict(method="p", task="UR5ePegInsertion-v1", disturbance="none", seed=seed),
                           qpos=np.zeros((STEPS, 8)), tcp=tcp, ft_wrench=wrench, action=np.zeros((STEPS, 7)),
                           path_deviation=np.zeros(STEPS), success=success, reference_path=np.zeros((2, 3)),
-                          robot_base=np.array([0, 0, 0, 1, 0, 0, 0.0]), objects=objects)
+                          robot_base=np.array([0, 0, 0, 1, 0, 0, 0.0]), objects=objects,
+                          diagnostics={} if head_turn_deg is None else
+                          dict(yaw_turn=np.full((STEPS, 1), math.radians(head_turn_deg), np.float32)))
     return recording.save(folder / f"p__UR5ePegInsertion-v1__none__seed{seed}.h5")
 
 
 def test_the_entry_offset_turn_fit_and_slip_are_read_in_the_holes_frame(tmp_path):
-    _recording(tmp_path, 1, across_mm=0.5, yaw_deg=1.0)  # inside the 1 mm clearance: fits
+    _recording(tmp_path, 1, across_mm=0.5, yaw_deg=1.0, head_turn_deg=-0.7)  # inside the clearance: fits
     _recording(tmp_path, 2, across_mm=0.5, yaw_deg=-87.0, inserted=False, slips=True)  # 3 degrees off a quarter turn
     _recording(tmp_path, 3, across_mm=1.5, inserted=False)  # beyond the clearance
     entries = main(EntryConfig(folders=(tmp_path,), out=tmp_path / "entry.md"))
@@ -57,11 +60,13 @@ def test_the_entry_offset_turn_fit_and_slip_are_read_in_the_holes_frame(tmp_path
     assert [e["step"] for e in entries] == [6, 6, 6]  # the first step less than 5 mm above the rim
     assert first["offset_mm"] == pytest.approx(0.5, abs=1e-3) and first["yaw_deg"] == pytest.approx(1.0, abs=1e-3)
     assert first["fits"] and first["tilt_deg"] == pytest.approx(0.0, abs=1e-3) and first["slip_mm"] < 1e-3
+    assert first["yaw_head_miss_deg"] == pytest.approx(0.3, abs=1e-3)  # it says turn back 0.7 where 1.0 is due
+    assert turned["yaw_head_miss_deg"] is None  # not recorded
     assert turned["yaw_deg"] == pytest.approx(3.0, abs=1e-3) and not turned["fits"]  # 0.5 + 12.5 (cos + sin - 1) > 1 mm
     assert turned["slip_mm"] == pytest.approx(20.0, abs=1e-3) and turned["peak_wrench_n"] == pytest.approx(300.0)
     assert across["offset_mm"] == pytest.approx(1.5, abs=1e-3) and not across["fits"]
     text = (tmp_path / "entry.md").read_text()
-    assert "| inserted | 1 | 1 | 1 | 0.50 | 1.00 | 0.00 | 0.00 | 0.00 |" in text
+    assert "| inserted | 1 | 1 | 1 | 0.50 | 1.00 | 0.30 | 0.00 | 0.00 | 0.00 |" in text
     assert "Fitted at the entry: 1 of 1 inserted; not fitted: 0 of 2." in text
 
 

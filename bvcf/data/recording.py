@@ -15,7 +15,8 @@ A recording is one HDF5 file per episode (``*.h5``):
   :data:`bvcf.tasks.disturbances.EVENTS`;
 - ``diagnostics/<name>`` (T, ...) what the policy reported (``w_v``, ``w_c``,
   ``sigma_v``, ``sigma_c``, ``V``, ``attention`` (T, heads, nodes, nodes),
-  ``keypoints``, ``visual_target``); absent for methods that have none;
+  ``keypoints``, ``visual_target``, ``yaw_turn`` (rad the policy's yaw head says the held body must still turn
+  about the vertical)); absent for methods that have none;
 - ``objects/<name>/{vertices, faces, color, poses (T, 7)}``: the task's
   bodies (table, object, fixture, markers) as meshes in their own frame;
 - ``images/<camera>/{steps (Ti,), rgb (Ti, H, W, 3) uint8, depth (Ti, H, W)
@@ -45,7 +46,7 @@ from bvcf.tasks.disturbances import EVENTS
 SCHEMA_VERSION = 2
 """2: the path deviation is named ``path_deviation`` (schema 1 called it ``trajectory_error``; still read)"""
 READABLE_SCHEMAS = (1, SCHEMA_VERSION)
-DIAGNOSTICS = ("w_v", "w_c", "sigma_v", "sigma_c", "V", "attention", "keypoints", "visual_target")
+DIAGNOSTICS = ("w_v", "w_c", "sigma_v", "sigma_c", "V", "attention", "keypoints", "visual_target", "yaw_turn")
 SKIPPED_ACTORS = ("floor",)  # the web app draws its own ground grid
 CAMERAS = {"wrist_camera": ("rgb", "depth"), "scene_camera": ("scene_rgb", "scene_depth")}
 

@@ -472,9 +472,12 @@ class BVCFPolicy(Policy):
         action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["yaw_turn"])
         action = self._gated_descent(action, step["target"], step["x"], step["force_world"], steps)
         per, ctrl = step["per"], step["ctrl"]
-        return dict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=seen["sigma_v"], sigma_c=ctrl.sigma_c,
-                    V=ctrl.V, keypoints=per.keypoints_pixel, visual_target=step["estimate"],
-                    fused_target=step["fused_estimate"], attention=attention, history=history)
+        out = dict(action=action, w_v=step["w_v"], w_c=step["w_c"], sigma_v=seen["sigma_v"], sigma_c=ctrl.sigma_c,
+                   V=ctrl.V, keypoints=per.keypoints_pixel, visual_target=step["estimate"],
+                   fused_target=step["fused_estimate"], attention=attention, history=history)
+        if step["yaw_turn"] is not None:  # rad the yaw head says the held body must still turn, what it servoes
+            out["yaw_turn"] = step["yaw_turn"]
+        return out
 
     def compile_inference(self) -> bool:
         """``act``'s per-step graph (:meth:`_act_graph`: perception, control branch, UAAF, node encoders, graph
