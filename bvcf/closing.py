@@ -20,7 +20,7 @@ from typing import Optional
 import numpy as np
 import tyro
 
-from bvcf.data.recording import RecordingError, load_recording
+from bvcf.data.recording import measure_recordings
 
 HEIGHT_BINS_MM = ((0, 10), (10, 20), (20, 40), (40, 70), (70, 120))
 """mm above the object's centre, the bins of the descent's speed"""
@@ -87,22 +87,8 @@ def tables(closes: list[dict]) -> str:
 
 
 def main(config: ClosingConfig) -> list[dict]:
-    paths = sorted(path for folder in config.folders for path in Path(folder).glob("*.h5"))
-    if not paths:
-        raise FileNotFoundError(f"no recordings (*.h5) in {', '.join(map(str, config.folders))}")
-    closes = []
-    for path in paths:
-        try:
-            closes.append(episode_close(load_recording(path)))
-        except RecordingError as error:
-            print(f"skipped: {error}", file=sys.stderr)
-    text = tables(closes)
-    print(text, end="")
-    if config.out is not None:
-        Path(config.out).parent.mkdir(parents=True, exist_ok=True)
-        command = " ".join(["python -m bvcf.closing", *sys.argv[1:]])
-        Path(config.out).write_text(f"Command: `{command}`\n\n{text}")
-    return closes
+    command = " ".join(["python -m bvcf.closing", *sys.argv[1:]])
+    return measure_recordings(config.folders, episode_close, tables, command, config.out)
 
 
 if __name__ == "__main__":

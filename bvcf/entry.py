@@ -24,7 +24,7 @@ import numpy as np
 import tyro
 from scipy.spatial.transform import Rotation
 
-from bvcf.data.recording import RecordingError, load_recording
+from bvcf.data.recording import measure_recordings
 from bvcf.tasks.peg_insertion import HOLE_DEPTH, HOLE_HALF_WIDTH, PEG_HALF_LENGTH, PEG_HALF_WIDTH
 
 ENTRY_HEIGHT_MM = 5.0
@@ -113,22 +113,8 @@ def table(entries: list[dict]) -> str:
 
 
 def main(config: EntryConfig) -> list[dict]:
-    paths = sorted(path for folder in config.folders for path in Path(folder).glob("*.h5"))
-    if not paths:
-        raise FileNotFoundError(f"no recordings (*.h5) in {', '.join(map(str, config.folders))}")
-    entries = []
-    for path in paths:
-        try:
-            entries.append(episode_entry(load_recording(path)))
-        except RecordingError as error:
-            print(f"skipped: {error}", file=sys.stderr)
-    text = table(entries)
-    print(text, end="")
-    if config.out is not None:
-        Path(config.out).parent.mkdir(parents=True, exist_ok=True)
-        command = " ".join(["python -m bvcf.entry", *sys.argv[1:]])
-        Path(config.out).write_text(f"Command: `{command}`\n\n{text}")
-    return entries
+    command = " ".join(["python -m bvcf.entry", *sys.argv[1:]])
+    return measure_recordings(config.folders, episode_entry, table, command, config.out)
 
 
 if __name__ == "__main__":

@@ -30,9 +30,10 @@ back and raises :class:`RecordingError` naming the file when it cannot.
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import h5py
 import numpy as np
@@ -258,6 +259,29 @@ def load_recording(path: Path) -> Recording:
         raise RecordingError(f"{path}: not a readable episode recording ({type(error).__name__}: {error})") from None
     _check_shapes(recording, path)
     return recording
+
+
+def measure_recordings(folders, measure: Callable[[Recording], dict], table: Callable[[list[dict]], str],
+                       command: str, out: Optional[Path] = None) -> list[dict]:
+    """``measure`` of every recording (*.h5) in ``folders`` (a recording that does not load is skipped with a
+    line on stderr; FileNotFoundError where there is none), the markdown ``table`` of them printed and, with
+    ``out``, written there under the ``command`` that made it: the analyses of recordings (``bvcf.closing``,
+    ``bvcf.entry``)."""
+    paths = sorted(path for folder in folders for path in Path(folder).glob("*.h5"))
+    if not paths:
+        raise FileNotFoundError(f"no recordings (*.h5) in {', '.join(map(str, folders))}")
+    measured = []
+    for path in paths:
+        try:
+            measured.append(measure(load_recording(path)))
+        except RecordingError as error:
+            print(f"skipped: {error}", file=sys.stderr)
+    text = table(measured)
+    print(text, end="")
+    if out is not None:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(f"Command: `{command}`\n\n{text}")
+    return measured
 
 
 def find_recordings(root: Path) -> list[Path]:
