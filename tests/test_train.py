@@ -596,7 +596,7 @@ def test_a_variant_changes_a_closed_loop_field_of_a_trained_checkpoint_and_nothi
         torch.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
     again = main(VariantConfig(source=out, out=tmp_path / "again.pt", set=("aligned_descent=0",)))
     assert again["variant_of"] == dict(source=str(source), changed=dict(level_camera=True, aligned_descent=0))
-    for bad, message in ((("fusion=\"learned\"",), "FIELD one of aligned_descent, level_camera"),
+    for bad, message in ((("fusion=\"learned\"",), "FIELD one of aligned_descent, contact_guard, jam_wiggle, level_camera"),
                          (("aligned_descent=-1",), "aligned_descent must be >= 0"),
                          (("level_camera=yes",), "must be JSON"), ((), "names no field")):
         with pytest.raises(ValueError, match=message):
