@@ -14,6 +14,7 @@ against frames. This reads every run's points and writes, under ``--out``:
 from __future__ import annotations
 
 import csv
+import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -80,7 +81,11 @@ def run_curve(run_dir: Path) -> dict:
         method, task = identity_label(identity), identity["task"]
     except CheckpointError:
         method, task = run_dir.name, "?"
-    return dict(run=str(run_dir), method=method, task=task, points=success_points(run_dir / "tb"))
+    try:  # a run still training, or stopped before its end, has not finished its budget
+        finished = bool(json.loads((run_dir / "result.json").read_text()).get("finished"))
+    except (OSError, ValueError, AttributeError):
+        finished = False
+    return dict(run=str(run_dir), method=method, task=task, points=success_points(run_dir / "tb"), finished=finished)
 
 
 def kept_curves(table: Path, replaced: set[str]) -> list[dict]:
@@ -92,8 +97,9 @@ def kept_curves(table: Path, replaced: set[str]) -> list[dict]:
         for row in csv.DictReader(f):
             if row["run"] in replaced:
                 continue
+            # a table written before it said whether a run had finished held finished runs only
             curve = curves.setdefault(row["run"], dict(run=row["run"], method=row["method"], task=row["task"],
-                                                       points=[]))
+                                                       points=[], finished=row.get("finished", "true") == "true"))
             curve["points"].append((int(row["step"]), float(row["success_rate"])))
     return list(curves.values())
 
@@ -121,9 +127,10 @@ def write_outputs(config: CurvesConfig, curves: list[dict]) -> tuple[Path, Path,
     table = out / "curves.csv"
     with open(table, "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(["run", "method", "task", "step", "success_rate"])
+        writer.writerow(["run", "method", "task", "step", "success_rate", "finished"])
         for curve in curves:
-            writer.writerows([curve["run"], curve["method"], curve["task"], step, rate]
+            finished = "true" if curve["finished"] else "false"
+            writer.writerows([curve["run"], curve["method"], curve["task"], step, rate, finished]
                              for step, rate in curve["points"])
     tasks = list(dict.fromkeys(curve["task"] for curve in curves))
     fig, axes = plt.subplots(1, len(tasks), figsize=(5 * len(tasks), 3.6), squeeze=False)
@@ -154,7 +161,8 @@ def write_outputs(config: CurvesConfig, curves: list[dict]) -> tuple[Path, Path,
     for curve in curves:
         last = " -> ".join(f"{100 * rate:.0f}" for _, rate in curve["points"][-2:]) or "-"
         lines.append(f"| {Path(curve['run']).name} | {curve['method']} | {curve['task']} | {len(curve['points'])} | "
-                     f"{last} | {flatness(curve['points'], config.flat_within)} |")
+                     f"{last} | {'' if curve['finished'] else 'training not finished; '}"
+                     f"{flatness(curve['points'], config.flat_within)} |")
     readme = out / "README.md"
     readme.write_text("\n".join(lines) + "\n")
     return table, image, readme

@@ -1,6 +1,7 @@
 """``python -m bvcf.curves``: validation success against training steps, from the runs' TensorBoard logs."""
 
 import csv
+import json
 
 import pytest
 from torch.utils.tensorboard import SummaryWriter
@@ -8,7 +9,7 @@ from torch.utils.tensorboard import SummaryWriter
 from bvcf.curves import CurvesConfig, flatness, main
 
 
-def _run(folder, points, resumed=()):
+def _run(folder, points, resumed=(), finished=True):
     for part in (points, resumed):
         if part:
             writer = SummaryWriter(str(folder / "tb"))
@@ -16,22 +17,26 @@ def _run(folder, points, resumed=()):
                 writer.add_scalar("eval/success_rate", rate, step)
                 writer.add_scalar("train/loss", 1.0 / (1 + step), step)
             writer.close()
+    (folder / "result.json").write_text(json.dumps(dict(finished=finished)))
     return folder
 
 
 def test_the_curves_of_two_runs_are_read_written_and_judged_flat_or_not(tmp_path):
     rising = _run(tmp_path / "rising", [(100, 0.1), (200, 0.3), (300, 0.5)], resumed=[(300, 0.6), (400, 0.8)])
     flat = _run(tmp_path / "flat", [(100, 0.5), (200, 0.7), (300, 0.72), (400, 0.74), (500, 0.76)])
-    curves = main(CurvesConfig(runs=(rising, flat), out=tmp_path / "out"))
+    stopped = _run(tmp_path / "stopped", [(100, 0.5), (200, 0.52)], finished=False)
+    curves = main(CurvesConfig(runs=(rising, flat, stopped), out=tmp_path / "out"))
     # a step logged again by a resumed run keeps its last value
     assert curves[0]["points"] == [(100, pytest.approx(0.1)), (200, pytest.approx(0.3)), (300, pytest.approx(0.6)),
                                    (400, pytest.approx(0.8))]
     with open(tmp_path / "out" / "curves.csv") as f:
         rows = list(csv.DictReader(f))
-    assert len(rows) == 9 and rows[0]["method"] == "rising" and float(rows[-1]["success_rate"]) == pytest.approx(0.76)
+    assert len(rows) == 11 and rows[0]["method"] == "rising" and float(rows[8]["success_rate"]) == pytest.approx(0.76)
     readme = (tmp_path / "out" / "README.md").read_text()
     assert "| rising | rising | ? | 4 | 60 -> 80 | not flat (+20 points over the last 100 steps) |" in readme
     assert "| flat | flat | ? | 5 | 74 -> 76 | flat |" in readme
+    # a run stopped before its budget's end is not called converged by its last two points alone
+    assert "| stopped | stopped | ? | 2 | 50 -> 52 | training not finished; flat |" in readme
     assert (tmp_path / "out" / "curves.png").stat().st_size > 10_000
 
 
