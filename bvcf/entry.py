@@ -4,10 +4,10 @@ Each FOLDER holds episode recordings of ``UR5ePegInsertion-v1`` (a run's ``recor
 ``recordings/``). For each episode it finds the entry: the first step at which the peg's tip (the centre of its
 lower face) is less than :data:`ENTRY_HEIGHT_MM` above the hole's rim, before the two can touch. There, in the
 hole's frame, it measures the tip's offset across (mm), the peg's turn about the vertical against the hole's
-(degrees, modulo the square's quarter turn), where the policy records its yaw head's estimate of the turn still
-to make (``yaw_turn``) how far that estimate misses the true one, the peg's tilt, and whether the peg's lower face lies inside the
-hole's opening (``fits``: every corner within the hole's half width; the clearance is 1 mm a side, so a turn
-of a degree and a half alone uses most of it). After the entry it measures how far the peg moved in the hand
+(degrees, modulo the square's quarter turn), how far the policy's yaw head's estimate of the turn still to make
+misses the true one (where the recording holds it, ``yaw_turn``), the peg's tilt, and whether the peg's lower
+face lies inside the hole's opening (``fits``: every corner within the hole's half width; the clearance is 1 mm
+a side, so a turn of a degree and a half alone uses most of it). After the entry it measures how far the peg moved in the hand
 (mm, against where the hand held it at the entry: a peg pushed onto the rim slips up and tilts in the fingers)
 and the largest wrist force (N). It prints the medians for the episodes that inserted and those that did not,
 and how often a peg that fitted at the entry went in.

@@ -1,9 +1,9 @@
 """Closed-loop evaluation: ``python -m bvcf.evaluate`` measures the paper's Tables 1-2 and Figures 2-5.
 
 Episodes run through :func:`bvcf.batched_rollout.run_episodes` (one after another, or ``--num-envs`` side
-by side: CPU worker processes, each row acting through its own copy of the policy, or ``physx_cuda`` waves). The harness runs methods x tasks x disturbance levels
-x trials. Every method sees the same seeds (``seed_start`` on, disjoint from every training
-seed: demonstrations use 0, 1, ..., RL training episodes start at
+by side: CPU worker processes, each acting through its own copy of the policy, or ``physx_cuda`` waves). The
+harness runs methods x tasks x disturbance levels x trials. Every method sees the same seeds (``seed_start``
+on, disjoint from every training seed: demonstrations use 0, 1, ..., RL training episodes start at
 :data:`bvcf.baselines.rl_ppo.RL_SEED_BASE`), and the disturbances draw from
 per-episode generators seeded by the seed, so two methods meet the same
 lighting, noise and pushes. Trained methods are found by their checkpoint's
@@ -175,7 +175,8 @@ def check_settings(config: EvaluateConfig, checkpoint_hashes: dict[str, str]) ->
                          f"pass --overwrite to start afresh, or another --out")
     if isinstance(saved, dict):
         folder = {k: saved.get(k, SETTINGS_BEFORE_RECORDED.get(k)) for k in SHARED_SETTINGS}
-        differ = [f"{k}: folder {folder[k]!r} vs now {current[k]!r}" for k in SHARED_SETTINGS if folder[k] != current[k]]
+        differ = [f"{k}: folder {folder[k]!r} vs now {current[k]!r}" for k in SHARED_SETTINGS
+                  if folder[k] != current[k]]
         retrained = [cell for cell, digest in checkpoint_hashes.items()
                      if saved.get("checkpoints", {}).get(cell, digest) != digest]
         retrain_hint = ", --replace to evaluate the retrained cells afresh" if retrained else ""

@@ -1,7 +1,8 @@
 """``python -m bvcf.variant``: a trained checkpoint with closed-loop options of its policy changed, weights unchanged.
 
-Some options of a policy's config hold no parameter and change only how the trained weights act (BVCF's
-``aligned_descent``, ``contact_guard`` and ``level_camera``): they can be tried on a trained policy without training it again. The
+Some options of a policy's config hold no parameter and change only how the trained weights act (its config
+class's ``closed_loop_fields``, such as BVCF's ``aligned_descent``): they can be tried on a trained policy without
+training it again. The
 variant is a new checkpoint, so that evaluation reports it under its own identity, which records where it came
 from (``variant_of``: the source file and the fields changed). Only the config class's ``closed_loop_fields``
 may be changed; anything else would act on weights trained for another model.

@@ -318,7 +318,6 @@ class BVCFPolicy(Policy):
         self.decoder = nn.Sequential(nn.Conv2d(c.channels, c.channels, 3, padding=1), nn.ReLU(), nn.Conv2d(c.channels, 4, 1))
         self.normalizer = ObservationNormalizer()
         self._history: Optional[torch.Tensor] = None  # (B, memory, .): the last steps' inputs of the LSTM
-        self._count: Optional[torch.Tensor] = None  # (B,) steps held since the env's reset, at most memory
         self._steps: Optional[torch.Tensor] = None  # (B,) steps since the env's reset
         self._prior: Optional[torch.Tensor] = None  # (B, 3) m, world: the last fused target estimate
         self._commands: Optional[torch.Tensor] = None  # (B, COMMAND_HISTORY * 7), with inflight_commands: the last
@@ -453,11 +452,11 @@ class BVCFPolicy(Policy):
                     fused_estimate=fused, force_world=seen["force_world"], correction=seen["correction"],
                     x=seen["x"], yaw_vector=seen["yaw_vector"], yaw_turn=seen["yaw_turn"])
 
-    def _act_graph(self, obs: TensorDict, history: torch.Tensor, counts: torch.Tensor, prior: torch.Tensor,
-                   first: torch.Tensor, steps: torch.Tensor) -> dict:
+    def _act_graph(self, obs: TensorDict, history: torch.Tensor, steps: torch.Tensor, prior: torch.Tensor,
+                   first: torch.Tensor) -> dict:
         """What ``act`` computes of one step, given the LSTM window's cached inputs of the earlier steps
-        (``history`` (B, memory, .)), each env's steps in that window (``counts`` (B,), this one included, at most
-        ``memory``) and since its reset (``steps`` (B,), this one included), the
+        (``history`` (B, memory, .)), each env's steps since its reset (``steps`` (B,), this one included; the
+        window holds the last ``memory`` of them), the
         last fused target estimate (``prior`` (B, 3)) and whether this is an env's first step since its reset
         (``first`` (B,), where the prior is not used): the step's features, its graph attention (a step's update
         depends on that step alone, so it is computed once), the window with this step's LSTM input gates
@@ -468,7 +467,7 @@ class BVCFPolicy(Policy):
         step = self._step_features(obs, prior, seen)
         updated, attention = self.temporal.attend(step["nodes"])
         history = torch.cat([history[:, 1:], self.temporal.step_input(updated)[:, None]], 1)
-        out = self.temporal.window_output(history, counts)
+        out = self.temporal.window_output(history, steps.clamp(max=self.config.memory))
         action = self._action(self.head(torch.cat([out, step["x_f"]], -1)), step["ctrl"].v_cmd, step["yaw_turn"])
         action = self._gated_descent(action, step["target"], step["x"], step["force_world"], steps)
         per, ctrl = step["per"], step["ctrl"]
@@ -566,7 +565,6 @@ class BVCFPolicy(Policy):
         if self._history is None or env_ids is None:
             self._history = None
             return
-        self._count[env_ids] = 0
         self._steps[env_ids] = 0
 
     @torch.no_grad()
@@ -576,20 +574,17 @@ class BVCFPolicy(Policy):
         b = obs.batch_size[0]
         if self._history is None or self._history.shape[0] != b:
             self._history = torch.zeros(b, self.config.memory, self.temporal.step_input_size, device=obs.device)
-            self._count = torch.zeros(b, dtype=torch.long, device=obs.device)
             self._steps = torch.zeros(b, dtype=torch.long, device=obs.device)
             self._prior = torch.zeros(b, 3, device=obs.device)
             self._commands = torch.zeros(b, COMMAND_HISTORY * ACTION_DIM, device=obs.device) \
                 if self.config.inflight_commands else None
-        first = self._count == 0
+        first = self._steps == 0
         if self._commands is not None:  # an env's commands from before its reset are not in flight
             self._commands = torch.where(first[:, None], torch.zeros_like(self._commands), self._commands)
             obs = obs.clone(False)
             obs["previous_actions"] = self._commands
-        self._count = (self._count + 1).clamp(max=self.config.memory)
         self._steps = self._steps + 1
-        step = (self._compiled_graph or self._act_graph)(obs, self._history, self._count, self._prior, first,
-                                                         self._steps)
+        step = (self._compiled_graph or self._act_graph)(obs, self._history, self._steps, self._prior, first)
         self._history = step.pop("history")
         self._prior = step["fused_target"]
         if self._commands is not None:
