@@ -39,7 +39,8 @@ recorded trajectory file (demonstrations, or a DAgger round's own rollouts) and 
 the visual target estimate, and of the servo target (the estimate plus the learned offset), against the
 scaffold's ``target_position`` label: the median and 90th percentile over the steps where the TCP is within
 :data:`NEAR_TARGET` above the label's height (the last approach, where a millimetre decides), and the median
-over all steps. A miss as large on the training data as on new states says the estimate underfits.
+over all steps; for a policy with a yaw head and files with the ``target_yaw_error`` label, the head's miss of the
+turn in degrees too. A miss as large on the training data as on new states says the estimate underfits.
 """
 
 from __future__ import annotations
@@ -189,19 +190,36 @@ def estimate_misses(policy, steps: TensorDict, batch: int = 256) -> dict[str, fl
     if "target_position" not in steps.keys():
         raise ValueError("--estimate-miss needs the scaffold's target_position label; this task's files have none")
     obs, label = steps["observation"], steps["target_position"].float()
-    estimate, servo = [], []
+    with_yaw = inner.yaw_head is not None and "target_yaw_error" in steps.keys()
+    estimate, servo, turn = [], [], []
     for start in range(0, steps.batch_size[0], batch):
         seen = inner._perceive(obs[start:start + batch])
         estimate.append(seen["estimate"])
         servo.append(seen["estimate"] + seen["offset"])
+        if with_yaw:
+            turn.append(seen["yaw_turn"])
     miss, servo_miss = ((torch.cat(points) - label)[:, :2].norm(dim=-1) * 1000.0 for points in (estimate, servo))
     height = obs["tcp_pose"][:, 2].float() - label[:, 2]
     near = (height >= 0) & (height <= NEAR_TARGET)
     if not bool(near.any()):
         raise ValueError(f"no recorded step has the TCP within {NEAR_TARGET * 1000:.0f} mm above the target")
-    return {"near steps": int(near.sum()), "estimate near median": float(miss[near].median()),
-            "estimate near p90": float(miss[near].quantile(0.9)), "estimate median": float(miss.median()),
-            "servo target near median": float(servo_miss[near].median())}
+    figures = {"near steps": int(near.sum()), "estimate near median": float(miss[near].median()),
+               "estimate near p90": float(miss[near].quantile(0.9)), "estimate median": float(miss.median()),
+               "servo target near median": float(servo_miss[near].median())}
+    if with_yaw:
+        figures.update(yaw_misses(torch.cat(turn), steps["target_yaw_error"].float().reshape(-1),
+                                  inner.yaw_head.period, near))
+    return figures
+
+
+def yaw_misses(turn: torch.Tensor, label: torch.Tensor, period: float, near: torch.Tensor) -> dict[str, float]:
+    """Degrees: the yaw head's miss, ``turn`` (N,) rad against the ``target_yaw_error`` ``label`` (N,) rad, wrapped
+    to the label's ``period``: its median size near the target (``near`` (N,) bool) and on all steps, and the
+    median signed miss near it (a bias the servo would follow to the end)."""
+    signed = torch.remainder(turn - label + period / 2, period) - period / 2
+    degrees = torch.rad2deg(signed)
+    return {"yaw near median": float(degrees[near].abs().median()), "yaw near p90": float(degrees[near].abs().quantile(0.9)),
+            "yaw median": float(degrees.abs().median()), "yaw near signed median": float(degrees[near].median())}
 
 
 @contextmanager
@@ -332,6 +350,10 @@ def probe(config: ProbeConfig) -> dict:
                   f"(90th percentile {figures['estimate near p90']:.1f}) across on the {figures['near steps']} "
                   f"steps within {NEAR_TARGET * 1000:.0f} mm above it, {figures['estimate median']:.1f} mm on all "
                   f"steps; the servo target by {figures['servo target near median']:.1f} mm near it")
+            if "yaw near median" in figures:
+                print(f"    the yaw head misses the turn by {figures['yaw near median']:.2f} deg near it (90th "
+                      f"percentile {figures['yaw near p90']:.2f}, signed median {figures['yaw near signed median']:+.2f}),"
+                      f" {figures['yaw median']:.2f} deg on all steps")
     if config.out is not None:
         atomic_write_json(config.out, result)
     return result

@@ -100,6 +100,8 @@ class TrainConfig:
     """the weight of each of --demo-levels in --demos (``2 1 1``: half at the first level); default: equal"""
     demo_action_noise: float = 0.05
     """noise on the expert's commands while collecting (see bvcf.collect --action-noise)"""
+    demo_yaw_noise: float = 0.0
+    """noise on the expert's turn about the vertical while collecting (see bvcf.collect --yaw-noise)"""
     demo_hold_steps: int = 0
     """steps recorded after the expert's first success while collecting (see bvcf.collect --hold-steps)"""
     epochs: Optional[int] = None
@@ -313,7 +315,8 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "action_head": "action_head"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
-DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_hold_steps",
+DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_yaw_noise",
+                         "demo_hold_steps",
                          "epochs", "batch_size", "window", "augment_shift", "augment_gain",
                          "augment_color", "augment_shading", "augment_sensor_noise", "dagger_rounds", "dagger_episodes",
                          "dagger_epochs", "dagger_level", "dagger_lr", "dagger_labels", "dagger_augment_calibration",
@@ -411,6 +414,7 @@ def demo_shares(config: TrainConfig) -> list[tuple[Optional[str], Optional[int],
         return [(None, None, Path(config.demo_path))]
     collect_config = CollectConfig(task=config.task, obs_mode="rgbd", camera_size=config.camera_size)
     noise = f"-noise{config.demo_action_noise:g}" if config.demo_action_noise > 0 else ""
+    noise += f"-yawnoise{config.demo_yaw_noise:g}" if config.demo_yaw_noise > 0 else ""
     hold = f"-hold{config.demo_hold_steps}" if config.demo_hold_steps else ""
     setting = setting_suffix(task_options(config)) + hold
     levels = config.demo_levels
@@ -428,7 +432,8 @@ def demo_collections(config: TrainConfig) -> list[CollectConfig]:
         return []
     return [CollectConfig(task=config.task, episodes=episodes, obs_mode="rgbd", disturbance=level,
                           seed_start=DEMO_LEVEL_SEED_START[level], camera_size=config.camera_size, out=path.parent,
-                          action_noise=config.demo_action_noise, hold_steps=config.demo_hold_steps,
+                          action_noise=config.demo_action_noise, yaw_noise=config.demo_yaw_noise,
+                          hold_steps=config.demo_hold_steps,
                           objects=config.objects, pose_scale=config.pose_scale, num_envs=config.workers)
             for level, episodes, path in demo_shares(config)]
 
@@ -652,6 +657,8 @@ def check_config(config: TrainConfig) -> None:
         raise ValueError(f"--lr must be a finite number > 0, got {config.lr}")
     if not 0 <= config.demo_action_noise <= 1:
         raise ValueError(f"--demo-action-noise must be in [0, 1], got {config.demo_action_noise}")
+    if not 0 <= config.demo_yaw_noise <= 1:
+        raise ValueError(f"--demo-yaw-noise must be in [0, 1], got {config.demo_yaw_noise}")
     if config.demo_path is not None and not Path(config.demo_path).is_file():
         raise FileNotFoundError(f"--demo-path {config.demo_path}: no such file")
     if config.scaffold_parts is not None:
@@ -708,6 +715,8 @@ def train(config: TrainConfig) -> dict:
         identity["sensor_noise_augmentation"] = config.augment_sensor_noise
     shares = demo_shares(config)
     identity["demonstrations"] = [dict(level=level, episodes=episodes) for level, episodes, _ in shares]
+    if config.demo_yaw_noise > 0 and config.demo_path is None:  # other episodes than the default's
+        identity["demonstration_yaw_noise"] = config.demo_yaw_noise
 
     paths = [path for _, _, path in shares]
     collect_started = time.monotonic()

@@ -1,5 +1,7 @@
 """The input probe tells a policy that reads the image from one that reads the arm's state."""
 
+import math
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -7,7 +9,7 @@ from test_model import fake_batch
 
 from bvcf.policy_interface import Policy
 from bvcf.model.policy import BVCFPolicy
-from bvcf.probe import (WithExpertPart, estimate_misses, partner_index, probe, swap_sensitivities,
+from bvcf.probe import (WithExpertPart, estimate_misses, yaw_misses, partner_index, probe, swap_sensitivities,
                         true_visual_target)
 
 
@@ -185,3 +187,19 @@ def test_the_estimate_miss_is_measured_across_near_the_target_and_is_zero_for_th
         estimate_misses(_Reads("rgb"), steps)
     with pytest.raises(ValueError, match="target_position"):
         estimate_misses(policy, TensorDict(observation=obs, batch_size=obs.batch_size))
+
+
+def test_the_yaw_miss_wraps_at_the_bodys_symmetry_and_keeps_its_sign():
+    """A square peg turned by 44 degrees where 46 are wanted is 2 degrees off, and by -44 where 44 are wanted
+    (the same pose, a quarter turn apart) nothing; the signed median shows a bias the servo would follow."""
+    period = math.pi / 2
+    label = torch.deg2rad(torch.tensor([46.0, 44.0, 1.0, 1.0]))
+    turn = torch.deg2rad(torch.tensor([44.0, -46.0, 2.5, 2.5]))
+    near = torch.tensor([True, True, True, False])
+    figures = yaw_misses(turn, label, period, near)
+    assert figures["yaw near median"] == pytest.approx(1.5, abs=1e-4)
+    assert figures["yaw near signed median"] == pytest.approx(0.0, abs=1e-4)  # -2, 0 and +1.5: the middle one
+    assert figures["yaw median"] == pytest.approx(1.5, abs=1e-4)
+    biased = yaw_misses(label + math.radians(1.0), label, period, near)
+    assert biased["yaw near signed median"] == pytest.approx(1.0, abs=1e-4)
+    assert yaw_misses(label, label, period, near)["yaw near p90"] == pytest.approx(0.0, abs=1e-4)

@@ -142,6 +142,35 @@ def test_expert_recovers_from_noise_on_its_approach():
     env.close()
 
 
+def test_yaw_noise_leaves_the_held_peg_a_turn_to_make_near_the_hole_and_the_expert_makes_it():
+    """Insertion starts holding, so the translation noise never acts: without yaw noise the expert's last
+    commands turn nothing (the peg arrives turned right); with it, the executed turns differ from the clean
+    labels, the labels still turn near the hole, and the expert inserts."""
+    from bvcf.tasks.experts import run_expert_episode
+
+    env = gym.make("UR5ePegInsertion-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose")
+    expert = EXPERTS["UR5ePegInsertion-v1"](env)
+    last_turns = {}
+    for yaw_noise in (0.0, 0.2):
+        labels, executed = [], []
+        original_step = env.step
+
+        def step(action, executed=executed):
+            executed.append(action.clone())
+            return original_step(action)
+
+        env.step = step
+        info = run_expert_episode(env, expert, seed=3, action_noise=0.05, labels=labels, yaw_noise=yaw_noise)
+        env.step = original_step
+        assert bool(info["success"][0])
+        labels, executed = torch.cat(labels), torch.cat(executed)
+        assert torch.equal(labels[:, :3], executed[:, :3])  # held from the start: no translation noise
+        assert torch.equal(labels[:, 5], executed[:, 5]) == (yaw_noise == 0)
+        last_turns[yaw_noise] = float(labels[-5:, 5].abs().max())
+    assert last_turns[0.0] < 0.01 < last_turns[0.2]
+    env.close()
+
+
 def test_scene_rebuilds_on_the_cpu_run_the_full_garbage_collection_only_now_and_then(monkeypatch):
     """A full collection on every per-episode rebuild was most of a reset's time; it still runs every
     FULL_COLLECTION_EVERY rebuilds, so dropped scenes do not pile up."""

@@ -462,6 +462,21 @@ def test_the_demonstrations_are_shared_between_levels_by_their_weights():
             check_config(TrainConfig(demos=150, demo_weights=weights))
 
 
+def test_demonstrations_with_yaw_noise_are_a_collection_of_their_own():
+    """The yaw noise makes other episodes, so they go to a folder (and a collection manifest) of their own, and
+    the noise-free default keeps the folder it had."""
+    from bvcf.train import demo_collections, demo_shares
+
+    plain = [path for _, _, path in demo_shares(TrainConfig(task="UR5ePegInsertion-v1", demos=300))]
+    turned = TrainConfig(task="UR5ePegInsertion-v1", demos=300, demo_yaw_noise=0.2)
+    check_config(turned)
+    assert [path.parent.name for path in plain][0] == "UR5ePegInsertion-v1-64-noise0.05-none"
+    assert [path.parent.name for _, _, path in demo_shares(turned)][0] == "UR5ePegInsertion-v1-64-noise0.05-yawnoise0.2-none"
+    assert {collection.yaw_noise for collection in demo_collections(turned)} == {0.2}
+    with pytest.raises(ValueError, match="--demo-yaw-noise"):
+        check_config(TrainConfig(demo_yaw_noise=1.5))
+
+
 def test_the_lighting_augmentation_casts_a_colour_and_a_shading_ramp_shared_over_a_window():
     from bvcf.data.dataset import augment
 

@@ -63,6 +63,9 @@ class CollectConfig:
     action_noise: float = 0.0
     """std of noise on the expert's translation command (normalised units), so demonstrations
     include the expert recovering from off-path states"""
+    yaw_noise: float = 0.0
+    """std of noise on the expert's rotation command about the vertical (normalised units), at every step, held
+    or not, so demonstrations include the expert turning a held body the last of the way near the target"""
     overwrite: bool = False
     """replace an existing, different collection in the output folder"""
     max_attempts: Optional[int] = None
@@ -92,6 +95,7 @@ def _settings(config: CollectConfig) -> dict:
                 disturbance=config.disturbance, camera_size=config.camera_size,
                 seed_start=config.seed_start, keep_failures=config.keep_failures, action_noise=config.action_noise,
                 **({"hold_steps": config.hold_steps} if config.hold_steps else {}),
+                **({"yaw_noise": config.yaw_noise} if config.yaw_noise else {}),
                 **{k: list(v) if isinstance(v, tuple) else v for k, v in task_options(config).items()})
 
 
@@ -241,6 +245,8 @@ def check_config(config: CollectConfig) -> None:
         raise ValueError(f"--max-attempts must be >= 1, got {config.max_attempts}")
     if not 0 <= config.action_noise <= 1:
         raise ValueError(f"--action-noise must be in [0, 1], got {config.action_noise}")
+    if not 0 <= config.yaw_noise <= 1:
+        raise ValueError(f"--yaw-noise must be in [0, 1], got {config.yaw_noise}")
     if config.camera_size < 8:
         raise ValueError(f"--camera-size must be >= 8, got {config.camera_size}")
     if config.seed_start < 0:
@@ -273,7 +279,7 @@ class _Recorder:
         """Run the episode of ``seed``; whether it succeeded."""
         self.labels: list = []
         info = run_expert_episode(self.env, self.expert, seed, self.env.max_episode_steps, self.config.action_noise,
-                                  self.labels, self.config.hold_steps)
+                                  self.labels, self.config.hold_steps, yaw_noise=self.config.yaw_noise)
         return bool(info["success"][0])
 
     def finish(self, keep: bool) -> None:

@@ -10,7 +10,8 @@ EXPERTS = {"UR5eGrasp-v1": GraspExpert, "UR5ePegInsertion-v1": PegInsertionExper
 
 
 def run_expert_episode(env, expert, seed: int, max_steps: int | None = None, action_noise: float = 0.0,
-                       labels: list | None = None, hold_steps: int = 0, observations: list | None = None) -> dict:
+                       labels: list | None = None, hold_steps: int = 0, observations: list | None = None,
+                       yaw_noise: float = 0.0) -> dict:
     """Reset ``env`` with ``seed``, let ``expert`` act until success or the time
     limit, and return the last step's info (num_envs == 1).
 
@@ -20,7 +21,11 @@ def run_expert_episode(env, expert, seed: int, max_steps: int | None = None, act
     noise would shake loose). The expert, closed-loop, corrects it, so
     demonstrations cover states off its own path (DART-style). ``labels``, when
     given, receives the expert's clean command of every step (the label
-    DART trains on), while the env executes the perturbed one. ``hold_steps``: the expert goes on acting this
+    DART trains on), while the env executes the perturbed one. ``yaw_noise``: std of Gaussian noise on the
+    rotation command about the vertical (normalised units), at every step, held or not: a turn does not shake a
+    held body loose as a push does, and a task that starts holding (insertion) gets no translation noise, so
+    without it its demonstrations meet the target already turned right and never show a turn left to make near
+    it. ``hold_steps``: the expert goes on acting this
     many steps after the first success (holding still, on a task that ends holding), within the time limit;
     the returned info is the last step's. ``observations``, when given, receives the observation each step's
     command was computed in (the env's, as ``reset`` and ``step`` return it)."""
@@ -40,6 +45,9 @@ def run_expert_episode(env, expert, seed: int, max_steps: int | None = None, act
             noise = torch.randn(action[..., :3].shape, generator=generator) * action_noise
             approaching = (action[..., -1:] > 0).float()
             action[..., :3] = (action[..., :3] + approaching * noise.to(action.device)).clamp(-1, 1)
+        if yaw_noise > 0:  # drawn after the translation's, so the translation noise of a seed stays as it was
+            turn = torch.randn(action[..., 5].shape, generator=generator) * yaw_noise
+            action[..., 5] = (action[..., 5] + turn.to(action.device)).clamp(-1, 1)
         obs, *_, info = env.step(action)
         if bool(info["success"][0]):
             if succeeded_at is None:
