@@ -215,11 +215,13 @@ def estimate_misses(policy, steps: TensorDict, batch: int = 256) -> dict[str, fl
 def yaw_misses(turn: torch.Tensor, label: torch.Tensor, period: float, near: torch.Tensor) -> dict[str, float]:
     """Degrees: the yaw head's miss, ``turn`` (N,) rad against the ``target_yaw_error`` ``label`` (N,) rad, wrapped
     to the label's ``period``: its median size near the target (``near`` (N,) bool) and on all steps, and the
-    median signed miss near it (a bias the servo would follow to the end)."""
+    median signed miss near it (a bias the servo would follow to the end); and the label's own median size near
+    it, the turn the file shows still to make there (a head that says 0 near the target misses by this much)."""
     signed = torch.remainder(turn - label + period / 2, period) - period / 2
     degrees = torch.rad2deg(signed)
     return {"yaw near median": float(degrees[near].abs().median()), "yaw near p90": float(degrees[near].abs().quantile(0.9)),
-            "yaw median": float(degrees.abs().median()), "yaw near signed median": float(degrees[near].median())}
+            "yaw median": float(degrees.abs().median()), "yaw near signed median": float(degrees[near].median()),
+            "yaw label near median": float(torch.rad2deg(label[near]).abs().median())}
 
 
 @contextmanager
@@ -353,7 +355,8 @@ def probe(config: ProbeConfig) -> dict:
             if "yaw near median" in figures:
                 print(f"    the yaw head misses the turn by {figures['yaw near median']:.2f} deg near it (90th "
                       f"percentile {figures['yaw near p90']:.2f}, signed median {figures['yaw near signed median']:+.2f}),"
-                      f" {figures['yaw median']:.2f} deg on all steps")
+                      f" {figures['yaw median']:.2f} deg on all steps; the label turns by "
+                      f"{figures['yaw label near median']:.2f} deg near it")
     if config.out is not None:
         atomic_write_json(config.out, result)
     return result

@@ -200,6 +200,7 @@ def test_the_yaw_miss_wraps_at_the_bodys_symmetry_and_keeps_its_sign():
     assert figures["yaw near median"] == pytest.approx(1.5, abs=1e-4)
     assert figures["yaw near signed median"] == pytest.approx(0.0, abs=1e-4)  # -2, 0 and +1.5: the middle one
     assert figures["yaw median"] == pytest.approx(1.5, abs=1e-4)
+    assert figures["yaw label near median"] == pytest.approx(44.0, abs=1e-4)  # 46, 44 and 1 near the target
     biased = yaw_misses(label + math.radians(1.0), label, period, near)
     assert biased["yaw near signed median"] == pytest.approx(1.0, abs=1e-4)
     assert yaw_misses(label, label, period, near)["yaw near p90"] == pytest.approx(0.0, abs=1e-4)
