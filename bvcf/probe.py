@@ -62,6 +62,7 @@ from bvcf.seeds import VALIDATION_SEEDS
 from bvcf.files import atomic_write_json
 from bvcf.tasks import make_task
 from bvcf.tasks.experts import EXPERTS, run_expert_episode
+from bvcf.tasks.experts.pick_place import wrap_angle
 
 INPUT_GROUPS = {"image": ("rgb", "depth"), "arm state": ("qpos", "qvel", "tcp_pose")}
 """the observation keys swapped together, by the name the report gives them"""
@@ -217,8 +218,7 @@ def yaw_misses(turn: torch.Tensor, label: torch.Tensor, period: float, near: tor
     to the label's ``period``: its median size near the target (``near`` (N,) bool) and on all steps, and the
     median signed miss near it (a bias the servo would follow to the end); and the label's own median size near
     it, the turn the file shows still to make there (a head that says 0 near the target misses by this much)."""
-    signed = torch.remainder(turn - label + period / 2, period) - period / 2
-    degrees = torch.rad2deg(signed)
+    degrees = torch.rad2deg(wrap_angle(turn - label, period))
     return {"yaw near median": float(degrees[near].abs().median()), "yaw near p90": float(degrees[near].abs().quantile(0.9)),
             "yaw median": float(degrees.abs().median()), "yaw near signed median": float(degrees[near].median()),
             "yaw label near median": float(torch.rad2deg(label[near]).abs().median())}
