@@ -57,6 +57,7 @@ from tqdm import tqdm
 from bvcf.checkpoint import load_policy
 from bvcf.cli import run_command
 from bvcf.data.demonstrations import CONTROL_MODE
+from bvcf.data.dataset import rolled
 from bvcf.envs import POLICY_CAMERA_SIZE, flatten_observation
 from bvcf.seeds import VALIDATION_SEEDS
 from bvcf.files import atomic_write_json
@@ -192,13 +193,15 @@ def estimate_misses(policy, steps: TensorDict, batch: int = 256) -> dict[str, fl
         raise ValueError("--estimate-miss needs the scaffold's target_position label; this task's files have none")
     obs, label = steps["observation"], steps["target_position"].float()
     with_yaw = inner.yaw_head is not None and "target_yaw_error" in steps.keys()
-    estimate, servo, turn = [], [], []
+    estimate, servo, turn, roll_response = [], [], [], []
     for start in range(0, steps.batch_size[0], batch):
-        seen = inner._perceive(obs[start:start + batch])
+        chunk = obs[start:start + batch]
+        seen = inner._perceive(chunk)
         estimate.append(seen["estimate"])
         servo.append(seen["estimate"] + seen["offset"])
         if with_yaw:
             turn.append(seen["yaw_turn"])
+            roll_response.append(yaw_roll_response(inner, chunk))
     miss, servo_miss = ((torch.cat(points) - label)[:, :2].norm(dim=-1) * 1000.0 for points in (estimate, servo))
     height = obs["tcp_pose"][:, 2].float() - label[:, 2]
     near = (height >= 0) & (height <= NEAR_TARGET)
@@ -210,16 +213,41 @@ def estimate_misses(policy, steps: TensorDict, batch: int = 256) -> dict[str, fl
     if with_yaw:
         figures.update(yaw_misses(torch.cat(turn), steps["target_yaw_error"].float().reshape(-1),
                                   inner.yaw_head.period, near))
+        figures["yaw near roll response"] = float(torch.cat(roll_response)[near].median())
     return figures
+
+
+ROLL_PROBE_DEG = 3.0
+"""degrees the probe turns the wrist picture about the line of sight each way: ``strong``'s camera turn"""
+
+
+def yaw_roll_response(inner, obs: TensorDict) -> torch.Tensor:
+    """(N,) degrees of the yaw head's estimate per degree of a turn of the wrist picture about the line of sight
+    (:func:`bvcf.data.dataset.rolled`, +-:data:`ROLL_PROBE_DEG`, the extrinsics kept): a turned camera turns the
+    hole and the held body in the picture alike and leaves the turn still to make as it was, so an estimate that
+    reads the pair gives 0 and one that reads the hole's outline alone about 1 in size."""
+    turns = []
+    for degrees in (ROLL_PROBE_DEG, -ROLL_PROBE_DEG):
+        turned = obs.clone(False)
+        turned["rgb"], turned["depth"] = rolled(obs["rgb"], obs["depth"], obs["intrinsic"],
+                                                torch.full((obs.batch_size[0],), degrees))
+        turns.append(inner._perceive(turned)["yaw_turn"])
+    period = inner.yaw_head.period
+    return torch.rad2deg(wrap_angle(turns[0] - turns[1], period)) / (2 * ROLL_PROBE_DEG)
 
 
 def yaw_misses(turn: torch.Tensor, label: torch.Tensor, period: float, near: torch.Tensor) -> dict[str, float]:
     """Degrees: the yaw head's miss, ``turn`` (N,) rad against the ``target_yaw_error`` ``label`` (N,) rad, wrapped
     to the label's ``period``: its median size near the target (``near`` (N,) bool) and on all steps, and the
     median signed miss near it (a bias the servo would follow to the end); and the label's own median size near
-    it, the turn the file shows still to make there (a head that says 0 near the target misses by this much)."""
+    it, the turn the file shows still to make there (a head that says 0 near the target misses by this much); and
+    the head's gain near it, the least-squares slope of its turn on the label's (1: it sees the whole turn, 0:
+    none of it), the scale of :func:`yaw_roll_response`."""
     degrees = torch.rad2deg(wrap_angle(turn - label, period))
-    return {"yaw near median": float(degrees[near].abs().median()), "yaw near p90": float(degrees[near].abs().quantile(0.9)),
+    shown = label[near].double()
+    seen = shown + wrap_angle(turn[near] - label[near], period).double()  # the turn, as the nearest pose to the label's
+    gain = float((seen * shown).sum() / (shown * shown).sum().clamp(min=1e-12))
+    return {"yaw near gain": gain, "yaw near median": float(degrees[near].abs().median()), "yaw near p90": float(degrees[near].abs().quantile(0.9)),
             "yaw median": float(degrees.abs().median()), "yaw near signed median": float(degrees[near].median()),
             "yaw label near median": float(torch.rad2deg(label[near]).abs().median())}
 

@@ -190,6 +190,10 @@ class TrainConfig:
     level; 0: off"""
     augment_shading: float = 0.0
     """largest relative brightness change of a random linear ramp across the image, a tilted light, in [0, 1)"""
+    augment_roll: float = 0.0
+    """degrees, in [0, 45]: each training window's wrist picture is turned about the line of sight by U[-this,
+    this], the extrinsics and labels kept (bvcf.data.dataset.rolled), as a camera turned on its mount shows the
+    scene; strong turns each camera by 3 degrees about a random axis. 0: off"""
     seed: int = 0
     device: str = "cpu"
     run_dir: Path = Path("runs/train")
@@ -318,7 +322,7 @@ has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_yaw_noise",
                          "demo_hold_steps",
                          "epochs", "batch_size", "window", "augment_shift", "augment_gain",
-                         "augment_color", "augment_shading", "augment_sensor_noise", "dagger_rounds", "dagger_episodes",
+                         "augment_color", "augment_shading", "augment_sensor_noise", "augment_roll", "dagger_rounds", "dagger_episodes",
                          "dagger_epochs", "dagger_level", "dagger_lr", "dagger_labels", "dagger_augment_calibration",
                          "dagger_from", "no_scaffold", "scaffold_parts", "lr_schedule", "weight_average",
                          "eval_every")
@@ -651,6 +655,8 @@ def check_config(config: TrainConfig) -> None:
     if not 0 <= config.augment_sensor_noise <= 10:
         raise ValueError(f"--augment-sensor-noise must be in [0, 10] (1: strong's sensor noise at most), got "
                          f"{config.augment_sensor_noise}")
+    if not 0 <= config.augment_roll <= 45:
+        raise ValueError(f"--augment-roll must be in [0, 45] degrees, got {config.augment_roll}")
     if not config.allow_test_seeds:
         check_not_test_seeds(config.eval_seed_start, config.eval_episodes)
     if not (config.lr > 0 and math.isfinite(config.lr)):
@@ -713,6 +719,8 @@ def train(config: TrainConfig) -> dict:
         identity["lighting_augmentation"] = lighting
     if config.augment_sensor_noise > 0:  # the sensors' noise is part of the data too
         identity["sensor_noise_augmentation"] = config.augment_sensor_noise
+    if config.augment_roll > 0:  # so is the pictures' turn
+        identity["roll_augmentation"] = config.augment_roll
     shares = demo_shares(config)
     identity["demonstrations"] = [dict(level=level, episodes=episodes) for level, episodes, _ in shares]
     if config.demo_yaw_noise > 0 and config.demo_path is None:  # other episodes than the default's
@@ -813,7 +821,7 @@ def train(config: TrainConfig) -> dict:
             batch = buffer.sample().reshape(config.batch_size, window).to(config.device)
             batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator, **lighting,
                                            calibration=config.dagger_augment_calibration if phase else (0.0, 0.0),
-                                           sensor_noise=config.augment_sensor_noise)
+                                           sensor_noise=config.augment_sensor_noise, roll=config.augment_roll)
             terms = loss_module(batch)
             for name, value in terms.items():
                 if not torch.isfinite(value):

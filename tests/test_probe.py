@@ -204,3 +204,40 @@ def test_the_yaw_miss_wraps_at_the_bodys_symmetry_and_keeps_its_sign():
     biased = yaw_misses(label + math.radians(1.0), label, period, near)
     assert biased["yaw near signed median"] == pytest.approx(1.0, abs=1e-4)
     assert yaw_misses(label, label, period, near)["yaw near p90"] == pytest.approx(0.0, abs=1e-4)
+    assert yaw_misses(label, label, period, near)["yaw near gain"] == pytest.approx(1.0, abs=1e-6)
+    small = torch.deg2rad(torch.tensor([2.0, -1.0, 0.5, 3.0]))
+    assert yaw_misses(small / 2, small, period, near)["yaw near gain"] == pytest.approx(0.5, abs=1e-6)
+    assert yaw_misses(small * 0, small, period, near)["yaw near gain"] == pytest.approx(0.0, abs=1e-6)
+    # a quarter turn off is the same pose: it is seen as the label's, not as a gain of its own
+    assert yaw_misses(small + period, small, period, near)["yaw near gain"] == pytest.approx(1.0, abs=1e-5)
+
+
+def test_the_roll_response_is_one_for_a_head_that_reads_the_pictures_turn_and_zero_for_one_that_does_not():
+    """``yaw near roll response``: turning the whole picture turns what a head reading outlines sees one for one
+    (in size), and a head that sees no turn in the picture answers nothing."""
+    from types import SimpleNamespace
+
+    from bvcf.probe import yaw_roll_response
+
+    size = 64
+    rgb = torch.zeros(3, size, size, 3, dtype=torch.uint8)
+    rgb[:, 30:34, 8:56] = 255  # a bar through the principal point, its long side along the image's u axis
+    intrinsic = torch.eye(3).expand(3, 3, 3).clone()
+    intrinsic[..., 0, 2], intrinsic[..., 1, 2] = 32.0, 32.0
+    obs = TensorDict(rgb=rgb, depth=torch.zeros(3, size, size, 1, dtype=torch.int16), intrinsic=intrinsic,
+                     batch_size=[3])
+
+    def orientation(o):  # rad: the bright pixels' principal axis, from their second moments
+        out = []
+        for image in o["rgb"][..., 0]:
+            v, u = (image > 100).nonzero().double().T
+            du, dv = u - u.mean(), v - v.mean()
+            out.append(0.5 * torch.atan2(2 * (du * dv).mean(), (du * du).mean() - (dv * dv).mean()))
+        return torch.stack(out)
+
+    reader = SimpleNamespace(yaw_head=SimpleNamespace(period=math.pi / 2),
+                             _perceive=lambda o: {"yaw_turn": orientation(o)})
+    blind = SimpleNamespace(yaw_head=SimpleNamespace(period=math.pi / 2),
+                            _perceive=lambda o: {"yaw_turn": torch.zeros(o.batch_size[0])})
+    assert yaw_roll_response(reader, obs).abs().sub(1.0).abs().max() < 0.15
+    assert yaw_roll_response(blind, obs).abs().max() == 0

@@ -593,6 +593,62 @@ def test_the_calibration_augmentation_reports_a_turned_and_moved_camera_and_keep
             check_calibration("--x", bad)
 
 
+def test_the_roll_augmentation_shows_the_picture_of_a_camera_turned_about_its_line_of_sight(tmp_path):
+    """``--augment-roll``: the wrist picture rolled by an angle is the one the simulator renders with the camera
+    turned by that angle about its optical axis (much nearer it than the picture unturned or turned the other
+    way); one turn per window within the range; every other draw as without it; a range out of bounds refused."""
+    import gymnasium as gym
+    import sapien
+
+    import bvcf.tasks  # noqa: F401  (registers the tasks)
+    from bvcf.data.dataset import augment, rolled
+    from bvcf.tasks.disturbances.scene import rotation_about
+
+    env = gym.make("UR5ePegInsertion-v1", obs_mode="rgbd", camera_width=64, camera_height=64)
+    obs, _ = env.reset(seed=0)
+
+    def wrist(o):
+        return (o["sensor_data"]["wrist_camera"]["rgb"].clone(), o["sensor_data"]["wrist_camera"]["depth"].clone(),
+                o["sensor_param"]["wrist_camera"]["intrinsic_cv"].clone())
+
+    rgb, depth, intrinsic = wrist(obs)
+    camera = env.unwrapped.scene.sensors["wrist_camera"].camera._render_cameras[0]
+    nominal = torch.as_tensor(camera.get_local_pose().to_transformation_matrix(), dtype=torch.float64)
+    for degrees in (4.0, -4.0):
+        turn = torch.eye(4, dtype=torch.float64)  # about SAPIEN's camera x axis, the line of sight
+        turn[:3, :3] = rotation_about(torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64), math.radians(degrees))
+        camera.set_local_pose(sapien.Pose((nominal @ turn).numpy()))
+        env.unwrapped.scene.sensors["wrist_camera"].camera._cached_local_pose = None
+        seen_rgb, seen_depth, _ = wrist(env.unwrapped.get_obs())
+        misses = {}
+        for name, angle in (("same", degrees), ("none", 0.0), ("opposite", -degrees)):
+            turned_rgb, turned_depth = rolled(rgb, depth, intrinsic, torch.tensor([angle]))
+            misses[name] = ((turned_depth - seen_depth).abs() > 5).float().mean()
+        assert misses["same"] < 0.6 * misses["none"] and misses["none"] < 0.7 * misses["opposite"], misses
+    env.close()
+
+    b, t, size = 64, 2, 16
+    image = torch.zeros(b, t, size, size, 3, dtype=torch.uint8)
+    image[:, :, 1, 8] = 200  # a bright pixel 7 pixels above the principal point, (8, 8)
+    intrinsic = torch.eye(3).expand(b, t, 3, 3).clone()
+    intrinsic[..., 0, 2], intrinsic[..., 1, 2] = 8.0, 8.0
+    frames = TensorDict(dict(rgb=image, depth=torch.zeros(b, t, size, size, 1, dtype=torch.int16),
+                             intrinsic=intrinsic), batch_size=[b, t])
+    plain = augment(frames, 0, torch.Generator().manual_seed(0))
+    out = augment(frames, 0, torch.Generator().manual_seed(0), roll=20.0)
+    assert torch.equal(out["intrinsic"], plain["intrinsic"])
+    columns = set()
+    for i in range(b):
+        frames_i = out["rgb"][i, :, :, :, 0]
+        assert (frames_i == frames_i[0]).all()  # one turn per window
+        rows, cols = (frames_i[0] > 100).nonzero().float().T  # nearest-neighbour may show the pixel twice
+        assert len(cols) >= 1 and abs(cols.mean() + 0.5 - 8.0) <= 7.5 * math.sin(math.radians(20.0)) + 1
+        columns.add(round(float(cols.mean()), 1))
+    assert len(columns) > 3
+    with pytest.raises(ValueError, match="augment-roll"):
+        check_config(TrainConfig(augment_roll=50.0, run_dir=tmp_path))
+
+
 def test_a_variant_changes_a_closed_loop_field_of_a_trained_checkpoint_and_nothing_else(demos, tmp_path):
     """``python -m bvcf.variant``: the variant loads with the field changed and the same weights, records what it
     came from; a field that shapes the model, a bad value, no field and overwriting the source are refused."""

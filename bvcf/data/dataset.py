@@ -181,7 +181,8 @@ def window_buffer(steps: TensorDict | Sequence[TensorDict], window: int, batch_w
 
 def augment(observation: TensorDict, max_shift: int, generator: torch.Generator | None = None,
             gain: float = 0.2, color: float = 0.0, shading: float = 0.0,
-            calibration: tuple[float, float] = (0.0, 0.0), sensor_noise: float = 0.0) -> TensorDict:
+            calibration: tuple[float, float] = (0.0, 0.0), sensor_noise: float = 0.0,
+            roll: float = 0.0) -> TensorDict:
     """Random shift of the wrist RGB-D and a random change of the RGB's lighting, one draw per window ((B, T, ...)
     batches share it over T). Lighting, on 0-255 values: ``gain`` scales the whole picture by 1 + U[-gain, gain]
     (with a bias of U[-20, 20]), ``color`` each channel by 1 + U[-color, color] (a coloured light), ``shading`` by
@@ -189,22 +190,17 @@ def augment(observation: TensorDict, max_shift: int, generator: torch.Generator 
     tilted key light); each in [0, 1). ``calibration`` (degrees, mm): the reported extrinsics are miscalibrated
     (:func:`miscalibrated`), the picture left as it was. ``sensor_noise`` (>= 0): each window's depth and wrist
     wrench get ``strong``'s depth noise, dropouts and wrench noise scaled by U[0, sensor_noise], on top of what
-    they carry, so that how noisy the sensors are does not tell which level a demonstration was drawn at."""
+    they carry, so that how noisy the sensors are does not tell which level a demonstration was drawn at.
+    ``roll`` (degrees, >= 0): each window's pictures are turned about the line of sight by U[-roll, roll]
+    (:func:`rolled`), the extrinsics left nominal, as a camera turned about its axis reports them."""
     rgb, depth = observation["rgb"], observation["depth"]
     b = rgb.shape[0]
     height, width = rgb.shape[-3:-1]
     shifts = torch.randint(-max_shift, max_shift + 1, (b, 2), generator=generator)
     # clamping the crop's indices to the image is replicate padding, done in the images' own dtypes
-    rows = (shifts[:, 1, None] + torch.arange(height)).clamp(0, height - 1)
-    cols = (shifts[:, 0, None] + torch.arange(width)).clamp(0, width - 1)
-    batch = torch.arange(b)[:, None, None]
-
-    def cropped(image):  # (B, ..., H, W, C): advanced indices first, (B, H, W, ..., C), then back in place
-        crop = image.movedim(-3, 1).movedim(-2, 2)[batch, rows[:, :, None], cols[:, None, :]]
-        n = image.dim()
-        return crop.permute(0, *range(3, n - 1), 1, 2, n - 1)
-
-    rgb_out, depth_out = cropped(rgb), cropped(depth)
+    rows = (shifts[:, 1, None] + torch.arange(height)).clamp(0, height - 1)[:, :, None]
+    cols = (shifts[:, 0, None] + torch.arange(width)).clamp(0, width - 1)[:, None, :]
+    rgb_out, depth_out = remapped(rgb, rows, cols), remapped(depth, rows, cols)
     intrinsic = observation["intrinsic"].clone()
     offset = shifts.to(intrinsic.dtype).view((b,) + (1,) * (intrinsic.dim() - 3) + (2,))
     intrinsic[..., 0, 2] -= offset[..., 0]
@@ -214,10 +210,45 @@ def augment(observation: TensorDict, max_shift: int, generator: torch.Generator 
     out["rgb"], out["depth"], out["intrinsic"] = rgb_out, depth_out, intrinsic
     if any(calibration):  # drawn after the lighting, so that a run without it draws what it drew before
         out["extrinsic"] = miscalibrated(observation["extrinsic"], generator, *calibration)
-    if sensor_noise > 0:  # drawn last, so that a run without it draws what it drew before
+    if sensor_noise > 0:  # drawn after the calibration, so that a run without it draws what it drew before
         out["depth"], out["ft_wrench"] = noisier_sensors(out["depth"], observation["ft_wrench"], generator,
                                                          sensor_noise)
+    if roll > 0:  # drawn last, so that a run without it draws what it drew before
+        angle = roll * (2 * torch.rand(b, generator=generator, dtype=torch.float64) - 1)
+        out["rgb"], out["depth"] = rolled(out["rgb"], out["depth"], out["intrinsic"], angle)
     return out
+
+
+def remapped(image: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+    """``image`` (B, ..., H, W, C) read at the pixel indices ``rows`` and ``cols`` (long, each broadcasting to
+    (B, H, W), in the image), the same for every middle dimension: a crop, a rotation, nearest-neighbour."""
+    batch = torch.arange(image.shape[0])[:, None, None]
+    # advanced indices first, (B, H, W, ..., C), then back in place
+    out = image.movedim(-3, 1).movedim(-2, 2)[batch, rows, cols]
+    n = image.dim()
+    return out.permute(0, *range(3, n - 1), 1, 2, n - 1)
+
+
+def rolled(rgb: torch.Tensor, depth: torch.Tensor, intrinsic: torch.Tensor,
+           degrees: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pictures ``rgb`` (B, ..., H, W, 3) and ``depth`` (B, ..., H, W, 1) as the camera would take them
+    turned by ``degrees`` (B,) about its optical axis (positive: from its x axis towards its y axis, OpenCV's
+    camera frame), one turn per row about the principal point of its first ``intrinsic`` (B, ..., 3, 3);
+    nearest-neighbour, the border repeated. The extrinsics are left alone: this is a calibration error's turn
+    about the line of sight, which the task's ``camera_rotation_jitter_deg`` gives a wrist camera looking down,
+    and which no picture of a level scene shows apart from a turn of the scene."""
+    b, height, width = rgb.shape[0], rgb.shape[-3], rgb.shape[-2]
+    principal = intrinsic.reshape(b, -1, 3, 3)[:, 0, :2, 2].double()  # (B, 2): u, v
+    angle = torch.deg2rad(degrees.double())[:, None, None]
+    # a point at camera angle a shows at a - turn: each output pixel reads the input at its centre turned back
+    du = torch.arange(width, dtype=torch.float64)[None, None, :] + 0.5 - principal[:, 0, None, None]
+    dv = torch.arange(height, dtype=torch.float64)[None, :, None] + 0.5 - principal[:, 1, None, None]
+    cos, sin = torch.cos(angle), torch.sin(angle)
+    u = principal[:, 0, None, None] + cos * du - sin * dv
+    v = principal[:, 1, None, None] + sin * du + cos * dv
+    cols = u.floor().long().clamp(0, width - 1)
+    rows = v.floor().long().clamp(0, height - 1)
+    return remapped(rgb, rows, cols), remapped(depth, rows, cols)
 
 
 def noisier_sensors(depth: torch.Tensor, wrench: torch.Tensor, generator: torch.Generator | None,
