@@ -193,27 +193,28 @@ def estimate_misses(policy, steps: TensorDict, batch: int = 256) -> dict[str, fl
         raise ValueError("--estimate-miss needs the scaffold's target_position label; this task's files have none")
     obs, label = steps["observation"], steps["target_position"].float()
     with_yaw = inner.yaw_head is not None and "target_yaw_error" in steps.keys()
-    estimate, servo, turn, roll_response = [], [], [], []
-    for start in range(0, steps.batch_size[0], batch):
-        chunk = obs[start:start + batch]
-        seen = inner._perceive(chunk)
-        estimate.append(seen["estimate"])
-        servo.append(seen["estimate"] + seen["offset"])
-        if with_yaw:
-            turn.append(seen["yaw_turn"])
-            roll_response.append(yaw_roll_response(inner, chunk))
-    miss, servo_miss = ((torch.cat(points) - label)[:, :2].norm(dim=-1) * 1000.0 for points in (estimate, servo))
     height = obs["tcp_pose"][:, 2].float() - label[:, 2]
     near = (height >= 0) & (height <= NEAR_TARGET)
     if not bool(near.any()):
         raise ValueError(f"no recorded step has the TCP within {NEAR_TARGET * 1000:.0f} mm above the target")
+    estimate, servo, turn = [], [], []
+    for start in range(0, steps.batch_size[0], batch):
+        seen = inner._perceive(obs[start:start + batch])
+        estimate.append(seen["estimate"])
+        servo.append(seen["estimate"] + seen["offset"])
+        if with_yaw:
+            turn.append(seen["yaw_turn"])
+    miss, servo_miss = ((torch.cat(points) - label)[:, :2].norm(dim=-1) * 1000.0 for points in (estimate, servo))
     figures = {"near steps": int(near.sum()), "estimate near median": float(miss[near].median()),
                "estimate near p90": float(miss[near].quantile(0.9)), "estimate median": float(miss.median()),
                "servo target near median": float(servo_miss[near].median())}
     if with_yaw:
         figures.update(yaw_misses(torch.cat(turn), steps["target_yaw_error"].float().reshape(-1),
                                   inner.yaw_head.period, near))
-        figures["yaw near roll response"] = float(torch.cat(roll_response)[near].median())
+        near_obs = obs[near]  # the figure is read near the target alone: the turned pictures are only made there
+        response = [yaw_roll_response(inner, near_obs[start:start + batch])
+                    for start in range(0, near_obs.batch_size[0], batch)]
+        figures["yaw near roll response"] = float(torch.cat(response).median())
     return figures
 
 
@@ -243,9 +244,10 @@ def yaw_misses(turn: torch.Tensor, label: torch.Tensor, period: float, near: tor
     it, the turn the file shows still to make there (a head that says 0 near the target misses by this much); and
     the head's gain near it, the least-squares slope of its turn on the label's (1: it sees the whole turn, 0:
     none of it), the scale of :func:`yaw_roll_response`."""
-    degrees = torch.rad2deg(wrap_angle(turn - label, period))
+    signed = wrap_angle(turn - label, period)
+    degrees = torch.rad2deg(signed)
     shown = label[near].double()
-    seen = shown + wrap_angle(turn[near] - label[near], period).double()  # the turn, as the nearest pose to the label's
+    seen = shown + signed[near].double()  # the turn, as the nearest pose to the label's
     gain = float((seen * shown).sum() / (shown * shown).sum().clamp(min=1e-12))
     return {"yaw near gain": gain, "yaw near median": float(degrees[near].abs().median()), "yaw near p90": float(degrees[near].abs().quantile(0.9)),
             "yaw median": float(degrees.abs().median()), "yaw near signed median": float(degrees[near].median()),
