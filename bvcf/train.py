@@ -194,6 +194,12 @@ class TrainConfig:
     """degrees, in [0, 45]: each training window's wrist picture is turned about the line of sight by U[-this,
     this], the extrinsics and labels kept (bvcf.data.dataset.rolled), as a camera turned on its mount shows the
     scene; strong turns each camera by 3 degrees about a random axis. 0: off"""
+    augment_calibration: tuple[float, float] = (0.0, 0.0)
+    """DEGREES MM: each training window of every phase reports its camera extrinsics turned by up to DEGREES about a
+    random axis and moved by up to MM, the picture unchanged (bvcf.data.dataset.miscalibrated), as strong's
+    calibration error (3 degrees, 8 mm) does; --dagger-augment-calibration, where given, replaces it in the DAgger
+    phases. A turned camera moves the difference of two back-projected points by its angle times their distance,
+    so this trains an estimate from points near each other. 0 0: none"""
     seed: int = 0
     device: str = "cpu"
     run_dir: Path = Path("runs/train")
@@ -270,6 +276,13 @@ DEFAULT_RECIPE = dict(lr=3e-4, batch_size=16)
 """--lr and --batch-size where neither the command line nor the method's ``training_defaults`` give them"""
 
 
+def phase_calibration(config: TrainConfig, phase: int) -> tuple[float, float]:
+    """(degrees, mm): the calibration error phase ``phase``'s training windows report (0: the demonstrations')."""
+    if phase and any(config.dagger_augment_calibration):
+        return tuple(config.dagger_augment_calibration)
+    return tuple(config.augment_calibration)
+
+
 def lighting_augmentation(config: TrainConfig) -> dict[str, float]:
     """The lighting ranges of ``augment`` a run trains with (--augment-gain, --augment-color, --augment-shading)."""
     return dict(gain=config.augment_gain, color=config.augment_color, shading=config.augment_shading)
@@ -322,7 +335,8 @@ has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_yaw_noise",
                          "demo_hold_steps",
                          "epochs", "batch_size", "window", "augment_shift", "augment_gain",
-                         "augment_color", "augment_shading", "augment_sensor_noise", "augment_roll", "dagger_rounds", "dagger_episodes",
+                         "augment_color", "augment_shading", "augment_sensor_noise", "augment_roll",
+                         "augment_calibration", "dagger_rounds", "dagger_episodes",
                          "dagger_epochs", "dagger_level", "dagger_lr", "dagger_labels", "dagger_augment_calibration",
                          "dagger_from", "no_scaffold", "scaffold_parts", "lr_schedule", "weight_average",
                          "eval_every")
@@ -631,6 +645,11 @@ def check_config(config: TrainConfig) -> None:
         refuse_unless_method_can(config.method, "masks_action_labels",
                                  f"--dagger-labels {config.dagger_labels}: {config.method}'s loss has no term to "
                                  "learn a state's labels without its command; methods whose loss has")
+    check_calibration("--augment-calibration", config.augment_calibration)
+    if any(config.augment_calibration):
+        refuse_unless_method_can(config.method, "reads_extrinsics",
+                                 f"--augment-calibration: {config.method} does not read the camera extrinsics, so a "
+                                 "calibration error changes nothing it does; methods that read them")
     check_calibration("--dagger-augment-calibration", config.dagger_augment_calibration)
     if any(config.dagger_augment_calibration):
         if not config.dagger_rounds:
@@ -721,6 +740,8 @@ def train(config: TrainConfig) -> dict:
         identity["sensor_noise_augmentation"] = config.augment_sensor_noise
     if config.augment_roll > 0:  # so is the pictures' turn
         identity["roll_augmentation"] = config.augment_roll
+    if any(config.augment_calibration):  # and what the reported extrinsics say
+        identity["calibration_augmentation"] = list(config.augment_calibration)
     shares = demo_shares(config)
     identity["demonstrations"] = [dict(level=level, episodes=episodes) for level, episodes, _ in shares]
     if config.demo_yaw_noise > 0 and config.demo_path is None:  # other episodes than the default's
@@ -820,7 +841,7 @@ def train(config: TrainConfig) -> dict:
         while step < end:
             batch = buffer.sample().reshape(config.batch_size, window).to(config.device)
             batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator, **lighting,
-                                           calibration=config.dagger_augment_calibration if phase else (0.0, 0.0),
+                                           calibration=phase_calibration(config, phase),
                                            sensor_noise=config.augment_sensor_noise, roll=config.augment_roll)
             terms = loss_module(batch)
             for name, value in terms.items():

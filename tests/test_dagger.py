@@ -143,8 +143,9 @@ def test_a_round_that_teaches_targets_alone_keeps_its_commands_out_of_the_action
                                                                                       monkeypatch):
     """``--dagger-labels targets``: the demonstrations' steps stay labelled with their commands, the round's are
     marked unlabelled for the action loss; the option is refused without rounds, for a method whose loss cannot
-    honour it, and with an unknown value. ``--dagger-augment-calibration`` miscalibrates the rounds' windows
-    alone, and is refused without rounds and for a method that never reads the extrinsics."""
+    honour it, and with an unknown value. ``--dagger-augment-calibration`` miscalibrates the rounds' windows in
+    place of ``--augment-calibration``, which miscalibrates phase 0's; both are refused for a method that never
+    reads the extrinsics, the rounds' without rounds."""
     import bvcf.train as training
     from bvcf.checkpoint import load_policy
     from bvcf.model.policy import BVCFPolicy
@@ -164,15 +165,23 @@ def test_a_round_that_teaches_targets_alone_keeps_its_commands_out_of_the_action
     monkeypatch.setattr(training, "augment", augmenting)
     config = TrainConfig(demo_path=noisy_demos, camera_size=32, epochs=1, batch_size=8, window=4, run_dir=tmp_path,
                          eval_episodes=0, dagger_rounds=1, dagger_episodes=1, dagger_epochs=2,
-                         dagger_labels="targets", dagger_augment_calibration=(3.0, 8.0))
+                         dagger_labels="targets", dagger_augment_calibration=(3.0, 8.0), augment_calibration=(2.0, 4.0))
     train(config)
     phase_zero = [labels for labels in seen if labels is None]
     rounds = torch.cat([labels.flatten() for labels in seen if labels is not None])
     assert phase_zero and len(phase_zero) < len(seen)
     assert rounds.any() and not rounds.all()  # the demonstrations' windows and the round's, side by side
-    # phase 0 trained as without the option; the round's phase on miscalibrated windows
-    assert calibrations == [(0.0, 0.0)] * len(phase_zero) + [(3.0, 8.0)] * (len(seen) - len(phase_zero))
-    assert load_policy(tmp_path / "checkpoint.pt")[1]["dagger"]["augment_calibration"] == [3.0, 8.0]
+    # phase 0 on windows miscalibrated by its own option; the round's phase by the round's
+    assert calibrations == [(2.0, 4.0)] * len(phase_zero) + [(3.0, 8.0)] * (len(seen) - len(phase_zero))
+    identity = load_policy(tmp_path / "checkpoint.pt")[1]
+    assert identity["dagger"]["augment_calibration"] == [3.0, 8.0]
+    assert identity["calibration_augmentation"] == [2.0, 4.0]
+    assert training.phase_calibration(dataclasses.replace(config, dagger_augment_calibration=(0.0, 0.0)), 1) == \
+        (2.0, 4.0)  # without the rounds' own, every phase gets the run's
+    with pytest.raises(ValueError, match="--augment-calibration: dvs does not read the camera extrinsics"):
+        check_config(dataclasses.replace(config, method="dvs", dagger_augment_calibration=(0.0, 0.0)))
+    with pytest.raises(ValueError, match="--augment-calibration takes DEGREES MM"):
+        check_config(dataclasses.replace(config, augment_calibration=(50.0, 8.0)))
     with pytest.raises(ValueError, match="--dagger-augment-calibration augments the DAgger phases"):
         check_config(dataclasses.replace(config, dagger_rounds=0, dagger_labels="commands"))
     with pytest.raises(ValueError, match="dvs does not read the camera extrinsics.*bvcf, static_attention"):
