@@ -194,6 +194,11 @@ class TrainConfig:
     """degrees, in [0, 45]: each training window's wrist picture is turned about the line of sight by U[-this,
     this], the extrinsics and labels kept (bvcf.data.dataset.rolled), as a camera turned on its mount shows the
     scene; strong turns each camera by 3 degrees about a random axis. 0: off"""
+    augment_turn: float = 0.0
+    """degrees, in [0, 45]: each training window's wrist picture is the one the camera turned on its mount by
+    U[0, this] about a random axis takes (bvcf.data.dataset.turned), the extrinsics and labels kept, as strong's
+    calibration error turns each camera by 3 degrees: a tilt moves the whole picture, which a head that reads
+    where things lie in the image takes for a moved target. 0: off"""
     augment_calibration: tuple[float, float] = (0.0, 0.0)
     """DEGREES MM: each training window of every phase reports its camera extrinsics turned by up to DEGREES about a
     random axis and moved by up to MM, the picture unchanged (bvcf.data.dataset.miscalibrated), as strong's
@@ -336,7 +341,7 @@ DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "d
                          "demo_hold_steps",
                          "epochs", "batch_size", "window", "augment_shift", "augment_gain",
                          "augment_color", "augment_shading", "augment_sensor_noise", "augment_roll",
-                         "augment_calibration", "dagger_rounds", "dagger_episodes",
+                         "augment_turn", "augment_calibration", "dagger_rounds", "dagger_episodes",
                          "dagger_epochs", "dagger_level", "dagger_lr", "dagger_labels", "dagger_augment_calibration",
                          "dagger_from", "no_scaffold", "scaffold_parts", "lr_schedule", "weight_average",
                          "eval_every")
@@ -676,6 +681,8 @@ def check_config(config: TrainConfig) -> None:
                          f"{config.augment_sensor_noise}")
     if not 0 <= config.augment_roll <= 45:
         raise ValueError(f"--augment-roll must be in [0, 45] degrees, got {config.augment_roll}")
+    if not 0 <= config.augment_turn <= 45:
+        raise ValueError(f"--augment-turn must be in [0, 45] degrees, got {config.augment_turn}")
     if not config.allow_test_seeds:
         check_not_test_seeds(config.eval_seed_start, config.eval_episodes)
     if not (config.lr > 0 and math.isfinite(config.lr)):
@@ -740,6 +747,8 @@ def train(config: TrainConfig) -> dict:
         identity["sensor_noise_augmentation"] = config.augment_sensor_noise
     if config.augment_roll > 0:  # so is the pictures' turn
         identity["roll_augmentation"] = config.augment_roll
+    if config.augment_turn > 0:  # and the camera's turn on its mount
+        identity["turn_augmentation"] = config.augment_turn
     if any(config.augment_calibration):  # and what the reported extrinsics say
         identity["calibration_augmentation"] = list(config.augment_calibration)
     shares = demo_shares(config)
@@ -842,7 +851,8 @@ def train(config: TrainConfig) -> dict:
             batch = buffer.sample().reshape(config.batch_size, window).to(config.device)
             batch["observation"] = augment(batch["observation"], config.augment_shift, augment_generator, **lighting,
                                            calibration=phase_calibration(config, phase),
-                                           sensor_noise=config.augment_sensor_noise, roll=config.augment_roll)
+                                           sensor_noise=config.augment_sensor_noise, roll=config.augment_roll,
+                                           turn=config.augment_turn)
             terms = loss_module(batch)
             for name, value in terms.items():
                 if not torch.isfinite(value):

@@ -649,6 +649,58 @@ def test_the_roll_augmentation_shows_the_picture_of_a_camera_turned_about_its_li
         check_config(TrainConfig(augment_roll=50.0, run_dir=tmp_path))
 
 
+def test_the_turn_augmentation_shows_the_picture_of_a_camera_tilted_on_its_mount(tmp_path):
+    """``--augment-turn``: the wrist picture turned by a rotation is the one the simulator renders with the camera
+    turned on its mount by it, about either horizontal axis of the camera (much nearer it, in colour and depth,
+    than the picture unturned or turned the other way); with no turn every draw is as without the option; a range
+    out of bounds refused."""
+    import gymnasium as gym
+    import sapien
+    from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_matrix
+
+    import bvcf.tasks  # noqa: F401  (registers the tasks)
+    from bvcf.data.dataset import augment, turned
+    from bvcf.tasks.disturbances.scene import rotation_about
+
+    env = gym.make("UR5ePegInsertion-v1", obs_mode="rgbd", camera_width=64, camera_height=64)
+    obs, _ = env.reset(seed=0)
+
+    def wrist(o):
+        return (o["sensor_data"]["wrist_camera"]["rgb"].clone(), o["sensor_data"]["wrist_camera"]["depth"].clone(),
+                o["sensor_param"]["wrist_camera"]["intrinsic_cv"].clone())
+
+    rgb, depth, intrinsic = wrist(obs)
+    camera = env.unwrapped.scene.sensors["wrist_camera"].camera._render_cameras[0]
+    nominal = torch.as_tensor(camera.get_local_pose().to_transformation_matrix(), dtype=torch.float64)
+    # SAPIEN's camera frame (x forward, y left, z up) in OpenCV's (x right, y down, z forward)
+    sapien_to_cv = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]], dtype=torch.float64)
+    for axis in ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)):  # tilts about its horizontal and vertical image axes
+        for degrees in (4.0, -4.0):
+            turn = torch.eye(4, dtype=torch.float64)
+            turn[:3, :3] = rotation_about(torch.tensor(axis, dtype=torch.float64), math.radians(degrees))
+            camera.set_local_pose(sapien.Pose((nominal @ turn).numpy()))
+            env.unwrapped.scene.sensors["wrist_camera"].camera._cached_local_pose = None
+            seen_rgb, seen_depth, _ = wrist(env.unwrapped.get_obs())
+            misses = {}
+            for name, angle in (("same", degrees), ("none", 0.0), ("opposite", -degrees)):
+                cv_axis = sapien_to_cv @ torch.tensor(axis, dtype=torch.float64) * math.radians(angle)
+                turned_rgb, turned_depth = turned(rgb, depth, intrinsic, axis_angle_to_matrix(cv_axis[None]))
+                misses[name] = float(((turned_depth - seen_depth).abs() > 5).float().mean()
+                                     + ((turned_rgb.float() - seen_rgb.float()).abs().amax(-1) > 30).float().mean())
+            assert misses["same"] < 0.5 * misses["none"] and misses["none"] < misses["opposite"], (axis, misses)
+    env.close()
+
+    frames = TensorDict(dict(rgb=rgb[:, None].expand(4, 2, -1, -1, -1).clone(),
+                             depth=depth[:, None].expand(4, 2, -1, -1, -1).clone(),
+                             intrinsic=intrinsic[:, None].expand(4, 2, -1, -1).clone()), batch_size=[4, 2])
+    plain = augment(frames, 2, torch.Generator().manual_seed(0))
+    out = augment(frames, 2, torch.Generator().manual_seed(0), turn=3.0)
+    assert torch.equal(out["intrinsic"], plain["intrinsic"]) and not torch.equal(out["rgb"], plain["rgb"])
+    assert (out["rgb"][:, 0] == out["rgb"][:, 1]).all()  # one turn per window
+    with pytest.raises(ValueError, match="augment-turn"):
+        check_config(TrainConfig(augment_turn=50.0, run_dir=tmp_path))
+
+
 def test_a_variant_changes_a_closed_loop_field_of_a_trained_checkpoint_and_nothing_else(demos, tmp_path):
     """``python -m bvcf.variant``: the variant loads with the field changed and the same weights, records what it
     came from; a field that shapes the model, a bad value, no field and overwriting the source are refused."""

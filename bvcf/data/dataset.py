@@ -182,7 +182,7 @@ def window_buffer(steps: TensorDict | Sequence[TensorDict], window: int, batch_w
 def augment(observation: TensorDict, max_shift: int, generator: torch.Generator | None = None,
             gain: float = 0.2, color: float = 0.0, shading: float = 0.0,
             calibration: tuple[float, float] = (0.0, 0.0), sensor_noise: float = 0.0,
-            roll: float = 0.0) -> TensorDict:
+            roll: float = 0.0, turn: float = 0.0) -> TensorDict:
     """Random shift of the wrist RGB-D and a random change of the RGB's lighting, one draw per window ((B, T, ...)
     batches share it over T). Lighting, on 0-255 values: ``gain`` scales the whole picture by 1 + U[-gain, gain]
     (with a bias of U[-20, 20]), ``color`` each channel by 1 + U[-color, color] (a coloured light), ``shading`` by
@@ -192,7 +192,9 @@ def augment(observation: TensorDict, max_shift: int, generator: torch.Generator 
     wrench get ``strong``'s depth noise, dropouts and wrench noise scaled by U[0, sensor_noise], on top of what
     they carry, so that how noisy the sensors are does not tell which level a demonstration was drawn at.
     ``roll`` (degrees, >= 0): each window's pictures are turned about the line of sight by U[-roll, roll]
-    (:func:`rolled`), the extrinsics left nominal, as a camera turned about its axis reports them."""
+    (:func:`rolled`), the extrinsics left nominal, as a camera turned about its axis reports them. ``turn``
+    (degrees, >= 0): each window's pictures are those of the camera turned on its mount by U[0, turn] about a
+    random axis (:func:`turned`), the extrinsics left nominal, as the task's calibration error turns it."""
     rgb, depth = observation["rgb"], observation["depth"]
     b = rgb.shape[0]
     height, width = rgb.shape[-3:-1]
@@ -216,6 +218,11 @@ def augment(observation: TensorDict, max_shift: int, generator: torch.Generator 
     if roll > 0:  # drawn last, so that a run without it draws what it drew before
         angle = roll * (2 * torch.rand(b, generator=generator, dtype=torch.float64) - 1)
         out["rgb"], out["depth"] = rolled(out["rgb"], out["depth"], out["intrinsic"], angle)
+    if turn > 0:  # drawn after the roll, so that a run without it draws what it drew before
+        axis = unit_vectors(b, generator)
+        angle = math.radians(turn) * torch.rand(b, 1, generator=generator, dtype=torch.float64)
+        out["rgb"], out["depth"] = turned(out["rgb"], out["depth"], out["intrinsic"],
+                                          axis_angle_to_matrix(axis * angle))
     return out
 
 
@@ -233,22 +240,40 @@ def rolled(rgb: torch.Tensor, depth: torch.Tensor, intrinsic: torch.Tensor,
            degrees: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The pictures ``rgb`` (B, ..., H, W, 3) and ``depth`` (B, ..., H, W, 1) as the camera would take them
     turned by ``degrees`` (B,) about its optical axis (positive: from its x axis towards its y axis, OpenCV's
-    camera frame), one turn per row about the principal point of its first ``intrinsic`` (B, ..., 3, 3);
-    nearest-neighbour, the border repeated. The extrinsics are left alone: this is a calibration error's turn
-    about the line of sight, which the task's ``camera_rotation_jitter_deg`` gives a wrist camera looking down,
-    and which no picture of a level scene shows apart from a turn of the scene."""
+    camera frame): :func:`turned` about that axis alone. The extrinsics are left alone: this is a calibration
+    error's turn about the line of sight, which the task's ``camera_rotation_jitter_deg`` gives a wrist camera
+    looking down, and which no picture of a level scene shows apart from a turn of the scene."""
+    axis = torch.zeros(len(degrees), 3, dtype=torch.float64)
+    axis[:, 2] = torch.deg2rad(degrees.double())
+    return turned(rgb, depth, intrinsic, axis_angle_to_matrix(axis))
+
+
+def turned(rgb: torch.Tensor, depth: torch.Tensor, intrinsic: torch.Tensor,
+           rotation: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The pictures ``rgb`` (B, ..., H, W, 3) and ``depth`` (B, ..., H, W, 1, mm) as the camera would take them
+    turned on its mount by ``rotation`` (B, 3, 3), which takes a direction in the turned camera's frame to the
+    camera's own (OpenCV's frames: x right, y down, z forward), about its centre, one turn per row; nearest
+    neighbour through the first ``intrinsic`` (B, ..., 3, 3), the border repeated, each depth the seen point's
+    along the turned axis (0, no return, kept). The extrinsics are left alone, as the task's
+    ``camera_rotation_jitter_deg`` leaves the reported ones: a tilt moves the whole picture by about f x angle
+    pixels, a turn about the line of sight turns it."""
     b, height, width = rgb.shape[0], rgb.shape[-3], rgb.shape[-2]
-    principal = intrinsic.reshape(b, -1, 3, 3)[:, 0, :2, 2].double()  # (B, 2): u, v
-    angle = torch.deg2rad(degrees.double())[:, None, None]
-    # a point at camera angle a shows at a - turn: each output pixel reads the input at its centre turned back
-    du = torch.arange(width, dtype=torch.float64)[None, None, :] + 0.5 - principal[:, 0, None, None]
-    dv = torch.arange(height, dtype=torch.float64)[None, :, None] + 0.5 - principal[:, 1, None, None]
-    cos, sin = torch.cos(angle), torch.sin(angle)
-    u = principal[:, 0, None, None] + cos * du - sin * dv
-    v = principal[:, 1, None, None] + sin * du + cos * dv
+    k = intrinsic.reshape(b, -1, 3, 3)[:, 0].double()
+    fx, fy, cx, cy = k[:, 0, 0, None, None], k[:, 1, 1, None, None], k[:, 0, 2, None, None], k[:, 1, 2, None, None]
+    rotation = rotation.double()
+    # each output pixel's ray in the turned camera, at its centre, taken into the camera's frame
+    x = (torch.arange(width, dtype=torch.float64)[None, None, :] + 0.5 - cx) / fx
+    y = (torch.arange(height, dtype=torch.float64)[None, :, None] + 0.5 - cy) / fy
+    ray = [rotation[:, i, 0, None, None] * x + rotation[:, i, 1, None, None] * y + rotation[:, i, 2, None, None]
+           for i in range(3)]
+    u, v = cx + fx * ray[0] / ray[2], cy + fy * ray[1] / ray[2]
     cols = u.floor().long().clamp(0, width - 1)
     rows = v.floor().long().clamp(0, height - 1)
-    return remapped(rgb, rows, cols), remapped(depth, rows, cols)
+    rgb_out, depth_in = remapped(rgb, rows, cols), remapped(depth, rows, cols)
+    # the point seen at depth z on the ray (x', y', 1) of the camera lies at z / ray_z along the turned one's
+    along = (1.0 / ray[2]).view((b,) + (1,) * (depth.dim() - 4) + (height, width, 1))
+    depth_out = (depth_in.double() * along).round().to(depth.dtype)
+    return rgb_out, depth_out
 
 
 def noisier_sensors(depth: torch.Tensor, wrench: torch.Tensor, generator: torch.Generator | None,
