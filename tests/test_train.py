@@ -593,15 +593,14 @@ def test_the_calibration_augmentation_reports_a_turned_and_moved_camera_and_keep
             check_calibration("--x", bad)
 
 
-def test_the_roll_augmentation_shows_the_picture_of_a_camera_turned_about_its_line_of_sight(tmp_path):
-    """``--augment-roll``: the wrist picture rolled by an angle is the one the simulator renders with the camera
-    turned by that angle about its optical axis (much nearer it than the picture unturned or turned the other
-    way); one turn per window within the range; every other draw as without it; a range out of bounds refused."""
+def wrist_pictures_of_turned_cameras(turns: list[tuple[tuple[float, float, float], float]]):
+    """UR5ePegInsertion-v1's wrist picture at seed 0 as (rgb, depth, intrinsic), and for each (axis, degrees) of
+    ``turns`` the (rgb, depth) SAPIEN renders with the wrist camera turned on its mount by that angle about that
+    axis of SAPIEN's camera frame (x forward, the line of sight; y left; z up)."""
     import gymnasium as gym
     import sapien
 
     import bvcf.tasks  # noqa: F401  (registers the tasks)
-    from bvcf.data.dataset import augment, rolled
     from bvcf.tasks.disturbances.scene import rotation_about
 
     env = gym.make("UR5ePegInsertion-v1", obs_mode="rgbd", camera_width=64, camera_height=64)
@@ -611,21 +610,34 @@ def test_the_roll_augmentation_shows_the_picture_of_a_camera_turned_about_its_li
         return (o["sensor_data"]["wrist_camera"]["rgb"].clone(), o["sensor_data"]["wrist_camera"]["depth"].clone(),
                 o["sensor_param"]["wrist_camera"]["intrinsic_cv"].clone())
 
-    rgb, depth, intrinsic = wrist(obs)
+    unturned = wrist(obs)
     camera = env.unwrapped.scene.sensors["wrist_camera"].camera._render_cameras[0]
     nominal = torch.as_tensor(camera.get_local_pose().to_transformation_matrix(), dtype=torch.float64)
-    for degrees in (4.0, -4.0):
-        turn = torch.eye(4, dtype=torch.float64)  # about SAPIEN's camera x axis, the line of sight
-        turn[:3, :3] = rotation_about(torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64), math.radians(degrees))
+    seen = []
+    for axis, degrees in turns:
+        turn = torch.eye(4, dtype=torch.float64)
+        turn[:3, :3] = rotation_about(torch.tensor(axis, dtype=torch.float64), math.radians(degrees))
         camera.set_local_pose(sapien.Pose((nominal @ turn).numpy()))
         env.unwrapped.scene.sensors["wrist_camera"].camera._cached_local_pose = None
-        seen_rgb, seen_depth, _ = wrist(env.unwrapped.get_obs())
+        seen.append(wrist(env.unwrapped.get_obs())[:2])
+    env.close()
+    return unturned, seen
+
+
+def test_the_roll_augmentation_shows_the_picture_of_a_camera_turned_about_its_line_of_sight(tmp_path):
+    """``--augment-roll``: the wrist picture rolled by an angle is the one the simulator renders with the camera
+    turned by that angle about its optical axis (much nearer it than the picture unturned or turned the other
+    way); one turn per window within the range; every other draw as without it; a range out of bounds refused."""
+    from bvcf.data.dataset import augment, rolled
+
+    turns = [((1.0, 0.0, 0.0), degrees) for degrees in (4.0, -4.0)]  # about the line of sight
+    (rgb, depth, intrinsic), seen = wrist_pictures_of_turned_cameras(turns)
+    for (_, degrees), (seen_rgb, seen_depth) in zip(turns, seen):
         misses = {}
         for name, angle in (("same", degrees), ("none", 0.0), ("opposite", -degrees)):
             turned_rgb, turned_depth = rolled(rgb, depth, intrinsic, torch.tensor([angle]))
             misses[name] = ((turned_depth - seen_depth).abs() > 5).float().mean()
         assert misses["same"] < 0.6 * misses["none"] and misses["none"] < 0.7 * misses["opposite"], misses
-    env.close()
 
     b, t, size = 64, 2, 16
     image = torch.zeros(b, t, size, size, 3, dtype=torch.uint8)
@@ -654,41 +666,23 @@ def test_the_turn_augmentation_shows_the_picture_of_a_camera_tilted_on_its_mount
     turned on its mount by it, about either horizontal axis of the camera (much nearer it, in colour and depth,
     than the picture unturned or turned the other way); with no turn every draw is as without the option; a range
     out of bounds refused."""
-    import gymnasium as gym
-    import sapien
     from mani_skill.utils.geometry.rotation_conversions import axis_angle_to_matrix
 
-    import bvcf.tasks  # noqa: F401  (registers the tasks)
     from bvcf.data.dataset import augment, turned
-    from bvcf.tasks.disturbances.scene import rotation_about
 
-    env = gym.make("UR5ePegInsertion-v1", obs_mode="rgbd", camera_width=64, camera_height=64)
-    obs, _ = env.reset(seed=0)
-
-    def wrist(o):
-        return (o["sensor_data"]["wrist_camera"]["rgb"].clone(), o["sensor_data"]["wrist_camera"]["depth"].clone(),
-                o["sensor_param"]["wrist_camera"]["intrinsic_cv"].clone())
-
-    rgb, depth, intrinsic = wrist(obs)
-    camera = env.unwrapped.scene.sensors["wrist_camera"].camera._render_cameras[0]
-    nominal = torch.as_tensor(camera.get_local_pose().to_transformation_matrix(), dtype=torch.float64)
+    # tilts about the picture's horizontal and vertical axes
+    turns = [(axis, degrees) for axis in ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)) for degrees in (4.0, -4.0)]
+    (rgb, depth, intrinsic), seen = wrist_pictures_of_turned_cameras(turns)
     # SAPIEN's camera frame (x forward, y left, z up) in OpenCV's (x right, y down, z forward)
     sapien_to_cv = torch.tensor([[0.0, -1.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0]], dtype=torch.float64)
-    for axis in ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0)):  # tilts about its horizontal and vertical image axes
-        for degrees in (4.0, -4.0):
-            turn = torch.eye(4, dtype=torch.float64)
-            turn[:3, :3] = rotation_about(torch.tensor(axis, dtype=torch.float64), math.radians(degrees))
-            camera.set_local_pose(sapien.Pose((nominal @ turn).numpy()))
-            env.unwrapped.scene.sensors["wrist_camera"].camera._cached_local_pose = None
-            seen_rgb, seen_depth, _ = wrist(env.unwrapped.get_obs())
-            misses = {}
-            for name, angle in (("same", degrees), ("none", 0.0), ("opposite", -degrees)):
-                cv_axis = sapien_to_cv @ torch.tensor(axis, dtype=torch.float64) * math.radians(angle)
-                turned_rgb, turned_depth = turned(rgb, depth, intrinsic, axis_angle_to_matrix(cv_axis[None]))
-                misses[name] = float(((turned_depth - seen_depth).abs() > 5).float().mean()
-                                     + ((turned_rgb.float() - seen_rgb.float()).abs().amax(-1) > 30).float().mean())
-            assert misses["same"] < 0.5 * misses["none"] and misses["none"] < misses["opposite"], (axis, misses)
-    env.close()
+    for (axis, degrees), (seen_rgb, seen_depth) in zip(turns, seen):
+        misses = {}
+        for name, angle in (("same", degrees), ("none", 0.0), ("opposite", -degrees)):
+            cv_axis = sapien_to_cv @ torch.tensor(axis, dtype=torch.float64) * math.radians(angle)
+            turned_rgb, turned_depth = turned(rgb, depth, intrinsic, axis_angle_to_matrix(cv_axis[None]))
+            misses[name] = float(((turned_depth - seen_depth).abs() > 5).float().mean()
+                                 + ((turned_rgb.float() - seen_rgb.float()).abs().amax(-1) > 30).float().mean())
+        assert misses["same"] < 0.5 * misses["none"] and misses["none"] < misses["opposite"], (axis, misses)
 
     frames = TensorDict(dict(rgb=rgb[:, None].expand(4, 2, -1, -1, -1).clone(),
                              depth=depth[:, None].expand(4, 2, -1, -1, -1).clone(),
