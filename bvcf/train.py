@@ -679,10 +679,9 @@ def check_config(config: TrainConfig) -> None:
     if not 0 <= config.augment_sensor_noise <= 10:
         raise ValueError(f"--augment-sensor-noise must be in [0, 10] (1: strong's sensor noise at most), got "
                          f"{config.augment_sensor_noise}")
-    if not 0 <= config.augment_roll <= 45:
-        raise ValueError(f"--augment-roll must be in [0, 45] degrees, got {config.augment_roll}")
-    if not 0 <= config.augment_turn <= 45:
-        raise ValueError(f"--augment-turn must be in [0, 45] degrees, got {config.augment_turn}")
+    for name in ("roll", "turn"):
+        if not 0 <= getattr(config, f"augment_{name}") <= 45:
+            raise ValueError(f"--augment-{name} must be in [0, 45] degrees, got {getattr(config, f'augment_{name}')}")
     if not config.allow_test_seeds:
         check_not_test_seeds(config.eval_seed_start, config.eval_episodes)
     if not (config.lr > 0 and math.isfinite(config.lr)):

@@ -219,10 +219,8 @@ def augment(observation: TensorDict, max_shift: int, generator: torch.Generator 
         angle = roll * (2 * torch.rand(b, generator=generator, dtype=torch.float64) - 1)
         out["rgb"], out["depth"] = rolled(out["rgb"], out["depth"], out["intrinsic"], angle)
     if turn > 0:  # drawn after the roll, so that a run without it draws what it drew before
-        axis = unit_vectors(b, generator)
-        angle = math.radians(turn) * torch.rand(b, 1, generator=generator, dtype=torch.float64)
         out["rgb"], out["depth"] = turned(out["rgb"], out["depth"], out["intrinsic"],
-                                          axis_angle_to_matrix(axis * angle))
+                                          random_turns(b, generator, turn))
     return out
 
 
@@ -299,6 +297,13 @@ def check_calibration(name: str, calibration: Sequence[float]) -> None:
                          f"{' '.join(map(str, calibration))}")
 
 
+def random_turns(n: int, generator: torch.Generator | None, degrees: float) -> torch.Tensor:
+    """(n, 3, 3) float64 rotations, each by U[0, degrees] about a random axis (the axes drawn first)."""
+    axis = unit_vectors(n, generator)
+    angle = math.radians(degrees) * torch.rand(n, 1, generator=generator, dtype=torch.float64)
+    return axis_angle_to_matrix(axis * angle)
+
+
 def miscalibrated(extrinsic: torch.Tensor, generator: torch.Generator | None, degrees: float,
                   mm: float) -> torch.Tensor:
     """World-to-camera extrinsics (B, ..., 3, 4) as a camera calibrated with an error would report them: each
@@ -307,12 +312,11 @@ def miscalibrated(extrinsic: torch.Tensor, generator: torch.Generator | None, de
     ``camera_*_jitter`` moves the camera and reports the nominal pose; this keeps the picture and reports a moved
     one, the same disagreement between the two."""
     b = extrinsic.shape[0]
-    axis = unit_vectors(b, generator)
-    angle = math.radians(degrees) * torch.rand(b, 1, generator=generator, dtype=torch.float64)
+    turn = random_turns(b, generator, degrees)
     direction = unit_vectors(b, generator)
     shift = direction * (mm / 1000.0) * torch.rand(b, 1, generator=generator, dtype=torch.float64)
     rows = (b,) + (1,) * (extrinsic.dim() - 3)
-    turn = axis_angle_to_matrix(axis * angle).view(rows + (3, 3)).to(extrinsic.device)
+    turn = turn.view(rows + (3, 3)).to(extrinsic.device)
     shift = shift.view(rows + (3, 1)).to(extrinsic.device)
     extrinsic_64 = extrinsic.double()
     # [R_e | s] applied after [R | t]: [R_e R | R_e t + s]
