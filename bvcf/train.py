@@ -44,7 +44,7 @@ from bvcf.data.dataset import augment, check_calibration, check_lighting, load_d
 from bvcf.model.perception import WHITE_BALANCE
 from bvcf.model.policy import BVCFConfig
 from bvcf.baselines.diffusion_policy import IMAGE_ENCODERS, DiffusionPolicyConfig
-from bvcf.baselines.vla_fusion import ACTION_HEADS, VLAFusionConfig
+from bvcf.baselines.vla_fusion import ACTION_HEADS, PATCH_ENCODERS, VLAFusionConfig
 from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, clean_run_folder,  # noqa: F401
                              checkpoint_of, plain_config, resume_checkpoint)
 from bvcf.cli import run_command
@@ -178,6 +178,8 @@ class TrainConfig:
     action_head: str = VLAFusionConfig.action_head
     """VLA fusion: bins (OpenVLA's 256-way classification per dimension) or l1 (OpenVLA-OFT's continuous
     regression)"""
+    patch_encoder: str = VLAFusionConfig.patch_encoder
+    """VLA fusion: linear (ViT's linear map of each patch) or conv (a small convolutional stem, Octo's)"""
     augment_shift: int = 3
     """pixels of random shift of the wrist RGB-D"""
     augment_gain: float = 0.2
@@ -334,7 +336,7 @@ METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta"
                   "delay_steps": "delay_steps", "inflight_commands": "inflight_commands",
                   "white_balance": "white_balance", "image_encoder": "encoder",
                   "image_encoder_width": "encoder_width", "action_chunk": "chunk", "state_dropout": "state_dropout",
-                  "action_head": "action_head"}
+                  "action_head": "action_head", "patch_encoder": "patch_encoder"}
 """options of one method family -> the method config field each sets (an option applies to the methods whose config
 has the field)"""
 DEMONSTRATION_OPTIONS = ("demos", "demo_path", "demo_levels", "demo_weights", "demo_action_noise", "demo_yaw_noise",
@@ -628,6 +630,8 @@ def check_config(config: TrainConfig) -> None:
         raise ValueError(f"--state-dropout must be in [0, 1), got {config.state_dropout}")
     if config.action_head not in ACTION_HEADS:
         raise ValueError(f"--action-head must be one of {', '.join(ACTION_HEADS)}, got {config.action_head!r}")
+    if config.patch_encoder not in PATCH_ENCODERS:
+        raise ValueError(f"--patch-encoder must be one of {', '.join(PATCH_ENCODERS)}, got {config.patch_encoder!r}")
     if config.lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {config.lr_schedule!r}")
     if not 0 <= config.weight_average < 1:

@@ -368,6 +368,33 @@ def test_vla_with_the_l1_head_regresses_continuous_actions_between_the_bins():
         build_policy("vla_fusion", method_config("vla_fusion", action_head="softmax"))
 
 
+def test_vla_conv_patch_encoder_gives_one_local_token_a_patch_and_trains():
+    """The convolutional stem tokenizes like ViT's patches: one token per ``patch`` x ``patch`` cell, the cell
+    where the picture changes answering most, so that a token says where in the picture a thing is (GroupNorm's
+    statistics over the whole picture move the others a little)."""
+    from bvcf.baselines.vla_fusion import conv_stem
+    torch.manual_seed(0)
+    stem = conv_stem(64, 8)
+    picture = torch.randn(1, 4, 64, 64)
+    changed = picture.clone()
+    changed[..., :8, :8] += 5.0  # the top-left cell only
+    moved = (stem(changed) - stem(picture)).abs().amax(1)[0]  # (8, 8)
+    assert moved.shape == (8, 8)
+    far = torch.cat([moved[3:, :].flatten(), moved[:3, 3:].flatten()])
+    assert float(moved[0, 0]) > 3 * float(far.max())
+    with pytest.raises(ValueError, match="power of 2, got 6"):
+        conv_stem(64, 6)
+    policy = build_policy("vla_fusion", method_config("vla_fusion", chunk=4, action_head="l1", state_dropout=0.0,
+                                                      patch_encoder="conv"))
+    batch = fake_batch(b=2, t=4)
+    policy.fit_to_data(TensorDict(action=batch["action"].flatten(0, 1),
+                                  observation=batch["observation"].flatten(0, 1), batch_size=[8]))
+    losses = overfit(policy, batch, steps=150)
+    assert losses[-1] < 0.3 * losses[0], losses[::15]
+    with pytest.raises(ValueError, match="patch_encoder must be one of linear, conv"):
+        build_policy("vla_fusion", method_config("vla_fusion", patch_encoder="resnet"))
+
+
 def test_vla_state_dropout_hides_the_state_from_a_share_of_the_samples_and_learns_the_absent_token():
     obs = fake_batch(b=2, t=1)["observation"][:, 0]
     moved = obs.clone()

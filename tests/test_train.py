@@ -350,6 +350,7 @@ def test_each_task_trains_by_default_with_the_budget_it_was_measured_with():
     for changes, message in ((dict(action_chunk=0), "--action-chunk must be >= 1, got 0"),
                              (dict(state_dropout=1.0), r"--state-dropout must be in \[0, 1\)"),
                              (dict(action_head="softmax"), "--action-head must be one of bins, l1, got 'softmax'"),
+                             (dict(patch_encoder="resnet"), "--patch-encoder must be one of linear, conv, got 'resnet'"),
                              (dict(method="diffusion_policy", image_encoder="vit"), "--image-encoder must be one of"),
                              (dict(method="diffusion_policy", image_encoder_width=40), "multiple of 16, got 40")):
         with pytest.raises(ValueError, match=message):

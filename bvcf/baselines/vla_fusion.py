@@ -58,6 +58,7 @@ from bvcf.tasks.scaffold import LABELS
 
 SENTENCE_DIM = 384  # all-MiniLM-L6-v2
 ACTION_HEADS = ("bins", "l1")
+PATCH_ENCODERS = ("linear", "conv")
 
 
 class ActionTokenizer(nn.Module):
@@ -145,8 +146,28 @@ class VLAFusionConfig:
     """``bins``: OpenVLA's 256-way classification of each action dimension, decoded by argmax; ``l1``:
     OpenVLA-OFT's continuous regression of each dimension under an L1 loss"""
 
-    added_fields: ClassVar[dict] = dict(white_balance=False, chunk=1, state_dropout=0.0, action_head="bins")
+    patch_encoder: str = "linear"
+    """how the picture becomes ``patch``-pixel tokens: ``linear``, ViT's one linear map of each patch; ``conv``, a
+    small convolutional stem of stride-2 3x3 convolutions with GroupNorm down to one cell a patch (Octo's tokenizer
+    stem, ViT-hybrid's idea), for a backbone that is trained from scratch instead of pretrained"""
+
+    added_fields: ClassVar[dict] = dict(white_balance=False, chunk=1, state_dropout=0.0, action_head="bins",
+                                        patch_encoder="linear")
     """fields added after checkpoints were written, with the value those checkpoints were trained with"""
+
+
+def conv_stem(dim: int, patch: int) -> nn.Sequential:
+    """RGB-D (B, 4, H, W) -> (B, dim, H / patch, W / patch): log2(patch) stride-2 3x3 convolutions with GroupNorm
+    and ReLU, the channels doubling up to ``dim``, then a 1x1 projection to ``dim`` (``patch`` a power of 2)."""
+    stages = patch.bit_length() - 1
+    if patch < 2 or patch != 1 << stages:
+        raise ValueError(f"the conv patch encoder needs a patch that is a power of 2, got {patch}")
+    layers, cin = [], 4
+    for k in range(stages):
+        cout = max(16, dim >> (stages - 1 - k))
+        layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(max(1, cout // 16), cout), nn.ReLU()]
+        cin = cout
+    return nn.Sequential(*layers, nn.Conv2d(cin, dim, 1))
 
 
 def _encoder(dim: int, heads: int, layers: int) -> nn.TransformerEncoder:
@@ -166,8 +187,11 @@ class VLAFusionPolicy(Policy):
             raise ValueError(f"state_dropout must be in [0, 1), got {c.state_dropout}")
         if c.action_head not in ACTION_HEADS:
             raise ValueError(f"action_head must be one of {', '.join(ACTION_HEADS)}, got {c.action_head!r}")
+        if c.patch_encoder not in PATCH_ENCODERS:
+            raise ValueError(f"patch_encoder must be one of {', '.join(PATCH_ENCODERS)}, got {c.patch_encoder!r}")
         self.register_buffer("instruction_embedding", encode_instruction(c.instruction))
-        self.patches = nn.Conv2d(4, c.dim, c.patch, stride=c.patch)
+        self.patches = (nn.Conv2d(4, c.dim, c.patch, stride=c.patch) if c.patch_encoder == "linear"
+                        else conv_stem(c.dim, c.patch))
         self.patch_position = nn.Parameter(torch.randn((c.image_size // c.patch) ** 2, c.dim) * 0.02)
         self.vision = _encoder(c.dim, c.heads, c.vision_layers)
         self.language = nn.Linear(SENTENCE_DIM, c.dim)
