@@ -620,20 +620,18 @@ def check_config(config: TrainConfig) -> None:
                       ("checkpoint_every", 1), ("rl_frames", 1), ("rl_frames_per_batch", 1), ("rl_num_envs", 1)):
         if getattr(config, name) < low:
             raise ValueError(f"--{name.replace('_', '-')} must be >= {low}, got {getattr(config, name)}")
-    if config.image_encoder not in IMAGE_ENCODERS:
-        raise ValueError(f"--image-encoder must be one of {', '.join(IMAGE_ENCODERS)}, got {config.image_encoder!r}")
+    for name, choices in (("image_encoder", IMAGE_ENCODERS), ("action_head", ACTION_HEADS),
+                          ("patch_encoder", PATCH_ENCODERS), ("lr_schedule", LR_SCHEDULES),
+                          ("dagger_labels", DAGGER_LABELS)):
+        if getattr(config, name) not in choices:
+            raise ValueError(f"--{name.replace('_', '-')} must be one of {', '.join(choices)}, got "
+                             f"{getattr(config, name)!r}")
     if config.image_encoder_width < 16 or config.image_encoder_width % 16:
         raise ValueError(f"--image-encoder-width must be a multiple of 16, got {config.image_encoder_width}")
     if config.action_chunk < 1:
         raise ValueError(f"--action-chunk must be >= 1, got {config.action_chunk}")
     if not 0 <= config.state_dropout < 1:
         raise ValueError(f"--state-dropout must be in [0, 1), got {config.state_dropout}")
-    if config.action_head not in ACTION_HEADS:
-        raise ValueError(f"--action-head must be one of {', '.join(ACTION_HEADS)}, got {config.action_head!r}")
-    if config.patch_encoder not in PATCH_ENCODERS:
-        raise ValueError(f"--patch-encoder must be one of {', '.join(PATCH_ENCODERS)}, got {config.patch_encoder!r}")
-    if config.lr_schedule not in LR_SCHEDULES:
-        raise ValueError(f"--lr-schedule must be one of {', '.join(LR_SCHEDULES)}, got {config.lr_schedule!r}")
     if not 0 <= config.weight_average < 1:
         raise ValueError(f"--weight-average must be in [0, 1) (0: the last weights), got {config.weight_average}")
     if config.dagger_rounds:
@@ -645,8 +643,6 @@ def check_config(config: TrainConfig) -> None:
         raise ValueError(f"--dagger-level must be one of {', '.join(PRESETS)}, got {config.dagger_level!r}")
     if config.dagger_lr is not None and not (config.dagger_lr > 0 and math.isfinite(config.dagger_lr)):
         raise ValueError(f"--dagger-lr must be a finite number > 0, got {config.dagger_lr}")
-    if config.dagger_labels not in DAGGER_LABELS:
-        raise ValueError(f"--dagger-labels must be one of {', '.join(DAGGER_LABELS)}, got {config.dagger_labels!r}")
     if config.dagger_labels != "commands":
         if not config.dagger_rounds:
             raise ValueError(f"--dagger-labels {config.dagger_labels} is what DAgger rounds teach: give "

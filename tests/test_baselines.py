@@ -5,6 +5,7 @@ import torch
 from tensordict import TensorDict
 from test_model import fake_batch
 
+from bvcf.baselines.vla_fusion import conv_stem
 from bvcf.registry import METHODS, build_policy, method_config
 
 LEARNED = ["static_attention", "dvs", "diffusion_policy", "vla_fusion"]
@@ -372,7 +373,6 @@ def test_vla_conv_patch_encoder_gives_one_local_token_a_patch_and_trains():
     """The convolutional stem tokenizes like ViT's patches: one token per ``patch`` x ``patch`` cell, the cell
     where the picture changes answering most, so that a token says where in the picture a thing is (GroupNorm's
     statistics over the whole picture move the others a little)."""
-    from bvcf.baselines.vla_fusion import conv_stem
     torch.manual_seed(0)
     stem = conv_stem(64, 8)
     picture = torch.randn(1, 4, 64, 64)

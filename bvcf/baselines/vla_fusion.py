@@ -165,7 +165,7 @@ def conv_stem(dim: int, patch: int) -> nn.Sequential:
     layers, cin = [], 4
     for k in range(stages):
         cout = max(16, dim >> (stages - 1 - k))
-        layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(max(1, cout // 16), cout), nn.ReLU()]
+        layers += [nn.Conv2d(cin, cout, 3, stride=2, padding=1), nn.GroupNorm(cout // 16, cout), nn.ReLU()]
         cin = cout
     return nn.Sequential(*layers, nn.Conv2d(cin, dim, 1))
 
