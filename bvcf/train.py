@@ -234,6 +234,10 @@ class TrainConfig:
     """rl_ppo: steps collected per PPO update"""
     rl_num_envs: int = 2
     """rl_ppo: envs collecting side by side, one process each"""
+    rl_gamma: float = 0.8
+    """rl_ppo: the discount (ManiSkill's PPO baseline's)"""
+    rl_gae_lambda: float = 0.9
+    """rl_ppo: GAE's lambda (ManiSkill's PPO baseline's)"""
     rl_eval_every: int = 0
     """rl_ppo: evaluate during training after the update that passes each multiple of this many frames, on a
     quarter of --eval-episodes (the learning curve's points; 0: only at the end)"""
@@ -327,7 +331,8 @@ def policy_fields(config: TrainConfig) -> dict:
 
 
 METHOD_OPTIONS = {"lambda_1": "lambda_1", "lambda_2": "lambda_2", "beta": "beta", "rl_frames": "total_frames",
-                  "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "state_token": "state_token",
+                  "rl_frames_per_batch": "frames_per_batch", "rl_num_envs": "num_envs", "rl_gamma": "gamma",
+                  "rl_gae_lambda": "gae_lambda", "state_token": "state_token",
                   "joint_dropout": "joint_dropout", "relative_arm": "relative_arm", "keypoint_cell": "keypoint_cell",
                   "estimate_refinement": "estimate_refinement", "horizontal_servo": "horizontal_servo",
                   "relative_estimate": "relative_estimate", "aligned_descent": "aligned_descent",
@@ -630,6 +635,9 @@ def check_config(config: TrainConfig) -> None:
         raise ValueError(f"--image-encoder-width must be a multiple of 16, got {config.image_encoder_width}")
     if config.action_chunk < 1:
         raise ValueError(f"--action-chunk must be >= 1, got {config.action_chunk}")
+    for name in ("rl_gamma", "rl_gae_lambda"):
+        if not 0 < getattr(config, name) <= 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be in (0, 1], got {getattr(config, name)}")
     if not 0 <= config.state_dropout < 1:
         raise ValueError(f"--state-dropout must be in [0, 1), got {config.state_dropout}")
     if not 0 <= config.weight_average < 1:

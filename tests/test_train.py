@@ -355,6 +355,10 @@ def test_each_task_trains_by_default_with_the_budget_it_was_measured_with():
                              (dict(method="diffusion_policy", image_encoder_width=40), "multiple of 16, got 40")):
         with pytest.raises(ValueError, match=message):
             check_config(TrainConfig(**{"method": "vla_fusion", **changes}))
+    with pytest.raises(ValueError, match=r"--rl-gamma must be in \(0, 1\], got 1.5"):
+        check_config(TrainConfig(method="rl_ppo", rl_gamma=1.5))
+    with pytest.raises(ValueError, match="rl-gae-lambda"):
+        check_config(TrainConfig(method="dvs", rl_gae_lambda=0.5))  # an option of PPO alone
 
 
 def test_no_method_on_any_task_evaluates_on_a_test_seed_while_training(demos, tmp_path, monkeypatch):

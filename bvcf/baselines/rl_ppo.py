@@ -69,8 +69,11 @@ class RLPPOConfig:
     epochs: int = 8
     minibatch: int = 250
     lr: float = 3e-4
-    gamma: float = 0.98
-    gae_lambda: float = 0.95
+    gamma: float = 0.8
+    """the discount; ManiSkill's PPO baseline's (its dense rewards lead the arm step by step, so a short horizon
+    keeps the value easy to learn)"""
+    gae_lambda: float = 0.9
+    """GAE's lambda, ManiSkill's PPO baseline's"""
     clip: float = 0.2
     entropy: float = 1e-3
 
