@@ -1,7 +1,7 @@
 """The RL-only baseline's trainer: torchrl PPO in the simulator (``python -m bvcf.train --method rl_ppo``).
 
 The policy (:class:`bvcf.baselines.rl_ppo.RLPPOPolicy`) learns from the task's normalised dense reward with
-torchrl's ``Collector`` (over a ``ParallelEnv`` of ``num_envs`` processes), ``GAE`` and ``ClipPPOLoss``,
+torchrl's ``MultiSyncCollector`` (a worker process per env), ``GAE`` and ``ClipPPOLoss``,
 within a budget of simulator frames; checkpoints are in the format of :mod:`bvcf.train`, and ``--resume``
 continues from the frames done. Env ``i`` of a run draws the seeds ``start + i``, ``start + i + num_envs``,
 ... (:func:`bvcf.baselines.rl_ppo.rl_training_seed`), so no two envs meet one episode.
@@ -29,14 +29,28 @@ def rl_env(task: str, seed: int, seed_stride: int, task_options: dict | None = N
     return ManiSkillTorchRLEnv(task, obs_mode="state", seed=seed, seed_stride=seed_stride, **(task_options or {}))
 
 
-def training_envs(task: str, num_envs: int, first_seed: int, task_options: dict | None = None):
-    """``num_envs`` training envs, one process each (torchrl ``ParallelEnv``), or one here."""
-    if num_envs == 1:
-        return rl_env(task, first_seed, 1, task_options)
-    from torchrl.envs import EnvCreator, ParallelEnv
+def worker_env(task: str, seed: int, seed_stride: int, task_options: dict | None = None) -> ManiSkillTorchRLEnv:
+    """A collector worker's env (:func:`rl_env`); it also seeds the worker's exploration noise from its first
+    episode seed, since every spawned process starts from torch's one default seed."""
+    torch.manual_seed(seed)
+    return rl_env(task, seed, seed_stride, task_options)
 
-    return ParallelEnv(num_envs, [EnvCreator(partial(rl_env, task, first_seed + i, num_envs, task_options))
-                                  for i in range(num_envs)], mp_start_method="spawn")
+
+def training_collector(policy: RLPPOPolicy, task: str, num_envs: int, first_seed: int, frames_per_batch: int,
+                       total_frames: int, task_options: dict | None = None):
+    """The collector of ``num_envs`` envs: one here, or one worker process each (torchrl
+    ``MultiSyncCollector``) that steps its env and the policy's copy; its batches are ``[num_envs, 1, T]``.
+
+    A worker per env, not one ``ParallelEnv`` stepped from here: ManiSkill's CPU step is a few milliseconds of
+    Python, and exchanging every step's tensors with the workers made collection slower than one env alone."""
+    from torchrl.collectors import Collector, MultiSyncCollector
+
+    if num_envs == 1:
+        return Collector(rl_env(task, first_seed, 1, task_options), policy.actor, frames_per_batch=frames_per_batch,
+                         total_frames=total_frames, auto_register_policy_transforms=False)
+    return MultiSyncCollector([partial(worker_env, task, first_seed + i, num_envs, task_options)
+                               for i in range(num_envs)], policy.actor, frames_per_batch=frames_per_batch,
+                              total_frames=total_frames, cat_results="stack", auto_register_policy_transforms=False)
 
 
 def crossed_multiple(before: int, after: int, every: int) -> bool:
@@ -85,7 +99,6 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig,
     on :func:`bvcf.curves.point_episodes` validation seeds after the update that passes each multiple of that
     many frames, the points of its learning curve (``eval/success_rate`` against frames)."""
     from torch.utils.tensorboard import SummaryWriter
-    from torchrl.collectors import Collector
     from torchrl.data import LazyTensorStorage, ReplayBuffer
     from torchrl.data.replay_buffers import SamplerWithoutReplacement
     from torchrl.objectives import ClipPPOLoss
@@ -110,15 +123,14 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig,
         resumed = checkpoint
     clock = TrainingClock(resumed)
     return_scale = ReturnScale(c.gamma, scale_state) if c.normalize_rewards else None
-    env = training_envs(config.task, c.num_envs, rl_training_seed(config.seed, frames), task_options)
     remaining = c.total_frames - frames
     if config.stop_after_steps is not None:
         remaining = min(remaining, config.stop_after_steps - frames)
     writer = SummaryWriter(str(run_dir / "tb"))
     progress = tqdm(total=c.total_frames, initial=frames, desc=f"train rl_ppo {config.task}", unit="frame")
     if remaining > 0:
-        collector = Collector(env, policy.actor, frames_per_batch=c.frames_per_batch,
-                              total_frames=max(remaining, c.frames_per_batch), auto_register_policy_transforms=False)
+        collector = training_collector(policy, config.task, c.num_envs, rl_training_seed(config.seed, frames),
+                                       c.frames_per_batch, max(remaining, c.frames_per_batch), task_options)
         buffer = ReplayBuffer(storage=LazyTensorStorage(c.frames_per_batch), sampler=SamplerWithoutReplacement(),
                               batch_size=c.minibatch)
         for data in collector:
@@ -137,6 +149,7 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig,
                     nn.utils.clip_grad_norm_(loss_module.parameters(), 1.0)
                     optimizer.step()
             policy.update_normalization(data)  # after the update: a batch is learnt with the statistics it met
+            collector.update_policy_weights_()  # the workers' copies: weights and normalisation statistics
             before, frames = frames, frames + data.numel()
             done = data["next", "done"]
             episodes = int(done.sum())
@@ -165,7 +178,6 @@ def train_ppo(config, run_dir: Path, identity: dict, policy_config: RLPPOConfig,
                 break
         collector.shutdown()
     progress.close()
-    env.close(raise_if_closed=False)  # the collector may have closed it
     result: dict = dict(finished=frames >= c.total_frames, steps=frames, sample_budget=c.total_frames,
                         train_wall_s=round(clock.seconds(), 1), collect_wall_s=0.0)
     if config.eval_episodes > 0 and frames >= c.total_frames:

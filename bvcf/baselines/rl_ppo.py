@@ -3,8 +3,8 @@
 PPO (Schulman et al., 2017) from torchrl, as in its ``sota-implementations/ppo``:
 a ``Collector`` gathers ``frames_per_batch`` steps of the task in the
 simulator (``bvcf.envs.ManiSkillTorchRLEnv(obs_mode="state")``: no
-rendering), ``num_envs`` envs side by side (torchrl ``ParallelEnv``, one
-process each: ManiSkill's CPU simulation holds one scene per process), with the
+rendering), ``num_envs`` envs side by side (torchrl ``MultiSyncCollector``, a
+worker process each: ManiSkill's CPU simulation holds one scene per process), with the
 task's normalised dense reward, ``GAE`` computes the advantages, and
 ``ClipPPOLoss`` (clipped surrogate, value loss, entropy bonus) is minimised
 over ``epochs`` passes of minibatches. As ManiSkill's PPO does, it reads the
