@@ -44,6 +44,7 @@ from bvcf.data.dataset import augment, check_calibration, check_lighting, load_d
 from bvcf.model.perception import WHITE_BALANCE
 from bvcf.model.policy import BVCFConfig
 from bvcf.baselines.diffusion_policy import IMAGE_ENCODERS, DiffusionPolicyConfig
+from bvcf.baselines.rl_ppo import RLPPOConfig
 from bvcf.baselines.vla_fusion import ACTION_HEADS, PATCH_ENCODERS, VLAFusionConfig
 from bvcf.checkpoint import (CHECKPOINT_NAME, RESULT_NAME, TrainingClock, atomic_save, clean_run_folder,  # noqa: F401
                              checkpoint_of, plain_config, resume_checkpoint)
@@ -228,15 +229,15 @@ class TrainConfig:
     """go on with the run in --run-dir"""
     overwrite: bool = False
     """replace the run in --run-dir (without it, a folder holding a run is refused)"""
-    rl_frames: int = 1_000_000
+    rl_frames: int = RLPPOConfig.total_frames
     """rl_ppo: the sample budget, simulator steps"""
-    rl_frames_per_batch: int = 2_000
+    rl_frames_per_batch: int = RLPPOConfig.frames_per_batch
     """rl_ppo: steps collected per PPO update"""
-    rl_num_envs: int = 2
+    rl_num_envs: int = RLPPOConfig.num_envs
     """rl_ppo: envs collecting side by side, one process each"""
-    rl_gamma: float = 0.8
+    rl_gamma: float = RLPPOConfig.gamma
     """rl_ppo: the discount (ManiSkill's PPO baseline's)"""
-    rl_gae_lambda: float = 0.9
+    rl_gae_lambda: float = RLPPOConfig.gae_lambda
     """rl_ppo: GAE's lambda (ManiSkill's PPO baseline's)"""
     rl_eval_every: int = 0
     """rl_ppo: evaluate during training after the update that passes each multiple of this many frames, on a
