@@ -97,7 +97,8 @@ class EvaluateConfig:
     """discard the trials already in --out (needed when the settings or a checkpoint differ)"""
     replace: bool = False
     """discard only the trials (and recordings) of the named (method, task) cells whose checkpoint differs from
-    the one --out recorded, keeping every other cell: a method trained again is evaluated afresh"""
+    the one --out recorded, or whose trials predate the current protocol (bvcf.seeds.PROTOCOL), keeping every
+    other cell: a method trained again, or a cell of the old protocol, is evaluated afresh"""
     compile: bool = False
     """compile each policy's per-step inference where the method supports it (``Policy.compile_inference``,
     BVCF and its ablations; needs a C++ compiler); its closed-loop and policy Hz figures are then the compiled
@@ -183,6 +184,10 @@ def check_settings(config: EvaluateConfig, checkpoint_hashes: dict[str, str]) ->
         if config.replace and not differ:
             for cell in retrained:
                 _discard_cell(out, *cell.split("/", 1))
+            for label in config.methods:
+                for task in config.tasks:
+                    if _predates_protocol(out, label, task):
+                        _discard_cell(out, label, task)
         else:
             differ += [f"checkpoint of {cell}: folder sha256 {saved['checkpoints'][cell][:12]} vs now "
                        f"{checkpoint_hashes[cell][:12]}" for cell in retrained]
@@ -215,6 +220,14 @@ def sha256(path: Path) -> str:
 
 def _cell_file(out: Path, label: str, task: str, level: str) -> Path:
     return out / "trials" / f"{label}__{task}__{level}.jsonl"
+
+
+def _predates_protocol(out: Path, label: str, task: str) -> bool:
+    """Whether any level's trials of ``label`` on ``task`` in ``out`` were run under another protocol than
+    :data:`bvcf.seeds.PROTOCOL` (trials from before it was recorded carry none)."""
+    trials = _cell_file(out, label, task, "*")
+    return any(record.get("protocol") != PROTOCOL
+               for path in trials.parent.glob(trials.name) for record in read_jsonl(path)[:1])
 
 
 def _discard_cell(out: Path, label: str, task: str) -> None:

@@ -279,6 +279,7 @@ def test_evaluation_refuses_a_folder_of_other_settings_unless_overwrite(tmp_path
 
 def test_replace_discards_only_the_retrained_cell(tmp_path):
     from bvcf.evaluate import EvaluateConfig, check_settings
+    from bvcf.seeds import PROTOCOL
 
     config = EvaluateConfig(methods=("bvcf",), out=tmp_path, runs=tmp_path)
     old = {"bvcf/UR5eGrasp-v1": "a" * 64, "bvcf-no_uaaf/UR5eGrasp-v1": "b" * 64}
@@ -290,7 +291,7 @@ def test_replace_discards_only_the_retrained_cell(tmp_path):
              tmp_path / "trials" / "bvcf__UR5eGrasp-v1__strong.jsonl",
              tmp_path / "recordings" / "bvcf__UR5eGrasp-v1__none__seed100000.h5"]
     for path in kept + stale:
-        append_jsonl(path, dict(seed=100_000))
+        append_jsonl(path, dict(seed=100_000, protocol=PROTOCOL))
     retrained = {"bvcf/UR5eGrasp-v1": "c" * 64}
     with pytest.raises(ValueError, match="--replace"):
         check_settings(config, retrained)
@@ -301,6 +302,28 @@ def test_replace_discards_only_the_retrained_cell(tmp_path):
     assert all(path.exists() for path in kept) and not any(path.exists() for path in stale)
     assert json.loads((tmp_path / "settings.json").read_text())["checkpoints"] == dict(old, **retrained)
 
+
+
+def test_replace_discards_a_named_cell_of_the_old_protocol_and_keeps_the_current_ones(tmp_path):
+    from bvcf.evaluate import EvaluateConfig, check_settings
+    from bvcf.seeds import PROTOCOL
+
+    config = EvaluateConfig(methods=("ibvs",), tasks=("UR5eDynamicOps-v1",), out=tmp_path, runs=tmp_path)
+    check_settings(config, {})
+    old = [tmp_path / "trials" / f"ibvs__UR5eDynamicOps-v1__{level}.jsonl" for level in ("default", "strong")]
+    current = tmp_path / "trials" / "expert__UR5eDynamicOps-v1__default.jsonl"  # not named
+    other_task = tmp_path / "trials" / "ibvs__UR5eGrasp-v1__default.jsonl"  # old, but not a named task
+    append_jsonl(old[0], dict(seed=100_000, protocol=PROTOCOL))
+    append_jsonl(old[1], dict(seed=100_000))  # one level from before the protocol makes the cell old
+    for path in (current, other_task):
+        append_jsonl(path, dict(seed=100_000))
+    check_settings(config, {})  # without --replace nothing is discarded
+    assert all(path.exists() for path in old)
+    check_settings(dataclasses.replace(config, replace=True), {})
+    assert not any(path.exists() for path in old) and current.exists() and other_task.exists()
+    append_jsonl(old[0], dict(seed=100_000, protocol=PROTOCOL))
+    check_settings(dataclasses.replace(config, replace=True), {})  # a cell of the current protocol is kept
+    assert old[0].exists()
 
 # 9. collection killed inside merge ----------------------------------------------------------------------------
 
