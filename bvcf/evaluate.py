@@ -182,12 +182,10 @@ def check_settings(config: EvaluateConfig, checkpoint_hashes: dict[str, str]) ->
                      if saved.get("checkpoints", {}).get(cell, digest) != digest]
         retrain_hint = ", --replace to evaluate the retrained cells afresh" if retrained else ""
         if config.replace and not differ:
-            for cell in retrained:
+            old_protocol = [f"{label}/{task}" for label in config.methods for task in config.tasks
+                            if _predates_protocol(out, label, task)]
+            for cell in set(retrained) | set(old_protocol):
                 _discard_cell(out, *cell.split("/", 1))
-            for label in config.methods:
-                for task in config.tasks:
-                    if _predates_protocol(out, label, task):
-                        _discard_cell(out, label, task)
         else:
             differ += [f"checkpoint of {cell}: folder sha256 {saved['checkpoints'][cell][:12]} vs now "
                        f"{checkpoint_hashes[cell][:12]}" for cell in retrained]
@@ -223,11 +221,11 @@ def _cell_file(out: Path, label: str, task: str, level: str) -> Path:
 
 
 def _predates_protocol(out: Path, label: str, task: str) -> bool:
-    """Whether any level's trials of ``label`` on ``task`` in ``out`` were run under another protocol than
-    :data:`bvcf.seeds.PROTOCOL` (trials from before it was recorded carry none)."""
+    """Whether any trial of ``label`` on ``task`` in ``out`` was run under another protocol than
+    :data:`bvcf.seeds.PROTOCOL` (trials from before it was recorded carry none): the report's old-protocol mark."""
     trials = _cell_file(out, label, task, "*")
     return any(record.get("protocol") != PROTOCOL
-               for path in trials.parent.glob(trials.name) for record in read_jsonl(path)[:1])
+               for path in trials.parent.glob(trials.name) for record in read_jsonl(path))
 
 
 def _discard_cell(out: Path, label: str, task: str) -> None:

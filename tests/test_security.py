@@ -303,7 +303,6 @@ def test_replace_discards_only_the_retrained_cell(tmp_path):
     assert json.loads((tmp_path / "settings.json").read_text())["checkpoints"] == dict(old, **retrained)
 
 
-
 def test_replace_discards_a_named_cell_of_the_old_protocol_and_keeps_the_current_ones(tmp_path):
     from bvcf.evaluate import EvaluateConfig, check_settings
     from bvcf.seeds import PROTOCOL
@@ -324,6 +323,7 @@ def test_replace_discards_a_named_cell_of_the_old_protocol_and_keeps_the_current
     append_jsonl(old[0], dict(seed=100_000, protocol=PROTOCOL))
     check_settings(dataclasses.replace(config, replace=True), {})  # a cell of the current protocol is kept
     assert old[0].exists()
+
 
 # 9. collection killed inside merge ----------------------------------------------------------------------------
 
