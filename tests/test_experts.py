@@ -97,24 +97,24 @@ def test_the_grasp_expert_grasps_again_when_the_object_leaves_its_jaws():
     assert ABOVE in phases and DESCEND in phases and LIFT_UP in phases and success
 
 
-@pytest.mark.parametrize("moved", [False, True])
-def test_the_pick_place_expert_grasps_a_released_object_again_where_it_lies(moved):
-    """After each place the jaws close on the object again at once, where it lies between them (no rise and
-    second descent, whose open jaws around the object a learner cannot tell from the closing ones); an
-    object no longer between the jaws is approached from above again."""
+@pytest.mark.parametrize("slide", [0.0, 0.02, 0.05])
+def test_the_pick_place_expert_grasps_a_released_object_again_where_it_lies(slide):
+    """After each place the open jaws centre on the object where it lies and close on it again, without rising
+    (a rise and second descent puts open jaws around the object twice, which a learner cannot tell apart), also
+    when it lies 2 cm across from them; an object 5 cm away is approached from above again."""
     env = gym.make("UR5eDynamicOps-v1", obs_mode="state_dict", control_mode="pd_ee_delta_pose", disturbance="none")
     expert = EXPERTS["UR5eDynamicOps-v1"](env)
     env.reset(seed=0)
     expert.reset()
     u = env.unwrapped
     phases, heights = [], []
-    slide = moved
+    to_slide = slide > 0
     for _ in range(400):
-        if slide and int(expert.phase[0]) == OPEN and not u.agent.is_grasping(u.obj)[0] and OPEN in phases[-1:]:
-            pose = u.obj.pose.raw_pose.clone()  # slide the released object out of the jaws
-            pose[0, 0] += 0.05
+        if to_slide and int(expert.phase[0]) == OPEN and not u.agent.is_grasping(u.obj)[0] and OPEN in phases[-1:]:
+            pose = u.obj.pose.raw_pose.clone()  # slide the released object across the open jaws
+            pose[0, 0] += slide
             u.obj.set_pose(pose)
-            slide = False
+            to_slide = False
         phases.append(int(expert.phase[0]))
         heights.append(float(u.agent.tcp_pose.p[0, 2]))
         *_, info = env.step(expert.act())
@@ -125,8 +125,8 @@ def test_the_pick_place_expert_grasps_a_released_object_again_where_it_lies(move
     first_open = phases.index(OPEN)
     after = phases[first_open:]
     next_phase = next(p for p in after if p != OPEN)
-    if not moved:
-        assert next_phase == CLOSE and RETREAT not in phases
+    if slide < 0.03:
+        assert next_phase == DESCEND and RETREAT not in phases
         closes = first_open + after.index(CLOSE)
         assert max(heights[first_open:closes + 1]) - min(heights[first_open:closes + 1]) < 0.01
     else:

@@ -482,6 +482,27 @@ def test_demonstrations_with_yaw_noise_are_a_collection_of_their_own():
         check_config(TrainConfig(demo_yaw_noise=1.5))
 
 
+def test_demonstrations_of_a_revised_expert_are_not_mixed_with_the_older_ones(tmp_path):
+    """Dynamic operations' expert changed its behaviour after a place: its demonstrations go to a folder of their
+    own, their manifest records the revision, and a folder of the older expert is refused, not topped up."""
+    import json
+
+    from bvcf.data.demonstrations import MANIFEST, Collection, _settings
+    from bvcf.train import demo_collections, demo_shares
+
+    config = TrainConfig(task="UR5eDynamicOps-v1", demos=30)
+    assert [path.parent.name for _, _, path in demo_shares(config)][0] == "UR5eDynamicOps-v1-64-noise0.05-expert2-none"
+    collection = demo_collections(config)[0]
+    assert _settings(collection)["expert_revision"] == 2
+    assert "expert_revision" not in _settings(demo_collections(TrainConfig(demos=30))[0])
+    older = {k: v for k, v in _settings(collection).items() if k != "expert_revision"}
+    folder = tmp_path / "older"
+    folder.mkdir()
+    (folder / MANIFEST).write_text(json.dumps(dict(settings=older, attempts={})))
+    with pytest.raises(FileExistsError, match="different collection"):
+        Collection(dataclasses.replace(collection, out=folder)).prepare()
+
+
 def test_the_lighting_augmentation_casts_a_colour_and_a_shading_ramp_shared_over_a_window():
     from bvcf.data.dataset import augment
 

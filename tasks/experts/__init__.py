@@ -7,6 +7,10 @@ from .peg_insertion import PegInsertionExpert
 
 EXPERTS = {"UR5eGrasp-v1": GraspExpert, "UR5ePegInsertion-v1": PegInsertionExpert, "UR5eDynamicOps-v1": PickPlaceExpert}
 """task id -> expert class"""
+EXPERT_REVISIONS = {"UR5eDynamicOps-v1": 2}
+"""task id -> the revision of its expert's behaviour, where it changed after demonstrations were first collected
+(2: the pick-and-place expert centres its open jaws on a released object near them and closes, instead of rising);
+a collection records it, and demonstrations of another revision are not reused (1 where not listed)"""
 
 
 def run_expert_episode(env, expert, seed: int, max_steps: int | None = None, action_noise: float = 0.0,
@@ -81,4 +85,4 @@ def expert_reference(task: str, seed: int, disturbance=None, **kwargs):
     return np.stack(positions)
 
 
-__all__ = ["EXPERTS", "expert_reference", "run_expert_episode", "GraspExpert", "PegInsertionExpert", "PickPlaceExpert"]
+__all__ = ["EXPERTS", "EXPERT_REVISIONS", "expert_reference", "run_expert_episode", "GraspExpert", "PegInsertionExpert", "PickPlaceExpert"]

@@ -4,8 +4,8 @@ Cartesian waypoints under the ``pd_ee_delta_pose`` controller: turn the jaws
 across the object's narrow side while moving above it, descend, close, lift;
 then either hold (grasp), or carry above the goal, lower, open and rise
 (pick-and-place, repeated for each sub-goal: where the released object lies
-between the open jaws, they close on it again there, without rising and
-coming down again). Each step commands a fraction
+near the open jaws, they centre on it where it lies and close again, without
+rising and coming down again). Each step commands a fraction
 of the remaining error, clipped to the controller's range, so it is
 closed-loop and recovers from pushes. Under an action delay it acts on the
 TCP pose its command will meet (:mod:`.in_flight`), and waits the delay
@@ -51,10 +51,11 @@ CENTRE_REACH = 0.03  # m: a labeller that follows the state centres jaws this cl
 # and sends jaws farther away up to the approach height first
 AT_OBJECT_HEIGHT = 0.008  # m of height error within which the jaws are at the grasp point
 AT_OBJECT_YAW = 0.05  # rad
-# a released object within this of the TCP (across and in height) is grasped again where it lies: rising and
-# coming down again would put the jaws around it twice, once to open and once to close, which a learner that
-# sees both cannot tell apart (it waited there, drifting, in most of its missed picks)
-REGRASP_REACH = 0.012  # m
+# a released object whose grasp point is within CENTRE_REACH across and this in height of the TCP is grasped
+# again where it lies, the open jaws first centred on it without rising: rising and coming down again would put
+# the jaws around it twice, once to open and once to close, which a learner that sees both cannot tell apart
+# (docs/experiments.md: the learners waited there drifting, or closed halfway up the rise)
+REGRASP_HEIGHT = 0.03  # m
 
 
 def gripper_yaw(tcp_quat: torch.Tensor) -> torch.Tensor:
@@ -171,9 +172,9 @@ class PickPlaceExpert:
         released = advance & (phase == OPEN)
         if self.place and bool(released.any()):
             offset = tcp_p - grasp_point
-            in_jaws = (torch.linalg.norm(offset[:, :2], dim=1) < REGRASP_REACH) & (offset[:, 2].abs() < REGRASP_REACH)
-            regrasp = released & in_jaws & ~env.evaluate()["success"]  # (re-evaluating a state changes nothing)
-            new_phase = torch.where(regrasp, torch.full_like(new_phase, CLOSE), new_phase)
+            in_reach = (torch.linalg.norm(offset[:, :2], dim=1) < CENTRE_REACH) & (offset[:, 2].abs() < REGRASP_HEIGHT)
+            regrasp = released & in_reach & ~env.evaluate()["success"]  # (re-evaluating a state changes nothing)
+            new_phase = torch.where(regrasp, torch.full_like(new_phase, DESCEND), new_phase)
         self.timer = torch.where(advance, torch.zeros_like(self.timer), self.timer)
         lifting = advance & (new_phase == LIFT_UP)
         # the lift is measured from the grasp point of the object resting on the table (where the expert's own
