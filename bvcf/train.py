@@ -448,8 +448,8 @@ def demo_shares(config: TrainConfig) -> list[tuple[Optional[str], Optional[int],
     noise = f"-noise{config.demo_action_noise:g}" if config.demo_action_noise > 0 else ""
     noise += f"-yawnoise{config.demo_yaw_noise:g}" if config.demo_yaw_noise > 0 else ""
     hold = f"-hold{config.demo_hold_steps}" if config.demo_hold_steps else ""
-    hold += f"-expert{EXPERT_REVISIONS[config.task]}" if config.task in EXPERT_REVISIONS else ""
-    setting = setting_suffix(task_options(config)) + hold
+    revision = f"-expert{EXPERT_REVISIONS[config.task]}" if config.task in EXPERT_REVISIONS else ""
+    setting = setting_suffix(task_options(config)) + hold + revision
     levels = config.demo_levels
     shares = []
     for level, episodes in zip(levels, level_episodes(config.demos, config.demo_weights or (1.0,) * len(levels))):
