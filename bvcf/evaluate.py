@@ -47,7 +47,7 @@ from bvcf.tasks.disturbances import DEFAULT_LEVEL, PRESETS, level_disturbance
 from bvcf.tasks.experts import expert_reference
 from bvcf.tasks import TASK_IDS, task_class
 from bvcf.tasks.base import time_aligned_error
-from bvcf.seeds import PROTOCOL, TEST_SEEDS
+from bvcf.seeds import PROTOCOL, TEST_SEEDS, predates_protocol
 
 EVAL_SEED_START = TEST_SEEDS.start
 """the published tables' first trial seed: the test seeds (bvcf.seeds)"""
@@ -224,8 +224,7 @@ def _predates_protocol(out: Path, label: str, task: str) -> bool:
     """Whether any trial of ``label`` on ``task`` in ``out`` was run under another protocol than
     :data:`bvcf.seeds.PROTOCOL` (trials from before it was recorded carry none): the report's old-protocol mark."""
     trials = _cell_file(out, label, task, "*")
-    return any(record.get("protocol") != PROTOCOL
-               for path in trials.parent.glob(trials.name) for record in read_jsonl(path))
+    return any(predates_protocol(read_jsonl(path)) for path in trials.parent.glob(trials.name))
 
 
 def _discard_cell(out: Path, label: str, task: str) -> None:

@@ -50,7 +50,7 @@ from bvcf.files import read_jsonl  # noqa: E402
 from bvcf.model.gat_tf import NODE_NAMES  # noqa: E402
 from bvcf.policy_interface import METHODS  # noqa: E402
 from bvcf.registry import EXPERT_LABEL, TABLE1_ROWS as TABLE1, TABLE2_METHODS as TABLE2, learns_online  # noqa: E402
-from bvcf.seeds import PROTOCOL  # noqa: E402
+from bvcf.seeds import predates_protocol  # noqa: E402
 REFERENCE = "bvcf"
 EVENT_COLORS = {"object_push": "tab:red", "arm_push": "tab:orange", "occluded": "0.6"}
 
@@ -121,7 +121,7 @@ def cell_rows(trials: list[dict], methods: tuple[str, ...], tasks: list[str], le
                        steps_per_s=float(np.median(rates)) if rates else math.nan,
                        policy_hz=float(np.median(hz)) if hz else math.nan,
                        robustness=_robustness(trials, method, task),
-                       old_protocol=any(t.get("protocol") != PROTOCOL for t in cell))
+                       old_protocol=predates_protocol(cell))
             mine = _by_seed(cell)
             shared = sorted(set(mine) & set(reference))
             if method not in (REFERENCE, EXPERT_LABEL) and shared:

@@ -17,6 +17,14 @@ from __future__ import annotations
 PROTOCOL = "fair-1"
 """the protocol a trial was run under (docs/protocol.md); trials without it predate it: their cells are reported as
 from the old protocol (task knowledge inside BVCF, choices made on the test seeds)"""
+
+
+def predates_protocol(trials) -> bool:
+    """Whether any of these trial records was run under another protocol than :data:`PROTOCOL` (or before it
+    was recorded): the cell they make is from the old protocol."""
+    return any(trial.get("protocol") != PROTOCOL for trial in trials)
+
+
 DEMO_SEED_START = 0
 """the first demonstration episode's seed (episode k is seeded DEMO_SEED_START + k, skipping failed tries)"""
 DEMO_LEVEL_SEED_START = {"none": 0, "moderate": 30_000, "strong": 60_000}

@@ -57,7 +57,7 @@ from bvcf.seeds import DEMO_LEVEL_SEED_START, VALIDATION_SEEDS, check_not_test_s
 from bvcf.files import atomic_write_json
 from bvcf.tasks import setting_suffix, task_class
 from bvcf.tasks.disturbances import PRESETS
-from bvcf.tasks.experts import EXPERT_REVISIONS
+from bvcf.tasks.experts import expert_revision
 from bvcf.train_ppo import train_ppo
 from bvcf.checkpoint import identity_label
 from bvcf.registry import ABLATIONS, METHODS, NO_SCAFFOLD, build_policy, is_trainable, learns_online, method_config
@@ -448,7 +448,7 @@ def demo_shares(config: TrainConfig) -> list[tuple[Optional[str], Optional[int],
     noise = f"-noise{config.demo_action_noise:g}" if config.demo_action_noise > 0 else ""
     noise += f"-yawnoise{config.demo_yaw_noise:g}" if config.demo_yaw_noise > 0 else ""
     hold = f"-hold{config.demo_hold_steps}" if config.demo_hold_steps else ""
-    revision = f"-expert{EXPERT_REVISIONS[config.task]}" if config.task in EXPERT_REVISIONS else ""
+    revision = f"-expert{expert_revision(config.task)}" if expert_revision(config.task) > 1 else ""
     setting = setting_suffix(task_options(config)) + hold + revision
     levels = config.demo_levels
     shares = []

@@ -37,7 +37,7 @@ from bvcf.envs import POLICY_CAMERA_SIZE
 from bvcf.files import atomic_write_json
 from bvcf.tasks import TASK_IDS, make_task, setting_options
 from bvcf.tasks.disturbances import PRESETS
-from bvcf.tasks.experts import EXPERT_REVISIONS, EXPERTS, run_expert_episode
+from bvcf.tasks.experts import EXPERTS, expert_revision, run_expert_episode
 from bvcf.worker_process import WorkerProcess
 
 CONTROL_MODE = "pd_ee_delta_pose"
@@ -96,7 +96,7 @@ def _settings(config: CollectConfig) -> dict:
                 seed_start=config.seed_start, keep_failures=config.keep_failures, action_noise=config.action_noise,
                 **({"hold_steps": config.hold_steps} if config.hold_steps else {}),
                 **({"yaw_noise": config.yaw_noise} if config.yaw_noise else {}),
-                **({"expert_revision": EXPERT_REVISIONS[config.task]} if config.task in EXPERT_REVISIONS else {}),
+                **({"expert_revision": expert_revision(config.task)} if expert_revision(config.task) > 1 else {}),
                 **{k: list(v) if isinstance(v, tuple) else v for k, v in task_options(config).items()})
 
 

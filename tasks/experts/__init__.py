@@ -13,6 +13,11 @@ EXPERT_REVISIONS = {"UR5eDynamicOps-v1": 2}
 a collection records it, and demonstrations of another revision are not reused (1 where not listed)"""
 
 
+def expert_revision(task: str) -> int:
+    """The revision of ``task``'s expert (:data:`EXPERT_REVISIONS`, 1 where not listed)."""
+    return EXPERT_REVISIONS.get(task, 1)
+
+
 def run_expert_episode(env, expert, seed: int, max_steps: int | None = None, action_noise: float = 0.0,
                        labels: list | None = None, hold_steps: int = 0, observations: list | None = None,
                        yaw_noise: float = 0.0) -> dict:
@@ -85,4 +90,4 @@ def expert_reference(task: str, seed: int, disturbance=None, **kwargs):
     return np.stack(positions)
 
 
-__all__ = ["EXPERTS", "EXPERT_REVISIONS", "expert_reference", "run_expert_episode", "GraspExpert", "PegInsertionExpert", "PickPlaceExpert"]
+__all__ = ["EXPERTS", "EXPERT_REVISIONS", "expert_revision", "expert_reference", "run_expert_episode", "GraspExpert", "PegInsertionExpert", "PickPlaceExpert"]
